@@ -49,7 +49,9 @@ def _rows_dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 
 def _normalize_rows(x: np.ndarray) -> np.ndarray:
-    return x / np.sqrt(_rows_dot(x, x))[:, None]
+    """x scaled to unit rows, in place."""
+    x /= np.sqrt(_rows_dot(x, x))[:, None]
+    return x
 
 
 def _as_rows(values: object, width: int, what: str) -> tuple[np.ndarray, tuple[int, ...]]:
@@ -169,7 +171,9 @@ class _CameraBase(abc.ABC):
 
     def _linear_rays(self, px: np.ndarray) -> np.ndarray:
         """Unnormalized ray (V - yA) x (H - xA), signed to point into the scene."""
-        return px @ self._ray_gradient + self._ray_base
+        rays = px @ self._ray_gradient
+        rays += self._ray_base
+        return rays
 
     def project(self, points: object) -> np.ndarray:
         """Pixels (..., 2) of points (..., 3); NaN where a point cannot be imaged."""
@@ -180,6 +184,7 @@ class _CameraBase(abc.ABC):
         """Rays (origins, unit directions into the scene), each (..., 3), of pixels (..., 2)."""
         px, shape = _as_rows(pixels, 2, "pixels")
         origins, directions = self._unproject_rows(px)
+        origins = np.broadcast_to(origins, directions.shape).copy()
         return origins.reshape(*shape, 3), directions.reshape(*shape, 3)
 
     @abc.abstractmethod
@@ -188,7 +193,7 @@ class _CameraBase(abc.ABC):
 
     @abc.abstractmethod
     def _unproject_rows(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ray origins and unit directions, (N, 3) each, of pixels (N, 2)."""
+        """Ray origins ((N, 3), or C alone for a central model) and unit directions (N, 3)."""
 
     # --- model arithmetic ---
     def scaled(
@@ -259,8 +264,7 @@ class CAHV(_CameraBase):
         return self._linear_project(p)
 
     def _unproject_rows(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        origins = np.broadcast_to(self.c, (len(px), 3)).copy()
-        return origins, _normalize_rows(self._linear_rays(px))
+        return self.c, _normalize_rows(self._linear_rays(px))
 
     def projection_matrix(self) -> np.ndarray:
         """The 3x4 matrix [M | -M C] with rows H, V, A of M (A unit)."""
@@ -323,20 +327,27 @@ class _RadialBase(_CameraBase):
 
 
 def _newton(f_and_slope, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorized Newton: the roots, and where each converged with a positive slope."""
+    """Vectorized Newton: the roots, and where each converged with a positive slope.
+
+    f_and_slope(x, index) gives the residual and its slope at x for the elements
+    `index`; only elements still moving are iterated.
+    """
     x = start.copy()
     ok = np.isfinite(x)
-    converged = np.zeros_like(ok)
+    active = np.flatnonzero(ok)
     for _ in range(_NEWTON_MAX_STEPS):
-        value, slope = f_and_slope(x)
-        ok &= slope > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            step = np.where(ok, value / slope, 0.0)
-        x -= step
-        converged = np.abs(step) <= _NEWTON_TOLERANCE * np.maximum(1.0, np.abs(x))
-        if np.all(converged | ~ok):
+        value, slope = f_and_slope(x[active], active)
+        rising = slope > 0
+        ok[active[~rising]] = False
+        step = value[rising] / slope[rising]
+        active = active[rising]
+        x[active] -= step
+        moving = np.abs(step) > _NEWTON_TOLERANCE * np.maximum(1.0, np.abs(x[active]))
+        active = active[moving]
+        if active.size == 0:
             break
-    return x, ok & converged & np.isfinite(x)
+    ok[active] = False
+    return x, ok & np.isfinite(x)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -373,14 +384,14 @@ class CAHVOR(_RadialBase):
             tau = _rows_dot(lam, lam) / (omega * omega)
         k1, k3, k5 = 1.0 + self.r[0], self.r[1] * tau, self.r[2] * tau * tau
 
-        def residual(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            u2 = u * u
-            return u * (k1 + u2 * (k3 + u2 * k5)) - 1.0, k1 + u2 * (3.0 * k3 + 5.0 * u2 * k5)
+        def residual(u: np.ndarray, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            u2, c3, c5 = u * u, k3[i], k5[i]
+            return u * (k1 + u2 * (c3 + u2 * c5)) - 1.0, k1 + u2 * (3.0 * c3 + 5.0 * u2 * c5)
 
         u, ok = _newton(residual, 1.0 - (self.r[0] + k3 + k5))
         directions = _normalize_rows(ray - (1.0 - u)[:, None] * lam)
         directions[~(ok & (omega > 0))] = np.nan
-        return np.broadcast_to(self.c, (len(px), 3)).copy(), directions
+        return self.c, directions
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -430,13 +441,14 @@ class CAHVORE(_RadialBase):
         l_len = np.sqrt(_rows_dot(lam, lam))
         _, e1, e2 = self.e
 
-        def residual(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def residual(t: np.ndarray, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             sin_t, cos_t = np.sin(t), np.cos(t)
             shift = self._pupil_shift(t)
-            value = zeta * sin_t - l_len * cos_t - (t - sin_t) * shift
+            z, ll = zeta[i], l_len[i]
+            value = z * sin_t - ll * cos_t - (t - sin_t) * shift
             slope = (
-                zeta * cos_t
-                + l_len * sin_t
+                z * cos_t
+                + ll * sin_t
                 - (1.0 - cos_t) * shift
                 - (t - sin_t) * t * (2.0 * e1 + 4.0 * e2 * t * t)
             )
@@ -470,9 +482,9 @@ class CAHVORE(_RadialBase):
             chi_image = lam_len / zeta
         r0, r1, r2 = self.r
 
-        def residual(chi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def residual(chi: np.ndarray, i: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             c2 = chi * chi
-            value = chi * (1.0 + r0 + c2 * (r1 + c2 * r2)) - chi_image
+            value = chi * (1.0 + r0 + c2 * (r1 + c2 * r2)) - chi_image[i]
             return value, 1.0 + r0 + c2 * (3.0 * r1 + 5.0 * r2 * c2)
 
         chi, ok = _newton(residual, chi_image)

@@ -11,36 +11,45 @@ from rovervision.camera.models import CameraModel
 PARALLEL_TOLERANCE = 1e-12
 
 
+def _rows_dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.einsum("ij,ij->i", x, y)
+
+
+def _dot(directions: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    return directions @ offsets if offsets.ndim == 1 else _rows_dot(directions, offsets)
+
+
 def triangulate_rays(
     origin_left: np.ndarray,
     direction_left: np.ndarray,
     origin_right: np.ndarray,
     direction_right: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Midpoints (N, 3) of closest approach of ray pairs with unit directions, and miss distances (N,).
+    """Midpoints (N, 3) of closest approach of ray pairs, and their miss distances (N,).
 
+    Directions are unit rows (N, 3); an origin is (N, 3) or one (3,) point for all rays.
     Pairs whose rays are parallel, or meet behind either origin, are NaN.
     """
-    o1x, o1y, o1z = np.asarray(origin_left, dtype=np.float64).reshape(-1, 3).T
-    u1x, u1y, u1z = np.asarray(direction_left, dtype=np.float64).reshape(-1, 3).T
-    o2x, o2y, o2z = np.asarray(origin_right, dtype=np.float64).reshape(-1, 3).T
-    u2x, u2y, u2z = np.asarray(direction_right, dtype=np.float64).reshape(-1, 3).T
-    wx, wy, wz = o1x - o2x, o1y - o2y, o1z - o2z
-    b = u1x * u2x + u1y * u2y + u1z * u2z
-    d = u1x * wx + u1y * wy + u1z * wz
-    e = u2x * wx + u2y * wy + u2z * wz
+    o1, o2 = np.asarray(origin_left, dtype=np.float64), np.asarray(origin_right, dtype=np.float64)
+    u1 = np.asarray(direction_left, dtype=np.float64).reshape(-1, 3)
+    u2 = np.asarray(direction_right, dtype=np.float64).reshape(-1, 3)
+    w = o1 - o2
+    b = _rows_dot(u1, u2)
+    d = _dot(u1, w)
+    e = _dot(u2, w)
     denom = 1.0 - b * b
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (b * e - d) / denom
         t = (e - b * d) / denom
-    p1x, p1y, p1z = o1x + s * u1x, o1y + s * u1y, o1z + s * u1z
-    p2x, p2y, p2z = o2x + t * u2x, o2y + t * u2y, o2z + t * u2z
-    points = np.empty((len(b), 3))
-    points[:, 0] = 0.5 * (p1x + p2x)
-    points[:, 1] = 0.5 * (p1y + p2y)
-    points[:, 2] = 0.5 * (p1z + p2z)
-    gx, gy, gz = p1x - p2x, p1y - p2y, p1z - p2z
-    miss = np.sqrt(gx * gx + gy * gy + gz * gz)
+    near_left = s[:, None] * u1
+    near_left += o1
+    near_right = t[:, None] * u2
+    near_right += o2
+    gap = near_left - near_right
+    miss = np.sqrt(_rows_dot(gap, gap))
+    points = near_left
+    points += near_right
+    points *= 0.5
     invalid = ~((denom > PARALLEL_TOLERANCE) & (s > 0) & (t > 0))
     points[invalid] = np.nan
     miss[invalid] = np.nan
@@ -55,6 +64,8 @@ def triangulate(
     Points are in the models' common frame and length unit; NaN where the rays are
     parallel, meet behind a camera, or a pixel has no ray.
     """
-    origins_left, directions_left = left.unproject(np.asarray(px_left).reshape(-1, 2))
-    origins_right, directions_right = right.unproject(np.asarray(px_right).reshape(-1, 2))
-    return triangulate_rays(origins_left, directions_left, origins_right, directions_right)
+    pl = np.asarray(px_left, dtype=np.float64).reshape(-1, 2)
+    pr = np.asarray(px_right, dtype=np.float64).reshape(-1, 2)
+    if len(pl) != len(pr):
+        raise ValueError(f"{len(pl)} left pixels but {len(pr)} right pixels")
+    return triangulate_rays(*left._unproject_rows(pl), *right._unproject_rows(pr))

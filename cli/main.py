@@ -1,0 +1,25 @@
+"""Entry point of the `rover-vision` console script."""
+
+from __future__ import annotations
+
+import typer
+
+from cli import camera
+
+app = typer.Typer(
+    help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
+    no_args_is_help=True,
+)
+app.add_typer(camera.app, name="camera")
+
+
+@app.command()
+def version() -> None:
+    """Print the version of rover-vision."""
+    from rovervision import __version__
+
+    typer.echo(__version__)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,67 @@
+"""The rover-vision command line, run as a user runs it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from camera_fixtures import ISRO
+from typer.testing import CliRunner
+
+from cli.main import app
+
+runner = CliRunner()
+
+
+def test_help_lists_the_subcommands():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("camera", "version"):
+        assert command in result.output
+
+
+def test_console_script_runs():
+    script = Path(sys.executable).parent / "rover-vision"
+    result = subprocess.run([str(script), "version"], capture_output=True, text=True, check=False)
+    assert result.returncode == 0
+    assert result.stdout.strip() == "0.1.0"
+
+
+def test_camera_show_prints_the_internal_quantities():
+    result = runner.invoke(
+        app, ["camera", "show", str(ISRO / "ch3_nav_left_cahv.txt"), "--units", "mm"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "1399.8237" in result.output and "491.5104" in result.output
+    assert "1024 x 1024" in result.output
+
+
+def test_camera_rig_prints_the_baseline_and_rig_id():
+    result = runner.invoke(
+        app,
+        [
+            "camera",
+            "rig",
+            str(ISRO / "ch3_nav_left_cahv.txt"),
+            str(ISRO / "ch3_nav_right_cahv.txt"),
+            "--units",
+            "mm",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "0.242059 m" in result.output
+
+
+def test_bad_model_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "left.cahv"
+    bad.write_text("C = 1 2\n")
+    result = runner.invoke(app, ["camera", "show", str(bad), "--units", "m"])
+    assert result.exit_code == 2
+    assert "left.cahv" in result.output and "C needs 3 numbers" in result.output
+
+
+def test_units_are_required():
+    result = runner.invoke(app, ["camera", "show", str(ISRO / "ch3_nav_left_cahv.txt")])
+    assert result.exit_code != 0
+    assert "--units" in result.output
