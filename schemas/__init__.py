@@ -1,0 +1,31 @@
+"""The data contract of the pipeline: versioned Arrow schemas and the records tasks pass.
+
+Importing this package registers every schema, so any reader knows them all.
+"""
+
+from schemas.keys import artifact_key, canonical_json
+from schemas.manifest import MANIFEST, FileEntry, Manifest
+from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
+from schemas.refs import ArtifactRef
+from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
+
+__all__ = [
+    "MANIFEST",
+    "MODEL_REGISTRY",
+    "QUARANTINE",
+    "ArtifactRef",
+    "FileEntry",
+    "Manifest",
+    "ModelInfo",
+    "QuarantineEntry",
+    "RegisteredModel",
+    "SchemaError",
+    "SchemaSpec",
+    "SchemaVersionError",
+    "artifact_key",
+    "canonical_json",
+    "entries_to_table",
+    "get_spec",
+    "register",
+]

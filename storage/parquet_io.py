@@ -1,0 +1,51 @@
+"""Tables to Parquet bytes and back, with the schema stamp checked on the way in.
+
+Files are encoded in memory so their sha256 is known before they are named (names are
+content-addressed) and so each one can be written in a single request.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from schemas import SchemaSpec
+from schemas.spec import check_file_schema
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """A table as Parquet bytes, with the numbers a manifest records about it."""
+
+    data: bytes
+    rows: int
+    sha256: str
+
+
+def encode(table: pa.Table, spec: SchemaSpec) -> Encoded:
+    """Parquet bytes of `table` conformed to `spec`, stamped with its name and version."""
+    conformed = spec.conform(table)
+    sink = pa.BufferOutputStream()
+    pq.write_table(conformed, sink, compression="zstd")
+    data = sink.getvalue().to_pybytes()
+    return Encoded(data, conformed.num_rows, hashlib.sha256(data).hexdigest())
+
+
+def decode(
+    source: pa.NativeFile,
+    name: str,
+    expected: str | None = None,
+    columns: Sequence[str] | None = None,
+) -> pa.Table:
+    """Read a Parquet file after checking its stamp; `name` identifies it in errors.
+
+    Only the footer and the requested columns are read, so a projection that leaves out
+    a binary column (ONNX bytes, PNG images) does not fetch it.
+    """
+    parquet = pq.ParquetFile(source)
+    check_file_schema(parquet.schema_arrow, name, expected)
+    return parquet.read(columns=list(columns) if columns is not None else None)

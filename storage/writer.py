@@ -1,0 +1,160 @@
+"""Writing one artifact: data files chunk by chunk, then the manifest that commits them.
+
+Typical task body::
+
+    with store.writer("detect", DETECTIONS, stage_version=1, params=conf,
+                      inputs=[pairs_ref], partition_by=layout.IMAGE_PARTITIONS) as out:
+        if not out.committed:            # a re-run finds the work done and skips it
+            for chunk in chunks:
+                out.write(detect(chunk))
+    return out.ref
+
+Leaving the block cleanly commits; an exception commits nothing. Committing an artifact
+that is already committed leaves it as it is. Two writers racing on one key both write
+complete, content-named files; each checks for a manifest just before writing its own,
+and if both pass that check the later manifest replaces the earlier one whole, so readers
+always see one complete artifact.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from datetime import datetime, timezone
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, final
+
+import pyarrow as pa
+
+from schemas import MANIFEST, ArtifactRef, FileEntry, Manifest, SchemaSpec, artifact_key
+from schemas.keys import canonical_json
+from schemas.spec import SchemaVersionError
+from storage import layout
+
+if TYPE_CHECKING:
+    from storage.store import ArtifactStore
+
+
+def _split(table: pa.Table, columns: Sequence[str]) -> list[tuple[str, pa.Table]]:
+    """The rows of `table` grouped by the values of `columns`, each with its hive folder."""
+    if not columns:
+        return [("", table)]
+    groups: dict[tuple[Any, ...], list[int]] = {}
+    for index, values in enumerate(zip(*(table.column(c).to_pylist() for c in columns))):
+        groups.setdefault(values, []).append(index)
+    parts = [
+        (layout.partition_dir(columns, values), table.take(rows)) for values, rows in groups.items()
+    ]
+    return sorted(parts, key=lambda part: part[0])
+
+
+@final
+class ArtifactWriter:
+    """Writes one artifact of `spec` and commits it on a clean exit; see the module doc."""
+
+    def __init__(
+        self,
+        store: ArtifactStore,
+        stage: str,
+        spec: SchemaSpec,
+        *,
+        stage_version: int,
+        params: Mapping[str, Any],
+        inputs: Iterable[str | ArtifactRef],
+        partition_by: Sequence[str],
+        code_version: str,
+    ) -> None:
+        layout.check_segment(stage, "stage")
+        if isinstance(inputs, str):
+            raise TypeError(f"inputs must be a sequence of keys or refs, got the str {inputs!r}")
+        for column in partition_by:
+            if column not in spec.schema.names:
+                raise ValueError(f"partition column {column!r} is not in schema {spec.name!r}")
+            layout.check_segment(column, "partition column")
+        self.stage = stage
+        self.spec = spec
+        self.input_keys = tuple(
+            item.key if isinstance(item, ArtifactRef) else item for item in inputs
+        )
+        self.key = artifact_key(stage, stage_version, params, self.input_keys)
+        self._store = store
+        self._stage_version = stage_version
+        self._params = canonical_json(dict(params), "params")
+        self._partition_by = tuple(partition_by)
+        self._code_version = code_version
+        self._files: list[FileEntry] = []
+        self._closed = False
+        self._manifest = self._committed_manifest()
+
+    def _committed_manifest(self) -> Manifest | None:
+        if not self._store.exists(self.stage, self.key):
+            return None
+        manifest = self._store.manifest(self.stage, self.key)
+        if (manifest.schema_name, manifest.schema_version) != (self.spec.name, self.spec.version):
+            raise SchemaVersionError(
+                f"{self._store.describe(layout.manifest_path(self.stage, self.key))}: committed "
+                f"with schema {manifest.schema_name!r} v{manifest.schema_version}, this writer "
+                f"writes {self.spec.name!r} v{self.spec.version}; bump the stage version"
+            )
+        return manifest
+
+    @property
+    def committed(self) -> bool:
+        """Whether the artifact is committed: already at the start, or by this writer."""
+        return self._manifest is not None
+
+    @property
+    def ref(self) -> ArtifactRef:
+        """The committed artifact; only once `committed`."""
+        if self._manifest is None:
+            raise RuntimeError(f"artifact {self.stage}/{self.key} is not committed yet")
+        return self._manifest.ref()
+
+    def write(self, table: pa.Table) -> None:
+        """Add a chunk of rows. Ignored if the artifact was already committed at the start."""
+        if self._closed:
+            raise RuntimeError(f"writer for {self.stage}/{self.key} is closed")
+        if self._manifest is not None:
+            return
+        folder = layout.data_dir(self.stage, self.key)
+        for partition, part in _split(self.spec.conform(table), self._partition_by):
+            if part.num_rows:
+                where = f"{folder}/{partition}" if partition else folder
+                self._files.append(self._store.put_content_addressed(where, part, self.spec))
+
+    def _commit(self) -> None:
+        if self._manifest is None:
+            self._manifest = self._committed_manifest()  # a racing writer may have won
+        if self._manifest is not None:
+            return
+        manifest = Manifest(
+            stage=self.stage,
+            key=self.key,
+            schema_name=self.spec.name,
+            schema_version=self.spec.version,
+            stage_version=self._stage_version,
+            code_version=self._code_version,
+            params=self._params,
+            inputs=self.input_keys,
+            partition_by=self._partition_by,
+            created=datetime.now(timezone.utc),
+            files=tuple(self._files),
+        )
+        self._store.put_file(
+            layout.manifest_path(self.stage, self.key), manifest.to_table(), MANIFEST
+        )
+        self._manifest = manifest
+
+    def __enter__(self) -> ArtifactWriter:
+        if self._closed:
+            raise RuntimeError(f"writer for {self.stage}/{self.key} is closed")
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self._closed = True
+        if exc_type is None:
+            self._commit()
