@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera
+from cli import camera, store
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
     no_args_is_help=True,
 )
 app.add_typer(camera.app, name="camera")
+app.add_typer(store.app, name="store")
 
 
 @app.command()

@@ -1,0 +1,102 @@
+"""`rover-vision store`: what a store holds (committed artifacts, quarantine, models).
+
+S3 stores take their endpoint and credentials from the usual AWS variables
+(AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import pyarrow.compute as pc
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from storage import ModelRegistry, open_store, read_quarantine
+
+app = typer.Typer(
+    help="Look inside an artifact store (a folder or s3://bucket/prefix).", no_args_is_help=True
+)
+console = Console()
+
+StoreArgument = Annotated[str, typer.Argument(help="The store: a folder or s3://bucket/prefix.")]
+
+
+def _open(uri: str):
+    try:
+        return open_store(uri)
+    except (ValueError, TypeError, OSError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+
+
+@app.command("catalog")
+def catalog(
+    store: StoreArgument, stage: Annotated[str | None, typer.Option(help="Only this stage.")] = None
+) -> None:
+    """List the committed artifacts: stage, key, schema, rows, files, when."""
+    manifests = _open(store).catalog(stage)
+    table = Table(title=f"{manifests.num_rows} committed artifacts in {store}")
+    for column in ("stage", "key", "schema", "rows", "files", "created"):
+        table.add_column(
+            column,
+            justify="right" if column in ("rows", "files") else "left",
+            min_width=32 if column == "key" else None,
+            no_wrap=column == "key",
+        )
+    for row in manifests.to_pylist():
+        table.add_row(
+            row["stage"],
+            row["key"],
+            f"{row['schema_name']} v{row['schema_version']}",
+            str(sum(f["rows"] for f in row["files"])),
+            str(len(row["files"])),
+            row["created"].isoformat(timespec="seconds"),
+        )
+    console.print(table)
+
+
+@app.command("quarantine")
+def quarantine(store: StoreArgument) -> None:
+    """List quarantined items with their stage, code and message."""
+    rows = read_quarantine(_open(store))
+    counts = pc.value_counts(rows.column("code")).to_pylist() if rows.num_rows else []
+    table = Table(title=f"{rows.num_rows} quarantined items in {store}")
+    for column in ("time", "stage", "code", "item", "message"):
+        table.add_column(column)
+    for row in rows.sort_by("time").to_pylist():
+        table.add_row(
+            row["time"].isoformat(timespec="seconds"),
+            row["stage"],
+            row["code"],
+            row["item"],
+            row["message"],
+        )
+    console.print(table)
+    for count in counts:
+        console.print(f"{count['values']}: {count['counts']}")
+
+
+@app.command("models")
+def models(
+    store: StoreArgument, rig: Annotated[str | None, typer.Option(help="Only this rig id.")] = None
+) -> None:
+    """List registered models: name, sha256, rig, size, metrics."""
+    infos = ModelRegistry(_open(store)).list_models(rig)
+    table = Table(title=f"{len(infos)} registered models in {store}")
+    for column in ("name", "sha256", "rig id", "bytes", "metrics", "created"):
+        table.add_column(
+            column, min_width=16 if column == "sha256" else None, no_wrap=column == "sha256"
+        )
+    for info in infos:
+        metrics = ", ".join(f"{k}={v:.4g}" for k, v in sorted(info.metrics.items()))
+        table.add_row(
+            info.name,
+            info.sha256[:16],
+            info.rig_id[:16],
+            str(info.onnx_bytes),
+            metrics,
+            info.created.isoformat(timespec="seconds"),
+        )
+    console.print(table)
