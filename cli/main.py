@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, store
+from cli import camera, store, synth
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -12,6 +12,7 @@ app = typer.Typer(
 )
 app.add_typer(camera.app, name="camera")
 app.add_typer(store.app, name="store")
+app.command("synth")(synth.synth)
 
 
 @app.command()

@@ -197,23 +197,30 @@ class _CameraBase(abc.ABC):
 
     # --- model arithmetic ---
     def scaled(
-        self, factor: float, *, image_size: tuple[int, int] | None = None, half_pixel: bool = True
+        self,
+        factor: float | tuple[float, float],
+        *,
+        image_size: tuple[int, int] | None = None,
+        half_pixel: bool = True,
     ):
-        """The model of this camera's image resampled by `factor` (0.25: 4x downsampled).
+        """The model of this camera's image resampled by `factor` (0.25: 4x downsampled;
+        a (horizontal, vertical) pair to change the aspect).
 
         With half_pixel (the default) pixel centres map as x' = factor (x + 0.5) - 0.5,
         which is what area-averaging and cv2.resize do; without it x' = factor x, as
         JPL's cmod_cahv_scale does.
         """
-        if not factor > 0:
+        fx, fy = (factor, factor) if np.isscalar(factor) else factor
+        if not (fx > 0 and fy > 0):
             raise CameraModelError(f"scale factor must be positive, got {factor}")
-        offset = (factor - 1.0) / 2.0 if half_pixel else 0.0
+        offset_x = (fx - 1.0) / 2.0 if half_pixel else 0.0
+        offset_y = (fy - 1.0) / 2.0 if half_pixel else 0.0
         if image_size is None and self.image_size is not None:
-            image_size = (round(self.image_size[0] * factor), round(self.image_size[1] * factor))
+            image_size = (round(self.image_size[0] * fx), round(self.image_size[1] * fy))
         return dataclasses.replace(
             self,
-            h=factor * self.h + offset * self.a,
-            v=factor * self.v + offset * self.a,
+            h=fx * self.h + offset_x * self.a,
+            v=fy * self.v + offset_y * self.a,
             image_size=image_size,
         )
 

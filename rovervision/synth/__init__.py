@@ -1,0 +1,1 @@
+"""Synthetic Chandrayaan-3 NavCam data: rendered scenes written as real-looking archive drops."""

@@ -1,0 +1,231 @@
+"""Ray casting a site as a NavCam sees it: radiance with hard sun shadows, and exact truth.
+
+Every pixel's ray comes from the camera model's unproject (so CAHVOR/CAHVORE distortion
+and moving pupils are rendered exactly); Open3D's RaycastingScene finds the first hit
+and tests the shadow ray. Regolith follows the Lommel-Seeliger law with a lunar phase
+curve, rocks a Lommel-Seeliger/Lambert mix, hardware is diffuse with a specular lobe.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from rovervision.camera import CameraModel
+from rovervision.synth.objects import CLASSES, CRATER, METAL, PANEL, STONE, ObjectMeshes, SiteObject
+from rovervision.synth.terrain import Terrain
+
+REGOLITH_ALBEDO = 0.12
+AMBIENT = 0.012  # light scattered from the sunlit surroundings into shadows, relative
+
+
+@dataclass
+class SiteScene:
+    """A site ready to ray-cast: terrain and objects in one Open3D scene."""
+
+    terrain: Terrain
+    objects: ObjectMeshes
+    site_objects: tuple[SiteObject, ...]
+    raycaster: o3d.t.geometry.RaycastingScene
+    terrain_geometry: int
+    object_geometry: int | None
+    terrain_triangles: np.ndarray
+    terrain_normals: np.ndarray
+
+    def class_of(self) -> dict[int, str]:
+        return {o.instance_id: o.cls for o in self.site_objects}
+
+
+def crater_objects(terrain: Terrain) -> tuple[SiteObject, ...]:
+    """The craters as instances 1..N (their order in the terrain), centroid at the bowl's floor."""
+    xs = np.array([c.x for c in terrain.craters])
+    ys = np.array([c.y for c in terrain.craters])
+    zs = terrain.height_at(xs, ys) if len(xs) else xs
+    return tuple(
+        SiteObject(index + 1, CRATER, (float(c.x), float(c.y), float(z)), 2 * c.radius)
+        for index, (c, z) in enumerate(zip(terrain.craters, zs))
+    )
+
+
+def build_scene(terrain: Terrain, objects: ObjectMeshes) -> SiteScene:
+    """One ray-casting scene for a site (the BVH is built on the first cast)."""
+    raycaster = o3d.t.geometry.RaycastingScene()
+    vertices, triangles = terrain.mesh()
+    terrain_geometry = raycaster.add_triangles(
+        o3d.core.Tensor(vertices), o3d.core.Tensor(triangles)
+    )
+    object_geometry = None
+    if len(objects.triangles):
+        object_geometry = raycaster.add_triangles(
+            o3d.core.Tensor(objects.vertices.astype(np.float32)), o3d.core.Tensor(objects.triangles)
+        )
+    return SiteScene(
+        terrain,
+        objects,
+        crater_objects(terrain) + objects.objects,
+        raycaster,
+        terrain_geometry,
+        object_geometry,
+        triangles,
+        terrain.vertex_normals(),
+    )
+
+
+@dataclass(frozen=True)
+class Hits:
+    """What each ray hit: range (inf for sky), instance, material, albedo, unit normal, point."""
+
+    range: np.ndarray
+    instance: np.ndarray
+    material: np.ndarray
+    albedo: np.ndarray
+    normal: np.ndarray
+    point: np.ndarray
+
+
+def _rays(origins: np.ndarray, directions: np.ndarray) -> o3d.core.Tensor:
+    rays = np.empty((len(directions), 6), np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = directions
+    return o3d.core.Tensor(rays)
+
+
+def _interpolate(values: np.ndarray, triangles: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Barycentric blend of per-vertex values over the hit triangles (uv from the caster)."""
+    u, v = uv[:, :1], uv[:, 1:]
+    return (
+        (1 - u - v) * values[triangles[:, 0]]
+        + u * values[triangles[:, 1]]
+        + v * values[triangles[:, 2]]
+    )
+
+
+def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
+    """First hits of rays (origins (N, 3) or one (3,), unit directions (N, 3))."""
+    origins = np.broadcast_to(origins, directions.shape)
+    result = scene.raycaster.cast_rays(_rays(origins, directions))
+    t_hit = result["t_hit"].numpy().astype(np.float64)
+    geometry = result["geometry_ids"].numpy()
+    primitive = result["primitive_ids"].numpy()
+    normal = result["primitive_normals"].numpy().astype(np.float64)
+    hit = np.isfinite(t_hit)
+    point = origins + np.where(hit, t_hit, 0.0)[:, None] * directions
+    on_terrain = hit & (geometry == scene.terrain_geometry)
+    on_object = hit & ~on_terrain
+    n = len(t_hit)
+    instance = np.zeros(n, np.uint32)
+    material = np.zeros(n, np.uint8)
+    albedo = np.zeros(n, np.float64)
+    uv = result["primitive_uvs"].numpy()
+    if on_terrain.any():  # smooth shading across the heightfield's facets
+        cells = scene.terrain.cells(point[on_terrain, 0], point[on_terrain, 1])
+        instance[on_terrain] = cells.nearest(scene.terrain.crater_ids)
+        albedo[on_terrain] = REGOLITH_ALBEDO * cells.interpolate(scene.terrain.albedo)
+        corners = scene.terrain_triangles[primitive[on_terrain]]
+        normal[on_terrain] = _interpolate(scene.terrain_normals, corners, uv[on_terrain])
+    if on_object.any():
+        objects = scene.objects
+        prim = primitive[on_object]
+        instance[on_object] = objects.instance[prim]
+        material[on_object] = objects.material[prim]
+        albedo[on_object] = objects.albedo[prim]
+        smooth = objects.material[prim] == STONE
+        if smooth.any():  # rocks: smooth between vertices, flat on the fracture faces
+            rows = np.flatnonzero(on_object)[smooth]
+            normal[rows] = _interpolate(
+                objects.vertex_normals, objects.triangles[prim[smooth]], uv[rows]
+            )
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    facing = np.einsum("ij,ij->i", normal, directions) > 0
+    normal[facing] *= -1.0  # always the side the ray sees
+    normal[~hit] = 0.0
+    return Hits(np.where(hit, t_hit, np.inf), instance, material, albedo, normal, point)
+
+
+def shade(scene: SiteScene, hits: Hits, directions: np.ndarray, sun: np.ndarray) -> np.ndarray:
+    """Radiance (relative units) of each hit, with cast shadows; 0 for sky."""
+    hit = np.isfinite(hits.range)
+    n = hits.normal
+    mu0 = n @ sun
+    mu = np.clip(-np.einsum("ij,ij->i", n, directions), 1e-3, None)
+    lit = hit & (mu0 > 0)
+    candidates = np.flatnonzero(lit)
+    if candidates.size:
+        start = hits.point[candidates] + 2e-3 * n[candidates]
+        occluded = scene.raycaster.test_occlusions(
+            _rays(start, np.broadcast_to(sun, start.shape))
+        ).numpy()
+        lit[candidates[occluded]] = False
+    mu0 = np.clip(mu0, 0.0, None)
+    phase = np.arccos(np.clip(-(directions @ sun), -1.0, 1.0))
+    phase_curve = np.exp(-0.75 * phase) * (1.0 + 0.35 * np.exp(-phase / 0.08))
+    lommel_seeliger = mu0 / (mu0 + mu) * phase_curve
+    brdf = lommel_seeliger.copy()
+    stone = hits.material == STONE
+    brdf[stone] = 0.5 * lommel_seeliger[stone] + 0.3 * mu0[stone]
+    for material, diffuse, gloss, power in ((METAL, 0.45, 1.5, 40.0), (PANEL, 0.3, 2.5, 200.0)):
+        shiny = hits.material == material
+        if shiny.any():
+            half = sun - directions[shiny]
+            half /= np.linalg.norm(half, axis=1, keepdims=True)
+            specular = np.clip(np.einsum("ij,ij->i", n[shiny], half), 0, 1) ** power
+            brdf[shiny] = diffuse * mu0[shiny] + gloss * specular * (mu0[shiny] > 0)
+    radiance = hits.albedo * np.where(lit, brdf, 0.0) + AMBIENT * hits.albedo
+    radiance[~hit] = 0.0
+    return radiance
+
+
+@dataclass(frozen=True)
+class ViewTruth:
+    """Per-pixel truth of one image: range along each pixel's ray (NaN: sky), instance, normal."""
+
+    range: np.ndarray  # (H, W) float32, metres from the ray origin
+    instance: np.ndarray  # (H, W) uint32, 0 where no object
+    normal: np.ndarray  # (H, W, 3) float32, site frame
+
+
+def pixel_grid(width: int, height: int, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    xs, ys = np.meshgrid(np.arange(width) + offset[0], np.arange(height) + offset[1])
+    return np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float64)
+
+
+SUPERSAMPLE_OFFSETS = ((-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25))
+
+
+def render_view(
+    scene: SiteScene, camera: CameraModel, sun: np.ndarray, *, supersample: bool = True
+) -> tuple[np.ndarray, ViewTruth]:
+    """Radiance (H, W) and truth of the image `camera` (a model in the site frame) takes."""
+    width, height = camera.image_size
+    origins, directions = camera.unproject(pixel_grid(width, height))
+    hits = cast(scene, origins, directions)
+    if supersample:  # four rays a pixel for the picture; the truth stays at pixel centres
+        radiance = np.zeros(width * height)
+        for offset in SUPERSAMPLE_OFFSETS:
+            o, d = camera.unproject(pixel_grid(width, height, offset))
+            radiance += shade(scene, cast(scene, o, d), d, sun)
+        radiance /= len(SUPERSAMPLE_OFFSETS)
+    else:
+        radiance = shade(scene, hits, directions, sun)
+    truth = ViewTruth(
+        range=np.where(np.isfinite(hits.range), hits.range, np.nan)
+        .astype(np.float32)
+        .reshape(height, width),
+        instance=hits.instance.reshape(height, width),
+        normal=hits.normal.astype(np.float32).reshape(height, width, 3),
+    )
+    return radiance.reshape(height, width), truth
+
+
+__all__ = [
+    "CLASSES",
+    "Hits",
+    "SiteScene",
+    "ViewTruth",
+    "build_scene",
+    "cast",
+    "render_view",
+    "shade",
+]

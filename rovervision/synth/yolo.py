@@ -1,0 +1,71 @@
+"""The truth of a synthetic drop as a YOLO detection dataset, split by site.
+
+DIR/yolo/data.yaml               classes and split folders (relative: the folder moves)
+DIR/yolo/images/<split>/<product>.png
+DIR/yolo/labels/<split>/<product>.txt   one "class cx cy w h" line per object, normalized
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from rovervision.synth.objects import CLASSES
+from rovervision.synth.truth import VisibleObject
+
+MIN_VISIBLE_PX = 30
+MIN_BOX_PX = 4
+MAX_OCCLUSION = 0.85
+
+
+@dataclass(frozen=True)
+class YoloExample:
+    """One image with its split and its (class, visible box) labels."""
+
+    product: str
+    png: bytes
+    split: str
+    boxes: tuple[tuple[str, tuple[int, int, int, int]], ...]
+    size: tuple[int, int]
+
+
+def keep_for_training(seen: VisibleObject) -> bool:
+    """Objects a detector should be asked to find: big enough and not mostly hidden."""
+    x0, y0, x1, y1 = seen.box
+    big = seen.visible_px >= MIN_VISIBLE_PX and min(x1 - x0 + 1, y1 - y0 + 1) >= MIN_BOX_PX
+    return big and seen.occlusion <= MAX_OCCLUSION
+
+
+def label_lines(example: YoloExample) -> str:
+    width, height = example.size
+    lines = []
+    for cls, (x0, y0, x1, y1) in example.boxes:
+        cx, cy = (x0 + x1 + 1) / 2 / width, (y0 + y1 + 1) / 2 / height
+        w, h = (x1 - x0 + 1) / width, (y1 - y0 + 1) / height
+        lines.append(f"{CLASSES.index(cls)} {cx:.6f} {cy:.6f} {w:.6f} {h:.6f}")
+    return "".join(line + "\n" for line in lines)
+
+
+def write_yolo(root: Path, examples: Sequence[YoloExample]) -> list[Path]:
+    """Write the dataset under root/yolo; returns its files relative to root."""
+    base = root / "yolo"
+    files = []
+    for example in examples:
+        for kind, data in (("images", example.png), ("labels", label_lines(example).encode())):
+            suffix = ".png" if kind == "images" else ".txt"
+            path = base / kind / example.split / f"{example.product}{suffix}"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+            files.append(path.relative_to(root))
+    splits = sorted({e.split for e in examples})
+    yaml = [
+        "# rover-vision synthetic NavCam detection set, split by site",
+        f"nc: {len(CLASSES)}",
+        "names:",
+    ]
+    yaml += [f"  {i}: {name}" for i, name in enumerate(CLASSES)]
+    yaml += [f"{split}: images/{split}" for split in ("train", "val", "test") if split in splits]
+    (base / "data.yaml").write_text("\n".join(yaml) + "\n")
+    files.append((base / "data.yaml").relative_to(root))
+    return files

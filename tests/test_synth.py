@@ -1,0 +1,304 @@
+"""The synthetic archive: layout file by file, determinism, and the truth against geometry."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from pathlib import Path
+
+import cv2
+import defusedxml.ElementTree as SafeET
+import numpy as np
+import pds4_tools
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.camera import CAHVORE, StereoRig, read_model, triangulate
+from rovervision.synth.generate import SynthOptions, build_site, generate
+from rovervision.synth.objects import CLASSES
+
+PRODUCT = re.compile(r"^ch3_nav_(ncl|ncr)_(\d{8})T\d{10}_d_img_(d32|gnh|kru|nno|bl1)_\d{3}$")
+OPTIONS = SynthOptions(
+    sites=2,
+    frames=2,
+    seed=11,
+    size=(320, 320),
+    lander_probability=1.0,
+    track_probability=1.0,
+    val_fraction=0.5,
+    test_fraction=0.0,
+    preview=True,
+)
+
+
+@pytest.fixture(scope="module")
+def drop(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("drop")
+    generate(root, OPTIONS)
+    return root
+
+
+def tree_digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def products(drop: Path) -> list[Path]:
+    return sorted((drop / "nav" / "data" / "calibrated").glob("*/*.png"))
+
+
+def test_drop_layout_file_by_file(drop):
+    nav = drop / "nav"
+    assert (nav / "bundle.xml").is_file()
+    assert sorted(p.name for p in (nav / "calibration").iterdir()) == [
+        "ch3_nav_left_cahv.txt",
+        "ch3_nav_left_cahv.xml",
+        "ch3_nav_right_cahv.txt",
+        "ch3_nav_right_cahv.xml",
+        "collection_calibration_inventory.csv",
+    ]
+    pngs = products(drop)
+    assert len(pngs) == 2 * OPTIONS.sites * OPTIONS.frames
+    for png in pngs:
+        match = PRODUCT.match(png.stem)
+        assert match, png.name
+        assert png.parent.name == match.group(2)  # data/calibrated/YYYYMMDD/
+        assert png.with_suffix(".xml").is_file()
+        image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        assert image.dtype == np.uint8 and image.shape == (320, 320)
+    expected = {p.relative_to(nav) for p in pngs} | {
+        p.with_suffix(".xml").relative_to(nav) for p in pngs
+    }
+    found = {p.relative_to(nav) for p in (nav / "data").rglob("*") if p.is_file()}
+    assert found - expected == {Path("data/calibrated/collection_data_calibrated_inventory.csv")}
+    # the truth is beside the drop, never inside it
+    assert not any("truth" in str(p) or p.suffix in (".npz", ".parquet") for p in nav.rglob("*"))
+
+
+def test_labels_parse_and_describe_their_png(drop):
+    for png in products(drop)[:3]:
+        label = png.with_suffix(".xml")
+        structures = pds4_tools.read(str(label), lazy_load=True, quiet=True)
+        meta = structures[0].meta_data
+        assert meta["Axis_Array"][0]["elements"] == 320 and meta["Axis_Array"][1]["elements"] == 320
+        root = SafeET.parse(label).getroot()
+        tags = [element.tag.split("}")[-1].lower() for element in root.iter()]
+        forbidden = ("cahv", "camera_model", "quaternion", "model_transform")
+        assert not [t for t in tags if "pose" in t.split("_") or any(f in t for f in forbidden)]
+        lid = root.find("{*}Identification_Area/{*}logical_identifier").text
+        assert lid == f"urn:isro:isda:ch3_chr.nav:data_calibrated:{png.stem.lower()}"
+
+
+def test_calibration_holds_the_real_rig(drop):
+    left = read_model(drop / "nav" / "calibration" / "ch3_nav_left_cahv.txt", units="mm")
+    right = read_model(drop / "nav" / "calibration" / "ch3_nav_right_cahv.txt", units="mm")
+    assert StereoRig(left, right).baseline == pytest.approx(0.24206, abs=5e-6)
+
+
+def test_same_seed_same_bytes(tmp_path):
+    options = SynthOptions(sites=1, frames=1, seed=4, size=(192, 160))
+    generate(tmp_path / "a", options)
+    generate(tmp_path / "b", options)
+    first, second = tree_digest(tmp_path / "a"), tree_digest(tmp_path / "b")
+    assert first == second and len(first) > 15
+    generate(tmp_path / "c", SynthOptions(sites=1, frames=1, seed=5, size=(192, 160)))
+    assert tree_digest(tmp_path / "c") != first
+
+
+def load_pair(drop: Path, index: int):
+    poses = pq.read_table(drop / "truth" / "poses.parquet").to_pylist()
+    pose = poses[index]
+    rig = {
+        side: read_model(drop / "truth" / "rig" / f"{side}.cahv", units="m")
+        for side in ("left", "right")
+    }
+    rotation = np.array(pose["site_from_rover"]).reshape(3, 3)
+    position = np.array([pose["x"], pose["y"], pose["z"]])
+    cameras = {side: model.moved(rotation, position) for side, model in rig.items()}
+    maps = {
+        side: np.load(drop / "truth" / "frames" / f"{pose[f'{side}_product']}.npz")
+        for side in ("left", "right")
+    }
+    return pose, cameras, maps
+
+
+def truth_points(camera, maps) -> tuple[np.ndarray, np.ndarray]:
+    ranges = maps["range"]
+    rows, cols = np.nonzero(np.isfinite(ranges))
+    pixels = np.column_stack([cols, rows]).astype(float)
+    origins, directions = camera.unproject(pixels)
+    return pixels, origins + ranges[rows, cols].astype(np.float64)[:, None] * directions
+
+
+def test_truth_points_triangulate_back_to_themselves(drop):
+    _, cameras, maps = load_pair(drop, 0)
+    pixels, points = truth_points(cameras["left"], maps["left"])
+    right_px = cameras["right"].project(points)
+    xyz, _ = triangulate(cameras["left"], cameras["right"], pixels, right_px)
+    assert np.nanmax(np.linalg.norm(xyz - points, axis=1)) < 1e-6
+    assert len(points) > 0.5 * 320 * 320  # most of the frame is ground
+
+
+def test_range_map_is_the_ray_mesh_distance(drop):
+    site = build_site(OPTIONS, 0)
+    _, cameras, maps = load_pair(drop, 0)
+    _, points = truth_points(cameras["left"], maps["left"])
+    sample = points[:: max(1, len(points) // 3000)]
+    import open3d as o3d
+
+    distance = site.scene.raycaster.compute_distance(
+        o3d.core.Tensor(sample.astype(np.float32))
+    ).numpy()
+    assert np.percentile(distance, 99) < 2e-4  # each point lies on a surface (float32 mesh)
+    centre = cameras["left"].center
+    directions = (sample - centre) / np.linalg.norm(sample - centre, axis=1, keepdims=True)
+    tfar = np.linalg.norm(sample - centre, axis=1) * (1 - 1e-4) - 1e-4
+    rays = np.hstack([np.broadcast_to(centre, sample.shape), directions]).astype(np.float32)
+    nearer = site.scene.raycaster.test_occlusions(
+        o3d.core.Tensor(rays), tnear=0.0, tfar=0.0 + 1e9
+    ).numpy()
+    assert nearer.all()  # every ray does hit something ...
+    hits = site.scene.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    assert np.all(hits > tfar)  # ... and nothing nearer than the truth range
+
+
+def test_objects_table_matches_the_maps(drop):
+    objects = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
+    poses = pq.read_table(drop / "truth" / "poses.parquet").to_pylist()
+    assert {row["class"] for row in objects} <= set(CLASSES)
+    assert {"crater", "rock", "artifact"} <= {row["class"] for row in objects}
+    for pose in poses[:2]:
+        for side in ("left", "right"):
+            maps = np.load(drop / "truth" / "frames" / f"{pose[f'{side}_product']}.npz")
+            rows = [
+                r
+                for r in objects
+                if r[f"{side}_product"] == pose[f"{side}_product"] and r[f"{side}_visible_px"] > 0
+            ]
+            assert rows
+            for row in rows:
+                mask = maps["instance"] == row["instance_id"]
+                ys, xs = np.nonzero(mask)
+                assert row[f"{side}_visible_px"] == mask.sum()
+                assert (
+                    row[f"{side}_x0"],
+                    row[f"{side}_y0"],
+                    row[f"{side}_x1"],
+                    row[f"{side}_y1"],
+                ) == (xs.min(), ys.min(), xs.max(), ys.max())
+                assert row[f"{side}_median_range_m"] == pytest.approx(
+                    float(np.median(maps["range"][mask])), rel=1e-6
+                )
+                assert (
+                    0.0 <= row[f"{side}_occlusion"] <= 1.0
+                    and 0.0 <= row[f"{side}_truncation"] <= 1.0
+                )
+            rotation = np.array(pose["site_from_rover"]).reshape(3, 3)
+            position = np.array([pose["x"], pose["y"], pose["z"]])
+            row = rows[0]
+            site_xyz = np.array(
+                [row["centroid_site_x"], row["centroid_site_y"], row["centroid_site_z"]]
+            )
+            rig_xyz = np.array(
+                [row["centroid_rig_x"], row["centroid_rig_y"], row["centroid_rig_z"]]
+            )
+            np.testing.assert_allclose(rotation @ rig_xyz + position, site_xyz, atol=1e-9)
+
+
+def test_objects_cut_by_the_frame_edge_are_truncated(drop):
+    objects = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
+    at_edge = [
+        r
+        for r in objects
+        if r["left_visible_px"] > 50 and (r["left_x0"] == 0 or r["left_x1"] == 319)
+    ]
+    inside = [
+        r
+        for r in objects
+        if r["left_visible_px"] > 50
+        and 5 < r["left_x0"]
+        and r["left_x1"] < 314
+        and r["class"] == "rock"
+    ]
+    assert at_edge and inside
+    assert max(r["left_truncation"] for r in at_edge) > 0.05
+    assert all(r["left_truncation"] == 0.0 for r in inside)
+
+
+def test_poses_times_and_sites(drop):
+    poses = pq.read_table(drop / "truth" / "poses.parquet").to_pylist()
+    assert len(poses) == OPTIONS.sites * OPTIONS.frames
+    for pose in poses:
+        delay = (pose["right_time"] - pose["left_time"]).total_seconds()
+        assert 30.0 <= delay <= 43.0
+        left = np.array([pose[f"left_center_{a}"] for a in "xyz"])
+        right = np.array([pose[f"right_center_{a}"] for a in "xyz"])
+        assert np.linalg.norm(left - right) == pytest.approx(0.24206, abs=5e-6)
+    sites = pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
+    assert [s["split"] for s in sites].count("val") == 1
+    assert all(5.0 <= s["sun_elevation_deg"] <= 40.0 for s in sites)
+    assert all(s["lander"] and s["track"] for s in sites)
+
+
+def test_yolo_export_is_split_by_site(drop):
+    yolo = drop / "yolo"
+    data = (yolo / "data.yaml").read_text()
+    assert "nc: 3" in data and "0: crater" in data and "1: rock" in data and "2: artifact" in data
+    poses = pq.read_table(drop / "truth" / "poses.parquet").to_pylist()
+    sites = {
+        s["site"]: s["split"] for s in pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
+    }
+    labelled = 0
+    for pose in poses:
+        for side in ("left", "right"):
+            product = pose[f"{side}_product"]
+            split = sites[pose["site"]]
+            assert (yolo / "images" / split / f"{product}.png").is_file()
+            lines = (yolo / "labels" / split / f"{product}.txt").read_text().splitlines()
+            for line in lines:
+                cls, *box = line.split()
+                assert int(cls) in (0, 1, 2)
+                assert all(0.0 < float(v) <= 1.0 for v in box)
+            labelled += len(lines)
+    assert labelled > 20
+    assert (drop / "preview.png").is_file()
+
+
+def test_cahvore_rig_renders_exact_truth(tmp_path):
+    options = SynthOptions(sites=1, frames=1, seed=8, size=(256, 256), rig="cahvore")
+    generate(tmp_path, options)
+    model = read_model(tmp_path / "nav" / "calibration" / "ch3_nav_left_cahvore.txt", units="mm")
+    assert isinstance(model, CAHVORE) and model.image_size == (256, 256)
+    poses = pq.read_table(tmp_path / "truth" / "poses.parquet").to_pylist()
+    rig = {
+        s: read_model(tmp_path / "truth" / "rig" / f"{s}.cahvore", units="m")
+        for s in ("left", "right")
+    }
+    rotation, position = (
+        np.array(poses[0]["site_from_rover"]).reshape(3, 3),
+        np.array([poses[0][a] for a in "xyz"]),
+    )
+    cameras = {s: m.moved(rotation, position) for s, m in rig.items()}
+    maps = np.load(tmp_path / "truth" / "frames" / f"{poses[0]['left_product']}.npz")
+    pixels, points = truth_points(cameras["left"], maps)
+    xyz, _ = triangulate(
+        cameras["left"], cameras["right"], pixels, cameras["right"].project(points)
+    )
+    assert np.nanmax(np.linalg.norm(xyz - points, axis=1)) < 1e-6
+
+
+def test_cli_synth(tmp_path):
+    out = tmp_path / "cli"
+    result = CliRunner().invoke(
+        app, ["synth", "--out", str(out), "--sites", "1", "--frames", "1", "--size", "128", "128"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "wrote 1 stereo pairs" in result.output
+    assert len(list((out / "nav" / "data" / "calibrated").glob("*/*.png"))) == 2
+    bad = CliRunner().invoke(app, ["synth", "--out", str(out), "--rig", "fisheye9"])
+    assert bad.exit_code == 2 and "unknown rig" in bad.output
