@@ -127,7 +127,14 @@ def build_site(options: SynthOptions, index: int) -> Site:
     track = plan_track(rng, path, headings) if rng.uniform() < options.track_probability else None
     terrain = make_terrain(rng, path=path, track=track)
     lander = bool(rng.uniform() < options.lander_probability)
-    objects = place_objects(rng, terrain, path, lander=lander, first_id=len(terrain.craters) + 1)
+    objects = place_objects(
+        rng,
+        terrain,
+        path,
+        lander=lander,
+        lander_bearing=headings[0],
+        first_id=len(terrain.craters) + 1,
+    )
     scene = build_scene(terrain, objects)
     elevation, azimuth, sun = _sun(rng)
     return Site(

@@ -226,6 +226,7 @@ def place_objects(
     half_size: float = 14.0,
     rock_count: int = 1400,
     lander: bool = False,
+    lander_bearing: float = 0.0,
     first_id: int = 1,
 ) -> ObjectMeshes:
     """Rocks over the site (ejecta blocks around fresh craters) and optionally a lander."""
@@ -273,10 +274,13 @@ def place_objects(
         add(v, f, next_id, STONE, float(rng.uniform(0.13, 0.24)))
         objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
         next_id += 1
-    if lander:
+    if lander:  # in view of the first stop, off the path
         start = path[0]
-        angle = rng.uniform(0, 2 * np.pi)
-        position = start + rng.uniform(9.0, 16.0) * np.array([np.cos(angle), np.sin(angle)])
+        for _ in range(50):
+            angle = lander_bearing + rng.uniform(-0.35, 0.35)
+            position = start + rng.uniform(9.0, 16.0) * np.array([np.cos(angle), np.sin(angle)])
+            if np.min(np.hypot(path[:, 0] - position[0], path[:, 1] - position[1])) > 5.0:
+                break
         ground = float(terrain.height_at(np.array([position[0]]), np.array([position[1]]))[0])
         parts = lander_parts(position, rng.uniform(0, 2 * np.pi), ground)
         for v, f, mat, alb in parts:

@@ -120,11 +120,18 @@ def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
     albedo = np.zeros(n, np.float64)
     uv = result["primitive_uvs"].numpy()
     if on_terrain.any():  # smooth shading across the heightfield's facets
-        cells = scene.terrain.cells(point[on_terrain, 0], point[on_terrain, 1])
+        x, y = point[on_terrain, 0], point[on_terrain, 1]
+        cells = scene.terrain.cells(x, y)
+        grain_albedo, slope_x, slope_y = scene.terrain.grain.sample(x, y)
         instance[on_terrain] = cells.nearest(scene.terrain.crater_ids)
-        albedo[on_terrain] = REGOLITH_ALBEDO * cells.interpolate(scene.terrain.albedo)
+        albedo[on_terrain] = (
+            REGOLITH_ALBEDO * cells.interpolate(scene.terrain.albedo) * grain_albedo
+        )
         corners = scene.terrain_triangles[primitive[on_terrain]]
-        normal[on_terrain] = _interpolate(scene.terrain_normals, corners, uv[on_terrain])
+        smooth = _interpolate(scene.terrain_normals, corners, uv[on_terrain])
+        smooth[:, 0] -= slope_x * smooth[:, 2]  # bump-map the grain onto the smooth normal
+        smooth[:, 1] -= slope_y * smooth[:, 2]
+        normal[on_terrain] = smooth
     if on_object.any():
         objects = scene.objects
         prim = primitive[on_object]

@@ -35,7 +35,7 @@ class Detector:
         return cls(flat=(vignetting * prnu).astype(np.float64), gain=gain)
 
 
-def exposure_for(radiance: np.ndarray, target_fraction: float = 0.62) -> float:
+def exposure_for(radiance: np.ndarray, target_fraction: float = 0.72) -> float:
     """Electrons per unit radiance that put the bright end of the lit scene at `target_fraction`
     of full well, as the NavCam's auto-exposure would."""
     lit = radiance[radiance > 0]

@@ -18,10 +18,15 @@ import numpy as np
 # rougher centimetre-scale component and a field of pebbles and clods, which is most of
 # what the near field of a real NavCam frame shows.
 SPECTRAL_SLOPE = 3.6
-RMS_ROUGHNESS_M = 0.045
+RMS_ROUGHNESS_M = 0.03
 MICRO_SLOPE = 2.4
-MICRO_RMS_M = 0.004
-PEBBLES_PER_M2 = 90.0
+MICRO_RMS_M = 0.003
+CLODS_PER_M2 = 25.0
+# Below the 2 cm mesh: a periodic texture of grain-scale albedo and slope (bump mapping).
+GRAIN_CELL_M = 0.004
+GRAIN_TILE = 512
+GRAIN_RMS_M = 0.0012
+GRAIN_ALBEDO = 0.16
 
 
 @dataclass(frozen=True)
@@ -66,9 +71,8 @@ class Terrain:
     z: np.ndarray
     craters: tuple[Crater, ...]
     albedo: np.ndarray  # relative albedo on the same grid (fresh ejecta is brighter)
-    crater_ids: (
-        np.ndarray
-    )  # on the same grid: 1 + index of the smallest crater bowl there, 0 outside
+    crater_ids: np.ndarray  # 1 + index of the smallest crater bowl at a node, 0 outside
+    grain: Grain
 
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinearly interpolated height at points (x, y)."""
@@ -127,23 +131,45 @@ def _fractal_noise(
     return field / field.std()
 
 
-def _pebbles(rng: np.random.Generator, n: int, cell: float) -> np.ndarray:
-    """Heights of scattered pebbles and clods (1-4 cm across) on a periodic n x n grid."""
-    count = int(rng.poisson(PEBBLES_PER_M2 * (n * cell) ** 2))
-    impulses = np.zeros((n, n))
-    rows, cols = rng.integers(0, n, count), rng.integers(0, n, count)
-    np.add.at(impulses, (rows, cols), rng.pareto(2.5, count) * 0.006 + 0.004)
+def _clods(rng: np.random.Generator, n: int, cell: float) -> np.ndarray:
+    """Heights of scattered clods and buried pebbles (5-15 cm across, about half as high)."""
     k = np.fft.fftfreq(n, d=cell)
     k2 = k[None, :] ** 2 + k[:, None] ** 2
     heights = np.zeros((n, n))
-    for sigma, share in ((0.006, 0.6), (0.012, 0.4)):  # two sizes of bump
-        kernel = np.exp(-2 * np.pi**2 * sigma**2 * k2)
-        heights += (
-            share
-            * np.fft.ifft2(np.fft.fft2(impulses) * kernel).real
-            * (2 * np.pi * sigma**2 / cell**2)
+    for sigma, density in ((0.015, 0.7), (0.03, 0.3)):  # two sizes of rounded bump
+        count = int(rng.poisson(density * CLODS_PER_M2 * (n * cell) ** 2))
+        impulses = np.zeros((n, n))
+        rows, cols = rng.integers(0, n, count), rng.integers(0, n, count)
+        np.add.at(impulses, (rows, cols), sigma * rng.uniform(0.3, 0.9, count))
+        kernel = np.exp(-2 * np.pi**2 * sigma**2 * k2)  # unit-peak Gaussian bumps
+        heights += np.fft.ifft2(np.fft.fft2(impulses) * kernel).real * (
+            2 * np.pi * sigma**2 / cell**2
         )
     return heights
+
+
+@dataclass(frozen=True)
+class Grain:
+    """Sub-mesh surface texture: relative albedo and height slopes on a periodic tile."""
+
+    albedo: np.ndarray
+    slope_x: np.ndarray
+    slope_y: np.ndarray
+
+    @classmethod
+    def create(cls, rng: np.random.Generator) -> Grain:
+        height = GRAIN_RMS_M * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 2.2)
+        slope_y, slope_x = np.gradient(height, GRAIN_CELL_M)
+        albedo = 1.0 + GRAIN_ALBEDO * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 1.6)
+        return cls(
+            albedo.astype(np.float32), slope_x.astype(np.float32), slope_y.astype(np.float32)
+        )
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(albedo, dz/dx, dz/dy) of the texture at points (x, y), nearest texel."""
+        j = np.floor(x / GRAIN_CELL_M).astype(np.int64) % GRAIN_TILE
+        i = np.floor(y / GRAIN_CELL_M).astype(np.int64) % GRAIN_TILE
+        return self.albedo[i, j], self.slope_x[i, j], self.slope_y[i, j]
 
 
 def _sample_periodic(field: np.ndarray, cell: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -197,7 +223,7 @@ def sample_craters(
     rng: np.random.Generator, half_size: float, keep_clear: np.ndarray
 ) -> tuple[Crater, ...]:
     """A power-law crater population, 0.1 m to tens of metres across, none under the rover path."""
-    count = int(rng.poisson(300))
+    count = int(rng.poisson(900))
     d_min, d_max, slope = 0.1, 30.0, 1.8  # cumulative N(>D) ~ D^-1.8
     u = rng.uniform(size=count)
     diameters = d_min * (1 - u * (1 - (d_min / d_max) ** slope)) ** (-1 / slope)
@@ -258,7 +284,7 @@ def make_terrain(
     ys = xs.copy()
     n = round(2 * half_size / cell)
     field = RMS_ROUGHNESS_M * _fractal_noise(rng, n, cell)
-    field += MICRO_RMS_M * _fractal_noise(rng, n, cell, MICRO_SLOPE) + _pebbles(rng, n, cell)
+    field += MICRO_RMS_M * _fractal_noise(rng, n, cell, MICRO_SLOPE) + _clods(rng, n, cell)
     z = _sample_periodic(field, cell, xs, ys) + _far_undulation(rng, xs, ys)
     albedo_field = (
         1.0 + 0.07 * _fractal_noise(rng, n, cell, 3.0) + 0.06 * _fractal_noise(rng, n, cell, 1.2)
@@ -282,4 +308,12 @@ def make_terrain(
             albedo[window] *= 1.0 + 0.18 * np.clip(2.0 - s, 0.0, 1.0) * (s > 0.6)
     if track is not None:
         z -= _track_depth(xs, ys, track)
-    return Terrain(xs=xs, ys=ys, z=z, craters=craters, albedo=albedo, crater_ids=crater_ids)
+    return Terrain(
+        xs=xs,
+        ys=ys,
+        z=z,
+        craters=craters,
+        albedo=albedo,
+        crater_ids=crater_ids,
+        grain=Grain.create(rng),
+    )
