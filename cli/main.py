@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, store, synth
+from cli import camera, nightly, store, synth
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -13,6 +13,8 @@ app = typer.Typer(
 app.add_typer(camera.app, name="camera")
 app.add_typer(store.app, name="store")
 app.command("synth")(synth.synth)
+app.command("nightly")(nightly.nightly)
+app.command("demo")(nightly.demo)
 
 
 @app.command()

@@ -6,6 +6,7 @@ Importing this package registers every schema, so any reader knows them all.
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
 from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from schemas.products import PAIRS, PRODUCTS
 from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
 from schemas.refs import ArtifactRef
 from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
@@ -13,6 +14,8 @@ from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, 
 __all__ = [
     "MANIFEST",
     "MODEL_REGISTRY",
+    "PAIRS",
+    "PRODUCTS",
     "QUARANTINE",
     "ArtifactRef",
     "FileEntry",

@@ -43,7 +43,9 @@ def _endpoint_from_environment() -> dict[str, str]:
     return {}
 
 
-def _open_s3(uri: str, bucket: str, prefix: str, options: dict[str, Any]) -> ArtifactStore:
+def _open_s3(
+    uri: str, bucket: str, prefix: str, options: dict[str, Any]
+) -> tuple[pafs.FileSystem, str, str]:
     if not bucket:
         raise ValueError(f"store URI {uri!r} names no bucket; write s3://bucket/prefix")
     if "endpoint_override" not in options:
@@ -54,11 +56,17 @@ def _open_s3(uri: str, bucket: str, prefix: str, options: dict[str, Any]) -> Art
     except TypeError as error:
         raise TypeError(f"store URI {uri!r}: bad S3 option ({error})") from None
     root = f"{bucket}/{prefix}" if prefix else bucket
-    return ArtifactStore(filesystem, root, f"s3://{root}")
+    return filesystem, root, f"s3://{root}"
 
 
 def open_store(uri: str, **s3_options: Any) -> ArtifactStore:
     """The store at `uri`: a folder path, ``file://`` URI or ``s3://bucket/prefix``."""
+    filesystem, root, location = open_location(uri, **s3_options)
+    return ArtifactStore(filesystem, root, location)
+
+
+def open_location(uri: str, **s3_options: Any) -> tuple[pafs.FileSystem, str, str]:
+    """(filesystem, root path in it, URI for messages) of a folder path, file:// or s3:// URI."""
     parts = urlsplit(uri)
     if parts.scheme == "s3":
         if parts.query or parts.fragment:
@@ -83,4 +91,4 @@ def open_store(uri: str, **s3_options: Any) -> ArtifactStore:
     if not path:
         raise ValueError("store URI is empty; give a folder path, file:// or s3:// URI")
     root = Path(path).expanduser().absolute().as_posix()
-    return ArtifactStore(pafs.LocalFileSystem(), root)
+    return pafs.LocalFileSystem(), root, root

@@ -1,0 +1,117 @@
+"""`rover-vision nightly` and `rover-vision demo`: run the nightly flow on a drop."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+console = Console()
+
+
+def _prefect_defaults(home: Path) -> None:
+    """Quiet, offline, local Prefect unless the user configured one."""
+    os.environ.setdefault("PREFECT_HOME", str(home))
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
+    os.environ.setdefault(
+        "PREFECT_LOCAL_STORAGE_PATH", str(Path(os.environ["PREFECT_HOME"]) / "results")
+    )
+
+
+def run_nightly(drop: str, store: str, pair_window_s: float) -> dict:
+    """Run the flow with a progress bar; returns its result (raises if the run failed)."""
+    _prefect_defaults(Path(tempfile.gettempdir()) / "rover-vision-prefect")
+    from flows.nightly import nightly
+    from tasks.progress import add_listener, remove_listener
+
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+    )
+    with Progress(*columns, console=console, transient=True) as progress:
+        bars: dict[str, int] = {"flow": progress.add_task("starting the nightly flow", total=None)}
+
+        def listen(stage: str, done: int, total: int) -> None:
+            if stage not in bars:
+                bars[stage] = progress.add_task(f"{stage}: labels", total=total)
+            progress.update(bars[stage], completed=done, total=total)
+
+        add_listener(listen)
+        try:
+            return nightly(drop=drop, store=store, pair_window_s=pair_window_s)
+        finally:
+            remove_listener(listen)
+
+
+def print_summary(result: dict, store: str) -> None:
+    counts = result["counts"]
+    table = Table(
+        title="nightly run" + (" (drop already ingested: nothing new)" if result["reused"] else "")
+    )
+    table.add_column("outcome")
+    table.add_column("count", justify="right")
+    for name in ("products_new", "products_redelivered", "pairs"):
+        table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
+    for name, count in sorted(counts.items()):
+        if name.startswith("quarantined_"):
+            table.add_row(f"quarantined: {name[len('quarantined_') :]}", str(count))
+    console.print(table)
+    console.print(
+        f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"
+    )
+
+
+def nightly(
+    drop: Annotated[
+        str,
+        typer.Argument(help="The drop: a folder or s3:// prefix that holds nav/ (or nav/ itself)."),
+    ],
+    store: Annotated[
+        str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
+    ],
+    pair_window_s: Annotated[
+        float, typer.Option(help="Longest left-to-right delay of a stereo pair, seconds.")
+    ] = 120.0,
+) -> None:
+    """Run the nightly flow on a drop: ingest (products, pairs, quarantine)."""
+    try:
+        result = run_nightly(drop, store, pair_window_s)
+    except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
+        console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
+        raise typer.Exit(1) from None
+    print_summary(result, store)
+
+
+def demo(
+    out: Annotated[
+        Path, typer.Option("--out", help="Where to put the demo drop and store.")
+    ] = Path("rover-vision-demo"),
+    seed: Annotated[int, typer.Option(help="Seed of the generated drop.")] = 0,
+) -> None:
+    """Generate a small synthetic drop and run the nightly flow on it."""
+    from rovervision.synth.generate import SynthOptions, generate
+
+    drop, store = out / "drop", out / "store"
+    if not (drop / "nav" / "bundle.xml").exists():
+        with console.status("rendering a synthetic drop (1 site, 3 stereo pairs)"):
+            generate(drop, SynthOptions(sites=1, frames=3, seed=seed, preview=True))
+    console.print(
+        f"drop:  {drop / 'nav'}  (truth in {drop / 'truth'}, preview {drop / 'preview.png'})"
+    )
+    try:
+        result = run_nightly(str(drop), str(store), 120.0)
+    except Exception as err:  # noqa: BLE001 - as in nightly
+        console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
+        raise typer.Exit(1) from None
+    print_summary(result, str(store))
+    console.print(f"inspect: rover-vision store catalog {store}")

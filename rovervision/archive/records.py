@@ -1,0 +1,76 @@
+"""What a label tells about a product, and the refusals a product can get."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Protocol
+
+from rovervision.camera import CameraModel
+
+# Every reason a product is refused; the quarantine table groups by these codes.
+QUARANTINE_CODES = {
+    "missing_file": "a file the label names is not in the drop",
+    "path_escape": "a file name walks out of the drop",
+    "empty_file": "a file has no bytes",
+    "declared_too_large": "the label declares an image larger than the bound",
+    "shape_mismatch": "the image is not the size or type the label declares",
+    "bad_image": "the image does not decode (truncated or not an image)",
+    "malformed_label": "the label does not parse, or lacks a required field",
+    "unsafe_label": "the label uses DTDs or entities (XXE, billion laughs)",
+    "bad_time": "a time in the label or the file name does not parse",
+    "missing_calibration": "no camera model for the product's camera",
+    "bad_camera_model": "the camera model is non-finite or degenerate",
+    "model_size_mismatch": "the camera model does not belong to the image's size",
+    "unknown_label": "no reader knows this label",
+    "orphan": "a stereo image without its partner",
+    "ambiguous_pair": "more than one partner fits",
+}
+
+MAX_IMAGE_PIXELS = 64 * 1024 * 1024  # the bound on a declared image size, before any allocation
+
+
+class ProductError(Exception):
+    """A product refused: `code` is one of QUARANTINE_CODES, `message` names the file and why."""
+
+    def __init__(self, code: str, message: str) -> None:
+        if code not in QUARANTINE_CODES:
+            raise ValueError(f"unknown quarantine code {code!r}")
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class DropFiles(Protocol):
+    """Read access to the files of one drop, by path relative to the drop's root."""
+
+    def exists(self, path: str) -> bool: ...
+
+    def size(self, path: str) -> int: ...
+
+    def read(self, path: str) -> bytes: ...
+
+
+@dataclass(frozen=True)
+class ProductRecord:
+    """One image product as its label describes it, checked."""
+
+    product_id: str
+    lid: str | None
+    mission: str  # ch3, m2020, msl, mer
+    instrument: str  # navcam
+    camera: str  # left or right
+    processing: str  # raw or calibrated
+    start_time: datetime  # UTC
+    station: str | None
+    mobility_id: int | None
+    width: int
+    height: int
+    bit_depth: int
+    gain: float | None
+    integration_ms: float | None
+    roll_deg: float | None
+    pitch_deg: float | None
+    image_path: str  # relative to the drop
+    label_path: str
+    model: CameraModel | None = None  # the label's own camera model, where it carries one

@@ -1,0 +1,72 @@
+"""`products` and `pairs`: what ingest records of every archive product and stereo pair."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+
+from schemas.spec import SchemaSpec, register
+
+_UTC = pa.timestamp("us", tz="UTC")
+_PARTITIONS = [
+    ("mission", pa.string()),
+    ("instrument", pa.string()),
+    ("acquisition_date", pa.string()),
+]
+
+PRODUCTS = register(
+    SchemaSpec(
+        "products",
+        1,
+        pa.schema(
+            [
+                ("product_id", pa.string()),
+                ("lid", pa.string()),
+                ("drop_id", pa.string()),
+                ("source_uri", pa.string()),
+                ("label_uri", pa.string()),
+                ("sha256_image", pa.string()),
+                ("sha256_label", pa.string()),
+                ("camera", pa.string()),
+                ("processing", pa.string()),
+                ("start_time", _UTC),
+                ("station", pa.string()),
+                ("mobility_id", pa.int32()),
+                ("width", pa.int32()),
+                ("height", pa.int32()),
+                ("bit_depth", pa.int8()),
+                ("rig_id", pa.string()),
+                ("gain", pa.float64()),
+                ("integration_ms", pa.float64()),
+                ("roll_deg", pa.float64()),
+                ("pitch_deg", pa.float64()),
+                ("status", pa.string()),
+                ("version", pa.int32()),
+                *_PARTITIONS,
+            ]
+        ),
+    )
+)
+
+PAIRS = register(
+    SchemaSpec(
+        "pairs",
+        1,
+        pa.schema(
+            [
+                ("pair_id", pa.string()),
+                ("left_product_id", pa.string()),
+                ("right_product_id", pa.string()),
+                ("left_version", pa.int32()),
+                ("right_version", pa.int32()),
+                ("left_time", _UTC),
+                ("right_time", _UTC),
+                ("delay_s", pa.float64()),
+                ("mobility_id", pa.int32()),
+                ("station", pa.string()),
+                ("processing", pa.string()),
+                ("rig_id", pa.string()),
+                *_PARTITIONS,
+            ]
+        ),
+    )
+)

@@ -1,0 +1,74 @@
+"""An archive drop to read: a local folder or an s3:// prefix that holds `nav/` or is `nav/`.
+
+Paths inside a drop are relative to the folder that holds `nav/` (so they start with
+``nav/``), whichever of the two the caller named.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import pyarrow.fs as pafs
+
+from storage.uri import open_location
+
+MAX_FILES = 1_000_000
+
+
+@dataclass
+class Drop:
+    """Read access to one drop's files (the DropFiles protocol of rovervision.archive)."""
+
+    filesystem: pafs.FileSystem
+    root: str  # the folder holding nav/
+    uri: str
+    listing: dict[str, int] = field(default_factory=dict)  # relative path -> size
+    modified: dict[str, int] = field(default_factory=dict)  # relative path -> mtime, ns
+
+    def exists(self, path: str) -> bool:
+        return path in self.listing
+
+    def size(self, path: str) -> int:
+        return self.listing[path]
+
+    def read(self, path: str) -> bytes:
+        if path not in self.listing:
+            raise FileNotFoundError(f"{self.uri_of(path)} is not in the drop")
+        with self.filesystem.open_input_stream(f"{self.root}/{path}") as stream:
+            return stream.read()
+
+    def uri_of(self, path: str) -> str:
+        return f"{self.uri}/{path}"
+
+    @property
+    def digest(self) -> str:
+        """sha256 of the listing (names, sizes, times): what makes two readings the same drop."""
+        text = "\n".join(
+            f"{path}\t{size}\t{self.modified.get(path, 0)}"
+            for path, size in sorted(self.listing.items())
+        )
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def open_drop(uri: str, **s3_options: Any) -> Drop:
+    """List the drop at `uri` (the folder holding nav/, or nav/ itself)."""
+    filesystem, root, location = open_location(uri, **s3_options)
+    root = root.rstrip("/")
+    if root.rsplit("/", 1)[-1] == "nav":
+        root, location = root.rsplit("/", 1)[0], location.rstrip("/").rsplit("/", 1)[0]
+    selector = pafs.FileSelector(f"{root}/nav", recursive=True, allow_not_found=True)
+    listing, modified = {}, {}
+    for info in filesystem.get_file_info(selector):
+        if info.type == pafs.FileType.File:
+            path = info.path[len(root) + 1 :]
+            listing[path] = info.size
+            modified[path] = info.mtime_ns or 0
+            if len(listing) > MAX_FILES:
+                raise ValueError(f"{location}: the drop holds more than {MAX_FILES:,} files")
+    if not listing:
+        raise FileNotFoundError(
+            f"{location}: no nav/ folder with files (a drop is the folder that holds nav/, or nav/)"
+        )
+    return Drop(filesystem, root, location, listing, modified)

@@ -1,0 +1,378 @@
+"""Stage 1, ingest: read a drop, check every product, record products and stereo pairs.
+
+One run reads one drop. Its two artifacts (`products`, `pairs`) are keyed by the stage
+config and the drop's listing digest, so re-running a drop finds them committed and does
+nothing; a later drop is checked against everything ingested before it: products already
+known with the same bytes are skipped, known ids with other bytes become a new version (the
+old one stays), and new images pair with earlier unpaired ones. Every refusal is one
+quarantine row, written under the run's key (so a re-run after a crash rewrites, never
+duplicates, it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import posixpath
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import pyarrow as pa
+from prefect import task
+
+from rovervision.archive import pds4_ch3
+from rovervision.archive.pairing import make_pairs
+from rovervision.archive.records import ProductError, ProductRecord
+from rovervision.camera import StereoRig
+from schemas import (
+    PAIRS,
+    PRODUCTS,
+    QUARANTINE,
+    ArtifactRef,
+    QuarantineEntry,
+    artifact_key,
+    entries_to_table,
+)
+from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
+from storage.drops import Drop, open_drop
+from tasks.progress import report_progress
+from tasks.retry import failed_on_io
+
+STAGE = "ingest"
+STAGE_VERSION = 1
+DATA_PREFIX = "nav/data/"
+CHUNK_PRODUCTS = 64
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """Ingest parameters (part of the artifact key)."""
+
+    pair_window_s: float = 120.0
+
+
+@dataclass
+class IngestResult:
+    """What one ingest run produced, as references and counts (JSON-serializable)."""
+
+    products: ArtifactRef
+    pairs: ArtifactRef
+    counts: dict[str, int] = field(default_factory=dict)
+    reused: bool = False
+
+    def to_dict(self) -> dict:
+        return {
+            "products": self.products.to_dict(),
+            "pairs": self.pairs.to_dict(),
+            "counts": self.counts,
+            "reused": self.reused,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> IngestResult:
+        return cls(
+            ArtifactRef.from_dict(data["products"]),
+            ArtifactRef.from_dict(data["pairs"]),
+            data["counts"],
+            data["reused"],
+        )
+
+
+class _RecordingFiles:
+    """The drop, remembering the bytes of what a reader read (to hash them once)."""
+
+    def __init__(self, drop: Drop) -> None:
+        self._drop = drop
+        self.read_bytes: dict[str, bytes] = {}
+
+    def exists(self, path: str) -> bool:
+        return self._drop.exists(path)
+
+    def size(self, path: str) -> int:
+        return self._drop.size(path)
+
+    def read(self, path: str) -> bytes:
+        if path not in self.read_bytes:
+            self.read_bytes[path] = self._drop.read(path)
+        return self.read_bytes[path]
+
+
+def _params(conf: IngestConfig, drop: Drop) -> dict:
+    return {**asdict(conf), "drop": drop.digest}
+
+
+def ingest_key(conf: IngestConfig, drop: Drop) -> str:
+    """The products artifact key of ingesting `drop` with `conf` (also the task's cache key)."""
+    return artifact_key("products", STAGE_VERSION, _params(conf, drop), [])
+
+
+def _label_paths(drop: Drop) -> list[str]:
+    return sorted(p for p in drop.listing if p.startswith(DATA_PREFIX) and p.endswith(".xml"))
+
+
+def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], set[str]]:
+    """Products ingested by earlier runs (latest version of each id) and the ids already paired."""
+    products: dict[str, dict] = {}
+    paired: set[str] = set()
+    for stage in ("products", "pairs"):
+        catalog = store.catalog(stage).to_pylist()
+        for manifest in catalog:
+            if f'"drop":"{digest}"' in manifest["params"]:
+                continue  # this run's own artifact, committed before a crash
+            ref = store.ref(stage, manifest["key"])
+            for row in store.read_table(ref).to_pylist():
+                if stage == "pairs":
+                    paired |= {row["left_product_id"], row["right_product_id"]}
+                elif (
+                    row["product_id"] not in products
+                    or row["version"] > products[row["product_id"]]["version"]
+                ):
+                    products[row["product_id"]] = row
+    return list(products.values()), paired
+
+
+def _record_from_row(row: dict) -> ProductRecord:
+    return ProductRecord(
+        product_id=row["product_id"],
+        lid=row["lid"],
+        mission=row["mission"],
+        instrument=row["instrument"],
+        camera=row["camera"],
+        processing=row["processing"],
+        start_time=row["start_time"],
+        station=row["station"],
+        mobility_id=row["mobility_id"],
+        width=row["width"],
+        height=row["height"],
+        bit_depth=row["bit_depth"],
+        gain=row["gain"],
+        integration_ms=row["integration_ms"],
+        roll_deg=row["roll_deg"],
+        pitch_deg=row["pitch_deg"],
+        image_path=row["source_uri"],
+        label_path=row["label_uri"],
+    )
+
+
+def _product_row(
+    record: ProductRecord,
+    drop: Drop,
+    shas: tuple[str, str],
+    rig_id: str | None,
+    version: int,
+    status: str,
+) -> dict:
+    return {
+        "product_id": record.product_id,
+        "lid": record.lid,
+        "drop_id": drop.digest[:16],
+        "source_uri": drop.uri_of(record.image_path),
+        "label_uri": drop.uri_of(record.label_path),
+        "sha256_image": shas[0],
+        "sha256_label": shas[1],
+        "camera": record.camera,
+        "processing": record.processing,
+        "start_time": record.start_time,
+        "station": record.station,
+        "mobility_id": record.mobility_id,
+        "width": record.width,
+        "height": record.height,
+        "bit_depth": record.bit_depth,
+        "rig_id": rig_id,
+        "gain": record.gain,
+        "integration_ms": record.integration_ms,
+        "roll_deg": record.roll_deg,
+        "pitch_deg": record.pitch_deg,
+        "status": status,
+        "version": version,
+        "mission": record.mission,
+        "instrument": record.instrument,
+        "acquisition_date": record.start_time.date().isoformat(),
+    }
+
+
+def _quarantine(
+    entries: list[QuarantineEntry], path: str, error: ProductError, drop: Drop, stage: str = STAGE
+) -> None:
+    entries.append(QuarantineEntry(drop.uri_of(path), stage, error.code, error.message))
+
+
+def run(
+    conf: IngestConfig,
+    drop_uri: str,
+    store: ArtifactStore,
+    progress: Callable[[int, int], None] | None = None,
+) -> IngestResult:
+    """Ingest the drop at `drop_uri` into `store`; returns at once if this drop is done."""
+    drop = open_drop(drop_uri)
+    params = _params(conf, drop)
+    key = ingest_key(conf, drop)
+    pairs_key = artifact_key("pairs", STAGE_VERSION, params, [key])
+    quarantine_path = f"quarantine/{STAGE}/{key}.parquet"
+    if store.exists("products", key) and store.exists("pairs", pairs_key):
+        return _summary(store, key, pairs_key, quarantine_path, reused=True)
+
+    models, problems = pds4_ch3.read_rig(drop, list(drop.listing))
+    rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
+    earlier, paired = _history(store, drop.digest)
+    known = {row["product_id"]: row for row in earlier}
+    entries: list[QuarantineEntry] = []
+    rows: list[dict] = []
+    new_records: list[ProductRecord] = []
+    labels = _label_paths(drop)
+    claimed: set[str] = set()
+    for index, label_path in enumerate(labels):
+        files = _RecordingFiles(drop)
+        claimed |= {label_path, posixpath.splitext(label_path)[0] + ".png"}
+        try:
+            if not pds4_ch3.accepts(label_path, files.read(label_path)[:4096]):
+                raise ProductError(
+                    "unknown_label",
+                    f"{label_path}: not a Chandrayaan-3 NavCam PDS4 observational label",
+                )
+            record = pds4_ch3.read_ch3(label_path, files, models, problems)
+        except ProductError as error:
+            _quarantine(entries, label_path, error, drop)
+            continue
+        claimed.add(record.image_path)
+        shas = tuple(
+            hashlib.sha256(files.read(p)).hexdigest()
+            for p in (record.image_path, record.label_path)
+        )
+        previous = known.get(record.product_id)
+        if previous is not None and (previous["sha256_image"], previous["sha256_label"]) == shas:
+            continue  # delivered before, unchanged
+        version = 1 if previous is None else previous["version"] + 1
+        rows.append(
+            _product_row(
+                record, drop, shas, rig_id, version, "new" if previous is None else "redelivered"
+            )
+        )
+        new_records.append(record)
+        if progress:
+            progress(index + 1, len(labels))
+    for path in sorted(drop.listing):
+        if path.startswith(DATA_PREFIX) and path.endswith(".png") and path not in claimed:
+            _quarantine(
+                entries,
+                path,
+                ProductError("missing_file", f"{path}: no label describes this image"),
+                drop,
+            )
+
+    versions = {row["product_id"]: row["version"] for row in rows}
+    earlier_unpaired = [
+        _record_from_row(r)
+        for r in earlier
+        if r["product_id"] not in paired and r["product_id"] not in versions
+    ]
+    for r in earlier:
+        versions.setdefault(r["product_id"], r["version"])
+    pairs, unpaired = make_pairs(new_records + earlier_unpaired, conf.pair_window_s)
+    new_ids = {r.product_id for r in new_records}
+    pair_rows = [
+        _pair_row(p, versions, rig_id)
+        for p in pairs
+        if {p.left.product_id, p.right.product_id} & new_ids
+    ]
+    for record, error in unpaired:
+        if record.product_id in new_ids:
+            entries.append(
+                QuarantineEntry(drop.uri_of(record.image_path), "pair", error.code, error.message)
+            )
+
+    if entries:
+        _write_quarantine(store, quarantine_path, entries)
+    with store.writer(
+        "pairs",
+        PAIRS,
+        stage_version=STAGE_VERSION,
+        params=params,
+        inputs=[key],
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        if not out.committed:
+            out.write(_table(pair_rows, PAIRS))
+    with store.writer(
+        "products",
+        PRODUCTS,
+        stage_version=STAGE_VERSION,
+        params=params,
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        if not out.committed:
+            for start in range(0, len(rows), CHUNK_PRODUCTS):
+                out.write(_table(rows[start : start + CHUNK_PRODUCTS], PRODUCTS))
+            if not rows:
+                out.write(_table([], PRODUCTS))
+    return _summary(store, key, pairs_key, quarantine_path, reused=False)
+
+
+def _pair_row(pair, versions: dict[str, int], rig_id: str | None) -> dict:
+    left, right = pair.left, pair.right
+    left_v, right_v = versions[left.product_id], versions[right.product_id]
+    return {
+        "pair_id": f"{left.product_id}.v{left_v}+{right.product_id}.v{right_v}",
+        "left_product_id": left.product_id,
+        "right_product_id": right.product_id,
+        "left_version": left_v,
+        "right_version": right_v,
+        "left_time": left.start_time,
+        "right_time": right.start_time,
+        "delay_s": pair.delay_s,
+        "mobility_id": left.mobility_id,
+        "station": left.station,
+        "processing": left.processing,
+        "rig_id": rig_id,
+        "mission": left.mission,
+        "instrument": left.instrument,
+        "acquisition_date": left.start_time.date().isoformat(),
+    }
+
+
+def _table(rows: list[dict], spec) -> pa.Table:
+    return pa.Table.from_pylist(rows, schema=spec.schema)
+
+
+def _write_quarantine(store: ArtifactStore, path: str, entries: list[QuarantineEntry]) -> None:
+    store.put_file(path, entries_to_table(entries), QUARANTINE)
+
+
+def _summary(
+    store: ArtifactStore, key: str, pairs_key: str, quarantine_path: str, *, reused: bool
+) -> IngestResult:
+    products = store.ref("products", key)
+    pairs = store.ref("pairs", pairs_key)
+    counts: dict[str, int] = {}
+    table = store.read_table(products, columns=["status"]).column("status").to_pylist()
+    for status in ("new", "redelivered"):
+        counts[f"products_{status}"] = table.count(status)
+    counts["pairs"] = pairs.rows
+    if store.file_exists(quarantine_path):
+        for code in store.read_file(quarantine_path, QUARANTINE.name).column("code").to_pylist():
+            counts[f"quarantined_{code}"] = counts.get(f"quarantined_{code}", 0) + 1
+    return IngestResult(products, pairs, counts, reused)
+
+
+def _cache_key(context, parameters: dict) -> str:
+    """The products artifact key once it is committed in the store; until then a key of
+    this task run alone, so Prefect never serves a result the store does not hold."""
+    store_uri = parameters["store_uri"]
+    key = ingest_key(IngestConfig(**parameters["conf"]), open_drop(parameters["drop_uri"]))
+    if open_store(store_uri).exists("products", key):
+        return f"ingest-{hashlib.sha256(store_uri.encode()).hexdigest()[:16]}-{key}"
+    return f"ingest-pending-{context.task_run.id}"
+
+
+@task(
+    name="ingest",
+    cache_key_fn=_cache_key,
+    persist_result=True,
+    retries=2,
+    retry_delay_seconds=[2, 10],
+    retry_condition_fn=failed_on_io,
+)
+def ingest(conf: dict, drop_uri: str, store_uri: str) -> dict:
+    """Prefect task: ingest a drop into the store; returns the IngestResult as a dict."""
+    return run(
+        IngestConfig(**conf), drop_uri, open_store(store_uri), progress=report_progress("ingest")
+    ).to_dict()
