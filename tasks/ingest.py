@@ -109,25 +109,25 @@ def _label_paths(drop: Drop) -> list[str]:
     return sorted(p for p in drop.listing if p.startswith(DATA_PREFIX) and p.endswith(".xml"))
 
 
-def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], set[str]]:
-    """Products ingested by earlier runs (latest version of each id) and the ids already paired."""
+def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], dict[str, set[str]]]:
+    """Products ingested by earlier runs (latest version of each id), and each paired id's partners."""
     products: dict[str, dict] = {}
-    paired: set[str] = set()
+    partners: dict[str, set[str]] = {}
     for stage in ("products", "pairs"):
-        catalog = store.catalog(stage).to_pylist()
-        for manifest in catalog:
+        for manifest in store.catalog(stage).to_pylist():
             if f'"drop":"{digest}"' in manifest["params"]:
                 continue  # this run's own artifact, committed before a crash
-            ref = store.ref(stage, manifest["key"])
-            for row in store.read_table(ref).to_pylist():
+            for row in store.read_table(store.ref(stage, manifest["key"])).to_pylist():
                 if stage == "pairs":
-                    paired |= {row["left_product_id"], row["right_product_id"]}
+                    left, right = row["left_product_id"], row["right_product_id"]
+                    partners.setdefault(left, set()).add(right)
+                    partners.setdefault(right, set()).add(left)
                 elif (
                     row["product_id"] not in products
                     or row["version"] > products[row["product_id"]]["version"]
                 ):
                     products[row["product_id"]] = row
-    return list(products.values()), paired
+    return list(products.values()), partners
 
 
 def _record_from_row(row: dict) -> ProductRecord:
@@ -213,7 +213,7 @@ def run(
 
     models, problems = pds4_ch3.read_rig(drop, list(drop.listing))
     rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
-    earlier, paired = _history(store, drop.digest)
+    earlier, partners = _history(store, drop.digest)
     known = {row["product_id"]: row for row in earlier}
     entries: list[QuarantineEntry] = []
     rows: list[dict] = []
@@ -224,11 +224,6 @@ def run(
         files = _RecordingFiles(drop)
         claimed |= {label_path, posixpath.splitext(label_path)[0] + ".png"}
         try:
-            if not pds4_ch3.accepts(label_path, files.read(label_path)[:4096]):
-                raise ProductError(
-                    "unknown_label",
-                    f"{label_path}: not a Chandrayaan-3 NavCam PDS4 observational label",
-                )
             record = pds4_ch3.read_ch3(label_path, files, models, problems)
         except ProductError as error:
             _quarantine(entries, label_path, error, drop)
@@ -260,14 +255,17 @@ def run(
             )
 
     versions = {row["product_id"]: row["version"] for row in rows}
-    earlier_unpaired = [
+    # earlier products that can pair now: the unpaired, and the partners of re-delivered ones
+    wanted = {p for pid in versions for p in partners.get(pid, ())}
+    earlier_pool = [
         _record_from_row(r)
         for r in earlier
-        if r["product_id"] not in paired and r["product_id"] not in versions
+        if r["product_id"] not in versions
+        and (r["product_id"] not in partners or r["product_id"] in wanted)
     ]
     for r in earlier:
         versions.setdefault(r["product_id"], r["version"])
-    pairs, unpaired = make_pairs(new_records + earlier_unpaired, conf.pair_window_s)
+    pairs, unpaired = make_pairs(new_records + earlier_pool, conf.pair_window_s)
     new_ids = {r.product_id for r in new_records}
     pair_rows = [
         _pair_row(p, versions, rig_id)

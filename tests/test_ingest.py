@@ -1,0 +1,344 @@
+"""Ingest: every fault kind quarantined with its code, good products all kept, idempotent,
+incremental, versioned, and the same from an S3 drop."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import shutil
+from pathlib import Path
+
+import boto3
+import pyarrow.compute as pc
+import pytest
+
+from rovervision.archive.pds4_ch3 import parse_xml
+from rovervision.archive.records import ProductError
+from rovervision.synth.generate import SynthOptions, generate
+from storage import open_store, read_quarantine
+from tasks.ingest import IngestConfig, run
+
+CONF = IngestConfig()
+SHARED_CALIBRATION = (
+    Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ch3_navcam_pradan_calibration"
+)
+
+
+@pytest.fixture(scope="module")
+def base_drop(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("ingest-drop")
+    generate(root, SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
+    return root
+
+
+@pytest.fixture
+def drop(base_drop, tmp_path) -> Path:
+    """A private copy of the drop (its nav/ only) to break."""
+    copy = tmp_path / "drop"
+    shutil.copytree(base_drop / "nav", copy / "nav")
+    return copy
+
+
+def labels(drop: Path) -> list[Path]:
+    return sorted((drop / "nav" / "data" / "calibrated").glob("*/*.xml"))
+
+
+def left_labels(drop: Path) -> list[Path]:
+    return [p for p in labels(drop) if "_ncl_" in p.name]
+
+
+def ingest(drop: Path, store_path: Path):
+    store = open_store(str(store_path))
+    return run(CONF, str(drop), store), store
+
+
+def product_ids(store, result) -> list[str]:
+    return sorted(store.read_table(result.products).column("product_id").to_pylist())
+
+
+def codes(store) -> list[str]:
+    return sorted(read_quarantine(store).column("code").to_pylist())
+
+
+def test_a_good_drop(drop, tmp_path):
+    result, store = ingest(drop, tmp_path / "store")
+    assert result.counts["products_new"] == 6 and result.pairs.rows == 3
+    table = store.read_table(result.products)
+    row = table.to_pylist()[0]
+    assert (
+        row["mission"] == "ch3"
+        and row["instrument"] == "navcam"
+        and row["processing"] == "calibrated"
+    )
+    assert row["width"] == row["height"] == 128 and row["bit_depth"] == 8 and row["version"] == 1
+    assert len(row["rig_id"]) == 64 and row["source_uri"].endswith(".png")
+    image = Path(row["source_uri"]).read_bytes()
+    assert row["sha256_image"] == hashlib.sha256(image).hexdigest()
+    assert row["gain"] == 2.0 and row["integration_ms"] > 0 and row["roll_deg"] is not None
+    pairs = store.read_table(result.pairs).to_pylist()
+    assert all(30.0 <= p["delay_s"] <= 43.0 for p in pairs)
+    assert all(p["left_product_id"].replace("_ncl_", "") != "" for p in pairs)
+    assert codes(store) == []
+    # partitioned by mission, instrument, acquisition date
+    files = store.manifest(result.products).files
+    assert all(
+        re.search(r"mission=ch3/instrument=navcam/acquisition_date=\d{4}-\d\d-\d\d/", f.path)
+        for f in files
+    )
+
+
+def test_rerun_writes_nothing_new(drop, tmp_path):
+    first, _ = ingest(drop, tmp_path / "store")
+    before = sorted(p for p in (tmp_path / "store").rglob("*") if p.is_file())
+    again, _ = ingest(drop, tmp_path / "store")
+    after = sorted(p for p in (tmp_path / "store").rglob("*") if p.is_file())
+    assert again.reused and again.products == first.products and before == after
+
+
+def test_the_nav_folder_itself_is_a_drop(drop, tmp_path):
+    result, _ = run(CONF, str(drop / "nav"), open_store(str(tmp_path / "store"))), None
+    assert result.counts["products_new"] == 6
+
+
+def break_label(label: Path, old: str, new: str) -> None:
+    text = label.read_text()
+    assert old in text, old
+    label.write_text(text.replace(old, new, 1))
+
+
+def assert_one_refused(drop: Path, tmp_path: Path, code: str, total: int = 6) -> list:
+    result, store = ingest(drop, tmp_path / "store")
+    refused = [c for c in codes(store) if c not in ("orphan",)]
+    assert refused == [code], codes(store)
+    assert result.counts["products_new"] == total - 1  # every other product is ingested
+    rows = read_quarantine(store).to_pylist()
+    row = next(r for r in rows if r["code"] == code)
+    assert row["stage"] == "ingest" and row["message"]
+    return rows
+
+
+def test_truncated_png(drop, tmp_path):
+    png = labels(drop)[0].with_suffix(".png")
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    rows = assert_one_refused(drop, tmp_path, "bad_image")
+    assert png.name in next(r for r in rows if r["code"] == "bad_image")["message"]
+
+
+def test_truncated_png_whose_label_agrees(drop, tmp_path):
+    label = labels(drop)[0]
+    png = label.with_suffix(".png")
+    data = png.read_bytes()[:-40]
+    png.write_bytes(data)
+    text = label.read_text()
+    text = re.sub(
+        r'<file_size unit="byte">\d+</file_size>',
+        f'<file_size unit="byte">{len(data)}</file_size>',
+        text,
+    )
+    text = re.sub(
+        r"<md5_checksum>\w+</md5_checksum>",
+        f"<md5_checksum>{hashlib.md5(data).hexdigest()}</md5_checksum>",
+        text,
+    )
+    label.write_text(text)
+    rows = assert_one_refused(drop, tmp_path, "bad_image")
+    assert "truncated" in next(r for r in rows if r["code"] == "bad_image")["message"]
+
+
+def test_zero_byte_file(drop, tmp_path):
+    labels(drop)[1].with_suffix(".png").write_bytes(b"")
+    assert_one_refused(drop, tmp_path, "empty_file")
+
+
+def test_malformed_xml(drop, tmp_path):
+    label = labels(drop)[2]
+    label.write_text(label.read_text()[:500])
+    assert_one_refused(drop, tmp_path, "malformed_label")
+
+
+XXE = '<?xml version="1.0"?>\n<!DOCTYPE r [<!ENTITY xxe SYSTEM "file:///etc/passwd">]>\n'
+LAUGHS = (
+    '<?xml version="1.0"?>\n<!DOCTYPE lolz [<!ENTITY lol "lol">'
+    + "".join(
+        f'<!ENTITY lol{i} "{("&lol" + str(i - 1) + ";") * 10 if i > 1 else "&lol;" * 10}">'
+        for i in range(1, 10)
+    )
+    + "]>\n"
+)
+
+
+@pytest.mark.parametrize("prologue", [XXE, LAUGHS], ids=["xxe", "billion-laughs"])
+def test_entity_attacks(drop, tmp_path, prologue):
+    label = labels(drop)[0]
+    body = label.read_text().split("?>", 2)[-1]
+    label.write_text(prologue + body.replace("<title>", "<title>&xxe;&lol9;", 1))
+    rows = assert_one_refused(drop, tmp_path, "unsafe_label")
+    assert "passwd" not in str(rows)
+
+
+def test_file_name_walking_out_of_the_drop(drop, tmp_path):
+    label = labels(drop)[0]
+    name = label.with_suffix(".png").name
+    break_label(
+        label,
+        f"<file_name>{name}</file_name>",
+        "<file_name>../../../../../../etc/passwd</file_name>",
+    )
+    assert_one_refused(drop, tmp_path, "path_escape")
+
+
+def test_shape_mismatch(drop, tmp_path):
+    label = labels(drop)[0]
+    break_label(
+        label,
+        "<axis_name>Line</axis_name>\n                <elements>128</elements>",
+        "<axis_name>Line</axis_name>\n                <elements>96</elements>",
+    )
+    assert_one_refused(drop, tmp_path, "shape_mismatch")
+
+
+def test_absurd_declared_size(drop, tmp_path):
+    label = labels(drop)[0]
+    break_label(
+        label,
+        "<axis_name>Line</axis_name>\n                <elements>128</elements>",
+        "<axis_name>Line</axis_name>\n                <elements>100000000</elements>",
+    )
+    assert_one_refused(drop, tmp_path, "declared_too_large")
+
+
+def test_non_finite_cahv(drop, tmp_path):
+    model = next((drop / "nav" / "calibration").glob("ch3_nav_left_*.txt"))
+    model.write_text(re.sub(r"^C = .*$", "C = nan 0 0", model.read_text(), flags=re.MULTILINE))
+    result, store = ingest(drop, tmp_path / "store")
+    assert codes(store).count("bad_camera_model") == 3
+    assert result.counts["products_new"] == 3  # the right images are all kept ...
+    assert codes(store).count("orphan") == 3  # ... and wait for their left images
+
+
+def test_missing_calibration(drop, tmp_path):
+    next((drop / "nav" / "calibration").glob("ch3_nav_right_*.txt")).unlink()
+    result, store = ingest(drop, tmp_path / "store")
+    assert codes(store).count("missing_calibration") == 3
+    assert result.counts["products_new"] == 3
+
+
+def test_right_image_without_its_left(drop, tmp_path):
+    left = left_labels(drop)[0]
+    left.unlink()
+    left.with_suffix(".png").unlink()
+    result, store = ingest(drop, tmp_path / "store")
+    assert result.counts["products_new"] == 5 and result.pairs.rows == 2
+    rows = read_quarantine(store).to_pylist()
+    assert [r["code"] for r in rows] == ["orphan"] and rows[0]["stage"] == "pair"
+    assert "no left image" in rows[0]["message"]
+
+
+def test_image_without_a_label(drop, tmp_path):
+    label = labels(drop)[0]
+    shutil.copy(label.with_suffix(".png"), label.parent / "stray.png")
+    result, store = ingest(drop, tmp_path / "store")
+    assert codes(store) == ["missing_file"] and result.counts["products_new"] == 6
+
+
+def test_redelivered_product_is_a_new_version(drop, tmp_path):
+    first, store = ingest(drop, tmp_path / "store")
+    second_drop = tmp_path / "second"
+    shutil.copytree(drop, second_drop)
+    label = labels(second_drop)[0]
+    png = label.with_suffix(".png")
+    import cv2
+    import numpy as np
+
+    image = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    image[10:20, 10:20] = 255 - image[10:20, 10:20]
+    data = cv2.imencode(".png", image)[1].tobytes()
+    png.write_bytes(data)
+    text = label.read_text()
+    text = re.sub(
+        r'<file_size unit="byte">\d+</file_size>',
+        f'<file_size unit="byte">{len(data)}</file_size>',
+        text,
+    )
+    text = re.sub(
+        r"<md5_checksum>\w+</md5_checksum>",
+        f"<md5_checksum>{hashlib.md5(data).hexdigest()}</md5_checksum>",
+        text,
+    )
+    label.write_text(text)
+    second = run(CONF, str(second_drop), store)
+    rows = store.read_table(second.products).to_pylist()
+    assert [(r["product_id"], r["version"], r["status"]) for r in rows] == [
+        (png.stem, 2, "redelivered")
+    ]
+    old = store.read_table(first.products)
+    assert png.stem in old.column("product_id").to_pylist()  # the old version is kept
+    assert np.count_nonzero(pc.equal(old.column("version"), 1)) == 6
+    assert second.pairs.rows == 1  # re-paired with its partner
+
+
+def test_later_drop_adds_only_its_new_products(drop, tmp_path):
+    partial = tmp_path / "partial"
+    shutil.copytree(drop, partial)
+    for label in labels(partial)[-2:]:
+        label.unlink()
+        label.with_suffix(".png").unlink()
+    store = open_store(str(tmp_path / "store"))
+    first = run(CONF, str(partial), store)
+    second = run(CONF, str(drop), store)
+    assert first.counts["products_new"] == 4 and second.counts["products_new"] == 2
+    assert first.pairs.rows + second.pairs.rows == 3
+
+
+def test_real_isro_calibration_labels_parse():
+    folder = SHARED_CALIBRATION if SHARED_CALIBRATION.exists() else None
+    if folder is None:
+        pytest.skip("the shared real-data folder is not on this machine")
+    for name in ("ch3_nav_left_cahv.xml", "ch3_nav_right_cahv.xml", "bundle_nav.xml"):
+        root = parse_xml((folder / name).read_bytes(), name)
+        assert root.tag.endswith(("Product_File_Text", "Product_Bundle"))
+
+
+def test_parse_xml_refuses_what_it_should():
+    with pytest.raises(ProductError) as err:
+        parse_xml((XXE + "<r>&xxe;</r>").encode(), "x.xml")
+    assert err.value.code == "unsafe_label"
+    with pytest.raises(ProductError) as err:
+        parse_xml(b"<r><unclosed></r>", "y.xml")
+    assert err.value.code == "malformed_label" and "y.xml" in err.value.message
+
+
+def test_drop_on_s3(drop, tmp_path, s3_server):
+    client = boto3.client(
+        "s3",
+        endpoint_url=s3_server.url,
+        region_name="us-east-1",
+        aws_access_key_id="testing",
+        aws_secret_access_key="testing",
+    )
+    prefix = "drops/2023-08-25"
+    for path in sorted(p for p in drop.rglob("*") if p.is_file()):
+        client.put_object(
+            Bucket=s3_server.bucket,
+            Key=f"{prefix}/{path.relative_to(drop)}",
+            Body=path.read_bytes(),
+        )
+    import os
+
+    os.environ["AWS_ENDPOINT_URL"] = s3_server.url
+    os.environ["AWS_ACCESS_KEY_ID"] = os.environ["AWS_SECRET_ACCESS_KEY"] = "testing"
+    os.environ["AWS_DEFAULT_REGION"] = "us-east-1"
+    try:
+        store = open_store(s3_server.uri(), **s3_server.options)
+        result = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
+    finally:
+        for name in (
+            "AWS_ENDPOINT_URL",
+            "AWS_ACCESS_KEY_ID",
+            "AWS_SECRET_ACCESS_KEY",
+            "AWS_DEFAULT_REGION",
+        ):
+            os.environ.pop(name, None)
+    assert result.counts["products_new"] == 6 and result.pairs.rows == 3
+    row = store.read_table(result.products).to_pylist()[0]
+    assert row["source_uri"].startswith(f"s3://{s3_server.bucket}/{prefix}/nav/data/calibrated/")

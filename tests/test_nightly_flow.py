@@ -1,0 +1,70 @@
+"""The nightly flow under a real Prefect server, and the CLI that runs it."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from prefect.testing.utilities import prefect_test_harness
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.synth.generate import SynthOptions, generate
+from storage import open_store, read_quarantine
+
+
+@pytest.fixture(scope="module")
+def prefect_server(tmp_path_factory):
+    home = tmp_path_factory.mktemp("prefect-home")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PREFECT_HOME", str(home))
+        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
+        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+        with prefect_test_harness(server_startup_timeout=90):
+            yield
+
+
+@pytest.fixture(scope="module")
+def small_drop(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("flow-drop")
+    generate(root, SynthOptions(sites=1, frames=2, seed=9, size=(128, 128)))
+    return root
+
+
+def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_drop, tmp_path):
+    from prefect.artifacts import Artifact
+
+    from flows.nightly import nightly
+
+    store = tmp_path / "store"
+    first = nightly(drop=str(small_drop), store=str(store))
+    assert (
+        first["counts"]["products_new"] == 4
+        and first["counts"]["pairs"] == 2
+        and not first["reused"]
+    )
+    files = sorted(p for p in store.rglob("*") if p.is_file())
+    assert all(p.suffix == ".parquet" for p in files)  # the store holds Parquet only
+    second = nightly(drop=str(small_drop), store=str(store))
+    assert second["products"] == first["products"]
+    assert sorted(p for p in store.rglob("*") if p.is_file()) == files
+    artifact = Artifact.get("nightly-outcomes")
+    assert artifact is not None and "products_new" in str(artifact.data)
+
+
+def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path):
+    drop = tmp_path / "drop"
+    shutil.copytree(small_drop / "nav", drop / "nav")
+    broken = next((drop / "nav" / "data" / "calibrated").glob("*/*.png"))
+    broken.write_bytes(b"")
+    store = tmp_path / "store"
+    result = CliRunner().invoke(
+        app, ["nightly", str(drop), "--store", str(store)], terminal_width=120
+    )
+    assert result.exit_code == 0, result.output  # a quarantined product is not a failed run
+    assert "products new" in result.output and "quarantined: empty_file" in result.output
+    assert (store / "quarantine").is_dir()
+    assert read_quarantine(open_store(str(store))).num_rows >= 1
+    missing = CliRunner().invoke(app, ["nightly", str(tmp_path / "nowhere"), "--store", str(store)])
+    assert missing.exit_code == 1 and "nightly run failed" in missing.output
