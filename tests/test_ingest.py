@@ -308,7 +308,7 @@ def test_parse_xml_refuses_what_it_should():
     assert err.value.code == "malformed_label" and "y.xml" in err.value.message
 
 
-def test_drop_on_s3(drop, tmp_path, s3_server):
+def test_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
     client = boto3.client(
         "s3",
         endpoint_url=s3_server.url,
@@ -318,27 +318,16 @@ def test_drop_on_s3(drop, tmp_path, s3_server):
     )
     prefix = "drops/2023-08-25"
     for path in sorted(p for p in drop.rglob("*") if p.is_file()):
-        client.put_object(
-            Bucket=s3_server.bucket,
-            Key=f"{prefix}/{path.relative_to(drop)}",
-            Body=path.read_bytes(),
-        )
-    import os
-
-    os.environ["AWS_ENDPOINT_URL"] = s3_server.url
-    os.environ["AWS_ACCESS_KEY_ID"] = os.environ["AWS_SECRET_ACCESS_KEY"] = "testing"
-    os.environ["AWS_DEFAULT_REGION"] = "us-east-1"
-    try:
-        store = open_store(s3_server.uri(), **s3_server.options)
-        result = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
-    finally:
-        for name in (
-            "AWS_ENDPOINT_URL",
-            "AWS_ACCESS_KEY_ID",
-            "AWS_SECRET_ACCESS_KEY",
-            "AWS_DEFAULT_REGION",
-        ):
-            os.environ.pop(name, None)
+        client.put_object(Bucket=s3_server.bucket, Key=f"{prefix}/{path.relative_to(drop)}", Body=path.read_bytes())
+    # a drop on S3 is reached the way the AWS CLI would reach it: by the usual variables
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3_server.url)
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "testing")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    store = open_store(s3_server.uri(), **s3_server.options)
+    result = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
     assert result.counts["products_new"] == 6 and result.pairs.rows == 3
     row = store.read_table(result.products).to_pylist()[0]
     assert row["source_uri"].startswith(f"s3://{s3_server.bucket}/{prefix}/nav/data/calibrated/")
+    again = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
+    assert again.reused and again.products == result.products
