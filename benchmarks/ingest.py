@@ -25,7 +25,9 @@ from tasks.ingest import IngestConfig, run
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--drop", type=Path, help="an existing drop to ingest (else one is rendered)")
+    parser.add_argument(
+        "--drop", type=Path, help="an existing drop to ingest (else one is rendered)"
+    )
     parser.add_argument("--sites", type=int, default=10)
     parser.add_argument("--frames", type=int, default=10)
     args = parser.parse_args()

@@ -21,8 +21,9 @@ from prefect import task
 
 from rovervision.archive import pds4_ch3
 from rovervision.archive.pairing import make_pairs
+from rovervision.archive.readers import is_image, label_paths, read_product
 from rovervision.archive.records import ProductError, ProductRecord
-from rovervision.camera import StereoRig
+from rovervision.camera import StereoRig, format_model
 from schemas import (
     PAIRS,
     PRODUCTS,
@@ -39,7 +40,6 @@ from tasks.retry import failed_on_io
 
 STAGE = "ingest"
 STAGE_VERSION = 1
-DATA_PREFIX = "nav/data/"
 CHUNK_PRODUCTS = 64
 
 
@@ -105,8 +105,18 @@ def ingest_key(conf: IngestConfig, drop: Drop) -> str:
     return artifact_key("products", STAGE_VERSION, _params(conf, drop), [])
 
 
-def _label_paths(drop: Drop) -> list[str]:
-    return sorted(p for p in drop.listing if p.startswith(DATA_PREFIX) and p.endswith(".xml"))
+def _stem(path: str) -> str:
+    """A file's path without its suffix (and without Mars 2020's "-metadata.json")."""
+    if path.lower().endswith("-metadata.json"):
+        return path[: -len("-metadata.json")]
+    return posixpath.splitext(path)[0]
+
+
+def _model_id(record: ProductRecord, rig_id: str | None) -> str | None:
+    """The drop's rig id, or for a label with its own model the sha256 of that model."""
+    if record.model is None:
+        return rig_id
+    return hashlib.sha256(format_model(record.model, units="m", header=False).encode()).hexdigest()
 
 
 def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], dict[str, set[str]]]:
@@ -218,13 +228,15 @@ def run(
     entries: list[QuarantineEntry] = []
     rows: list[dict] = []
     new_records: list[ProductRecord] = []
-    labels = _label_paths(drop)
-    claimed: set[str] = set()
+    labels = label_paths(drop.listing)
+    claimed: set[str] = set()  # images and label stems some label accounts for
     for index, label_path in enumerate(labels):
+        if progress:
+            progress(index + 1, len(labels))
         files = _RecordingFiles(drop)
-        claimed |= {label_path, posixpath.splitext(label_path)[0] + ".png"}
+        claimed.add(_stem(label_path))
         try:
-            record = pds4_ch3.read_ch3(label_path, files, models, problems)
+            record = read_product(label_path, files, models, problems)
         except ProductError as error:
             _quarantine(entries, label_path, error, drop)
             continue
@@ -237,16 +249,11 @@ def run(
         if previous is not None and (previous["sha256_image"], previous["sha256_label"]) == shas:
             continue  # delivered before, unchanged
         version = 1 if previous is None else previous["version"] + 1
-        rows.append(
-            _product_row(
-                record, drop, shas, rig_id, version, "new" if previous is None else "redelivered"
-            )
-        )
+        status = "new" if previous is None else "redelivered"
+        rows.append(_product_row(record, drop, shas, _model_id(record, rig_id), version, status))
         new_records.append(record)
-        if progress:
-            progress(index + 1, len(labels))
     for path in sorted(drop.listing):
-        if path.startswith(DATA_PREFIX) and path.endswith(".png") and path not in claimed:
+        if is_image(path) and path not in claimed and _stem(path) not in claimed:
             _quarantine(
                 entries,
                 path,
@@ -320,7 +327,9 @@ def _pair_row(pair, versions: dict[str, int], rig_id: str | None) -> dict:
         "mobility_id": left.mobility_id,
         "station": left.station,
         "processing": left.processing,
-        "rig_id": rig_id,
+        "rig_id": StereoRig(left.model, right.model).rig_id
+        if left.model and right.model
+        else rig_id,
         "mission": left.mission,
         "instrument": left.instrument,
         "acquisition_date": left.start_time.date().isoformat(),

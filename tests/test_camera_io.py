@@ -136,3 +136,17 @@ def test_rig_id_is_stable_and_changes_with_either_model():
     assert (
         rig.rig_id != StereoRig(left, right.shifted(1.0, 0.0, image_size=right.image_size)).rig_id
     )
+
+
+@pytest.mark.parametrize(
+    "bad",
+    ["Dimensions = 5.5 5", "Dimensions = nan 5", "T = inf", "T = 2.5"],
+)
+def test_integer_fields_must_be_integers(bad):
+    text = (
+        "C = 0 0 0\nA = 0 0 1\nH = 1000 0 500\nV = 0 1000 400\nO = 0 0 1\nR = 0 0 0\nE = 0 0 0\n"
+        + bad
+        + "\n"
+    )
+    with pytest.raises(CameraModelFileError, match="integer"):
+        parse_model(text, units="m", source="x.cahvore")

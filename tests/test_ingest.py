@@ -318,7 +318,11 @@ def test_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
     )
     prefix = "drops/2023-08-25"
     for path in sorted(p for p in drop.rglob("*") if p.is_file()):
-        client.put_object(Bucket=s3_server.bucket, Key=f"{prefix}/{path.relative_to(drop)}", Body=path.read_bytes())
+        client.put_object(
+            Bucket=s3_server.bucket,
+            Key=f"{prefix}/{path.relative_to(drop)}",
+            Body=path.read_bytes(),
+        )
     # a drop on S3 is reached the way the AWS CLI would reach it: by the usual variables
     monkeypatch.setenv("AWS_ENDPOINT_URL", s3_server.url)
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "testing")
@@ -331,3 +335,34 @@ def test_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
     assert row["source_uri"].startswith(f"s3://{s3_server.bucket}/{prefix}/nav/data/calibrated/")
     again = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
     assert again.reused and again.products == result.products
+
+
+def test_other_missions_labels_in_one_drop(drop, tmp_path):
+    """A drop may also carry PDS3 (MER) products and Mars 2020 metadata: one reader each."""
+    import cv2
+    import numpy as np
+    from test_archive_pds3 import MER_IMG, write_mer
+
+    data = drop / "nav" / "data"
+    write_mer(data)
+    m2020 = data / "m2020"
+    m2020.mkdir()
+    realdata = Path(__file__).resolve().parent / "data" / "realdata"
+    for stem in (
+        "NRF_0731_0731848568_991ECM_N0361610NCAM12731_04_195J01",
+        "NLF_0670_0726421423_362ECM_N0320604NCAM08111_01_095J01",
+    ):
+        shutil.copy(realdata / f"{stem}-metadata.json", m2020)
+        image = np.random.default_rng(0).integers(0, 255, (968, 1288, 3), dtype=np.uint8)
+        (m2020 / f"{stem}.png").write_bytes(cv2.imencode(".png", image)[1].tobytes())
+    result, store = ingest(drop, tmp_path / "store")
+    rows = store.read_table(result.products).to_pylist()
+    missions = sorted(r["mission"] for r in rows)
+    assert missions.count("ch3") == 6 and "mer" in missions and "m2020" in missions
+    mer = next(r for r in rows if r["mission"] == "mer")
+    assert (
+        mer["source_uri"].endswith(MER_IMG) and mer["bit_depth"] == 16 and len(mer["rig_id"]) == 64
+    )
+    quarantine = read_quarantine(store).to_pylist()
+    mismatch = [q for q in quarantine if q["code"] == "model_size_mismatch"]
+    assert len(mismatch) == 1 and "NLF_0670" in mismatch[0]["item"]

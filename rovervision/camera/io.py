@@ -51,6 +51,13 @@ def _numbers(text: str, count: int, key: str, where: str) -> list[float]:
     return values
 
 
+def _integers(text: str, count: int, key: str, where: str) -> list[int]:
+    values = _numbers(text, count, key, where)
+    if not all(math.isfinite(v) and v == int(v) for v in values):
+        raise CameraModelFileError(f"{where}: {key} needs {count} integer(s), got {text!r}")
+    return [int(v) for v in values]
+
+
 def _build(
     kind: str,
     vectors: dict[str, list[float]],
@@ -107,12 +114,12 @@ def parse_model(text: str, *, units: Units, source: str = "<text>") -> CameraMod
             model_type = int(name.group(2)) if name.group(2) else model_type
             linearity = float(name.group(3)) if name.group(3) else linearity
         elif key == "Dimensions":
-            width, height = _numbers(value, 2, key, where)
-            image_size = (int(width), int(height))
+            width, height = _integers(value, 2, key, where)
+            image_size = (width, height)
         elif key in _VECTOR_KEYS:
             vectors[key] = _numbers(value, 3, key, where)
         elif key == "T":
-            model_type = int(_numbers(value, 1, key, where)[0])
+            model_type = _integers(value, 1, key, where)[0]
         elif key == "P":
             linearity = _numbers(value, 1, key, where)[0]
     if kind is None:
@@ -146,7 +153,7 @@ def parse_component_list(
     vectors = {k: _numbers(p, 3, k, source) for k, p in zip(_VECTOR_KEYS, parts[:7])}
     model_type = linearity = None
     if len(parts) == 9:
-        model_type = int(_numbers(parts[7], 1, "T", source)[0])
+        model_type = _integers(parts[7], 1, "T", source)[0]
         linearity = _numbers(parts[8], 1, "P", source)[0]
     return _build(kinds[len(parts)], vectors, model_type, linearity, image_size, scale, source)
 

@@ -108,7 +108,9 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     return np.array(vertices), faces.astype(np.uint32)
 
 
-_SPHERES = {k: _icosphere(k) for k in (2, 3)}
+_SPHERES = {k: _icosphere(k) for k in (1, 2, 3)}
+GRAVEL_PER_M2 = 12.0  # 1.5-5 cm stones: texture, not objects (instance 0)
+GRAVEL_HALF_M = 8.0
 
 
 def _rotation_z(angle: float) -> np.ndarray:
@@ -133,7 +135,7 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
 
 def rock_mesh(rng: np.random.Generator, size: float) -> tuple[np.ndarray, np.ndarray]:
     """An irregular rock about `size` across, centred on the origin, unrotated."""
-    unit, faces = _SPHERES[3 if size > 0.25 else 2]
+    unit, faces = _SPHERES[3 if size > 0.25 else 2 if size > 0.06 else 1]
     radius = np.ones(len(unit))
     for _ in range(6):  # lumps: random low-order waves over the sphere
         direction = rng.normal(size=3)
@@ -195,7 +197,7 @@ def lander_parts(
     base = np.array([position[0], position[1], ground])
     body_half = np.array([0.9, 0.9, 0.55])
     body_center = base + np.array([0, 0, 0.75 + body_half[2]])
-    parts = [(*_box(body_center, body_half, rot), METAL, 0.55)]
+    parts = [(*_box(body_center, body_half, rot), METAL, 0.4)]
     for sx in (-1, 1):
         for sy in (-1, 1):
             top = body_center + rot @ np.array([sx * 0.8, sy * 0.8, -0.45])
@@ -224,7 +226,7 @@ def place_objects(
     path: np.ndarray,
     *,
     half_size: float = 14.0,
-    rock_count: int = 1400,
+    rock_count: int = 2000,
     lander: bool = False,
     lander_bearing: float = 0.0,
     first_id: int = 1,
@@ -274,11 +276,18 @@ def place_objects(
         add(v, f, next_id, STONE, float(rng.uniform(0.13, 0.24)))
         objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
         next_id += 1
+    for _ in range(int(rng.poisson(GRAVEL_PER_M2 * (2 * GRAVEL_HALF_M) ** 2))):
+        size = rng.uniform(0.015, 0.05)
+        x, y = path[0] + rng.uniform(-GRAVEL_HALF_M, GRAVEL_HALF_M, 2)
+        local, f = rock_mesh(rng, size)
+        ground = float(terrain.height_at(np.array([x]), np.array([y]))[0])
+        v = local @ _rotation_z(rng.uniform(0, 2 * np.pi)).T + np.array([x, y, ground])
+        add(v, f, 0, STONE, float(rng.uniform(0.12, 0.22)))
     if lander:  # in view of the first stop, off the path
         start = path[0]
         for _ in range(50):
             angle = lander_bearing + rng.uniform(-0.35, 0.35)
-            position = start + rng.uniform(9.0, 16.0) * np.array([np.cos(angle), np.sin(angle)])
+            position = start + rng.uniform(12.0, 20.0) * np.array([np.cos(angle), np.sin(angle)])
             if np.min(np.hypot(path[:, 0] - position[0], path[:, 1] - position[1])) > 5.0:
                 break
         ground = float(terrain.height_at(np.array([position[0]]), np.array([position[1]]))[0])

@@ -35,13 +35,17 @@ class Detector:
         return cls(flat=(vignetting * prnu).astype(np.float64), gain=gain)
 
 
-def exposure_for(radiance: np.ndarray, target_fraction: float = 0.72) -> float:
-    """Electrons per unit radiance that put the bright end of the lit scene at `target_fraction`
-    of full well, as the NavCam's auto-exposure would."""
+def exposure_for(
+    radiance: np.ndarray, median_fraction: float = 0.36, ceiling: float = 1.05
+) -> float:
+    """Electrons per unit radiance that put the median of the lit scene at `median_fraction`
+    of full well (about 90 DN), as the NavCam's auto-exposure would, unless that would clip
+    more than the brightest 3 % of it (hardware, sunlit rock faces) past `ceiling` x full well."""
     lit = radiance[radiance > 0]
     if lit.size == 0:
         return FULL_WELL_E
-    return target_fraction * FULL_WELL_E / float(np.percentile(lit, 99.0))
+    median, bright = np.percentile(lit, [50.0, 97.0])
+    return min(median_fraction * FULL_WELL_E / float(median), ceiling * FULL_WELL_E / float(bright))
 
 
 def expose(

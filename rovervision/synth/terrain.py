@@ -140,7 +140,7 @@ def _clods(rng: np.random.Generator, n: int, cell: float) -> np.ndarray:
         count = int(rng.poisson(density * CLODS_PER_M2 * (n * cell) ** 2))
         impulses = np.zeros((n, n))
         rows, cols = rng.integers(0, n, count), rng.integers(0, n, count)
-        np.add.at(impulses, (rows, cols), sigma * rng.uniform(0.3, 0.9, count))
+        np.add.at(impulses, (rows, cols), sigma * rng.uniform(0.15, 0.5, count))
         kernel = np.exp(-2 * np.pi**2 * sigma**2 * k2)  # unit-peak Gaussian bumps
         heights += np.fft.ifft2(np.fft.fft2(impulses) * kernel).real * (
             2 * np.pi * sigma**2 / cell**2

@@ -1,0 +1,52 @@
+"""Which reader reads which label: one per mission's label kind, chosen from the label."""
+
+from __future__ import annotations
+
+import posixpath
+from collections.abc import Iterable
+
+from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
+from rovervision.archive.records import DropFiles, ProductError, ProductRecord
+from rovervision.camera import CameraModel
+
+DATA_PREFIX = "nav/data/"
+LABEL_SUFFIXES = (".xml", ".lbl", m2020.METADATA_SUFFIX.lower(), ".cahv", ".cahvor", ".cahvore")
+IMAGE_SUFFIXES = (".png", ".img")
+_OTHER_READERS = (
+    (m2020.accepts, m2020.read_m2020),
+    (pds3.accepts, pds3.read_pds3),
+    (sidecar.accepts, sidecar.read_sidecar),
+)
+
+
+def label_paths(listing: Iterable[str]) -> list[str]:
+    """The labels of a drop's data: PDS4 .xml, PDS3 .LBL (and .IMG with an attached label and no
+    .LBL beside it), Mars 2020 metadata JSON, camera-model sidecars."""
+    paths = sorted(p for p in listing if p.startswith(DATA_PREFIX))
+    detached = {posixpath.splitext(p)[0].lower() for p in paths if p.lower().endswith(".lbl")}
+
+    def is_label(path: str) -> bool:
+        lower = path.lower()
+        attached = lower.endswith(".img") and posixpath.splitext(lower)[0] not in detached
+        return lower.endswith(LABEL_SUFFIXES) or attached
+
+    return [p for p in paths if is_label(p)]
+
+
+def is_image(path: str) -> bool:
+    """Whether a data file is an image, which some label must describe."""
+    return path.startswith(DATA_PREFIX) and path.lower().endswith(IMAGE_SUFFIXES)
+
+
+def read_product(
+    path: str, files: DropFiles, rig: dict[str, CameraModel], rig_problems: dict[str, ProductError]
+) -> ProductRecord:
+    """The checked record of the product a label describes; `rig` is the drop's
+    Chandrayaan-3 rig (from nav/calibration/) and why a camera has no model."""
+    if path.lower().endswith(".xml"):
+        return pds4_ch3.read_ch3(path, files, rig, rig_problems)
+    head = files.read(path)[:4096]
+    for accepts, read in _OTHER_READERS:
+        if accepts(path, head):
+            return read(path, files)
+    raise ProductError("unknown_label", f"{path}: no reader knows this label")
