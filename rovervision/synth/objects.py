@@ -245,20 +245,22 @@ def place_objects(
                     + distance * np.array([np.cos(angle), np.sin(angle)])
                 )
     vertices, faces, instance, material, albedo, objects = [], [], [], [], [], []
-    count = 0
+    vertex_count = 0
     next_id = first_id
     keep_clear = path
 
     def add(v: np.ndarray, f: np.ndarray, inst: int, mat: int, alb: float) -> None:
-        nonlocal count
+        nonlocal vertex_count
         vertices.append(v)
-        faces.append(f + count)
-        count += len(v)
+        faces.append(f + vertex_count)
+        vertex_count += len(v)
         instance.append(np.full(len(f), inst, np.uint32))
         material.append(np.full(len(f), mat, np.uint8))
         albedo.append(np.full(len(f), alb, np.float32))
 
-    for size, (x, y) in zip(sizes, centers):
+    centers = np.array(centers).reshape(-1, 2)
+    grounds = terrain.height_at(centers[:, 0], centers[:, 1])
+    for size, (x, y), ground in zip(sizes, centers, grounds):
         if abs(x) > half_size or abs(y) > half_size:
             continue
         if (
@@ -270,17 +272,16 @@ def place_objects(
         rotation = _rotation_z(rng.uniform(0, 2 * np.pi)) @ _rotation_x(rng.normal(0, 0.15))
         half_height = np.ptp(local[:, 2]) / 2
         burial = rng.uniform(0.2, 0.6)
-        ground = float(terrain.height_at(np.array([x]), np.array([y]))[0])
         center = np.array([x, y, ground + half_height * (1 - 2 * burial)])
         v = local @ rotation.T + center
         add(v, f, next_id, STONE, float(rng.uniform(0.13, 0.24)))
         objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
         next_id += 1
-    for _ in range(int(rng.poisson(GRAVEL_PER_M2 * (2 * GRAVEL_HALF_M) ** 2))):
+    stones = int(rng.poisson(GRAVEL_PER_M2 * (2 * GRAVEL_HALF_M) ** 2))
+    spots = path[0] + rng.uniform(-GRAVEL_HALF_M, GRAVEL_HALF_M, (stones, 2))
+    for (x, y), ground in zip(spots, terrain.height_at(spots[:, 0], spots[:, 1])):
         size = rng.uniform(0.015, 0.05)
-        x, y = path[0] + rng.uniform(-GRAVEL_HALF_M, GRAVEL_HALF_M, 2)
         local, f = rock_mesh(rng, size)
-        ground = float(terrain.height_at(np.array([x]), np.array([y]))[0])
         v = local @ _rotation_z(rng.uniform(0, 2 * np.pi)).T + np.array([x, y, ground])
         add(v, f, 0, STONE, float(rng.uniform(0.12, 0.22)))
     if lander:  # in view of the first stop, off the path
