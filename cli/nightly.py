@@ -55,9 +55,10 @@ def run_nightly(drop: str, store: str, pair_window_s: float) -> dict:
 
 def print_summary(result: dict, store: str) -> None:
     counts = result["counts"]
-    table = Table(
-        title="nightly run" + (" (drop already ingested: nothing new)" if result["reused"] else "")
-    )
+    title = "nightly run"
+    if result["reused"]:
+        title = "drop already ingested: nothing written; outcomes of the run that ingested it"
+    table = Table(title=title)
     table.add_column("outcome")
     table.add_column("count", justify="right")
     for name in ("products_new", "products_redelivered", "pairs"):
