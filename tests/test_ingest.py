@@ -187,24 +187,14 @@ def test_file_name_walking_out_of_the_drop(drop, tmp_path):
     assert_one_refused(drop, tmp_path, "path_escape")
 
 
-def test_shape_mismatch(drop, tmp_path):
+@pytest.mark.parametrize(
+    ("lines", "code"), [(96, "shape_mismatch"), (100_000_000, "declared_too_large")]
+)
+def test_declared_lines_that_do_not_fit(drop, tmp_path, lines, code):
     label = labels(drop)[0]
-    break_label(
-        label,
-        "<axis_name>Line</axis_name>\n                <elements>128</elements>",
-        "<axis_name>Line</axis_name>\n                <elements>96</elements>",
-    )
-    assert_one_refused(drop, tmp_path, "shape_mismatch")
-
-
-def test_absurd_declared_size(drop, tmp_path):
-    label = labels(drop)[0]
-    break_label(
-        label,
-        "<axis_name>Line</axis_name>\n                <elements>128</elements>",
-        "<axis_name>Line</axis_name>\n                <elements>100000000</elements>",
-    )
-    assert_one_refused(drop, tmp_path, "declared_too_large")
+    line_axis = "<axis_name>Line</axis_name>\n                <elements>{}</elements>"
+    break_label(label, line_axis.format(128), line_axis.format(lines))
+    assert_one_refused(drop, tmp_path, code)
 
 
 def test_non_finite_cahv(drop, tmp_path):
