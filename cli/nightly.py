@@ -61,7 +61,7 @@ def print_summary(result: dict, store: str) -> None:
     table = Table(title=title)
     table.add_column("outcome")
     table.add_column("count", justify="right")
-    for name in ("products_new", "products_redelivered", "pairs"):
+    for name in ("products_new", "products_redelivered", "pairs", "images_enhanced"):
         table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
     for name, count in sorted(counts.items()):
         if name.startswith("quarantined_"):

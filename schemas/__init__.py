@@ -3,6 +3,7 @@
 Importing this package registers every schema, so any reader knows them all.
 """
 
+from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
 from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
@@ -12,6 +13,7 @@ from schemas.refs import ArtifactRef
 from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
 
 __all__ = [
+    "ENHANCED",
     "MANIFEST",
     "MODEL_REGISTRY",
     "PAIRS",

@@ -52,6 +52,13 @@ class Drop:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
+def read_uri(uri: str) -> bytes:
+    """The bytes of one file named by a path, file:// or s3:// URI (products' source_uri)."""
+    filesystem, path, _ = open_location(uri)
+    with filesystem.open_input_stream(path) as stream:
+        return stream.read()
+
+
 def open_drop(uri: str, **s3_options: Any) -> Drop:
     """List the drop at `uri` (the folder holding nav/, or nav/ itself)."""
     filesystem, root, location = open_location(uri, **s3_options)

@@ -39,6 +39,7 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
 
     store = tmp_path / "store"
     first = nightly(drop=str(small_drop), store=str(store))
+    assert first["counts"]["images_enhanced"] == 4 and first["enhanced"]["stage"] == "enhance"
     assert (
         first["counts"]["products_new"] == 4
         and first["counts"]["pairs"] == 2
@@ -64,6 +65,7 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     )
     assert result.exit_code == 0, result.output  # a quarantined product is not a failed run
     assert "products new" in result.output and "quarantined: empty_file" in result.output
+    assert "images enhanced" in result.output
     assert (store / "quarantine").is_dir()
     assert read_quarantine(open_store(str(store))).num_rows >= 1
     missing = CliRunner().invoke(app, ["nightly", str(tmp_path / "nowhere"), "--store", str(store)])

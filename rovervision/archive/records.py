@@ -23,6 +23,7 @@ QUARANTINE_CODES = {
     "bad_camera_model": "the camera model is non-finite or degenerate",
     "model_size_mismatch": "the camera model does not belong to the image's size",
     "unknown_label": "no reader knows this label",
+    "unsupported_image": "a stage cannot read this image format yet",
     "orphan": "a stereo image without its partner",
     "ambiguous_pair": "more than one partner fits",
 }
