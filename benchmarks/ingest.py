@@ -40,15 +40,16 @@ def main() -> None:
             print(f"rendered the drop in {time.perf_counter() - start:.0f} s")
         store = open_store(str(Path(folder) / "store"))
         table = Table(title=f"ingest of {drop}")
-        for column in ("run", "products", "pairs", "seconds", "products/s"):
+        for column in ("run", "products written", "pairs written", "seconds", "products/s"):
             table.add_column(column, justify="right" if column != "run" else "left")
         for name in ("first (empty store)", "again (nothing new)"):
             start = time.perf_counter()
             result = run(IngestConfig(), str(drop), store)
             seconds = time.perf_counter() - start
-            products = result.products.rows
+            products = 0 if result.reused else result.products.rows
+            pairs = 0 if result.reused else result.pairs.rows
             rate = f"{products / seconds:.0f}" if products else "-"
-            table.add_row(name, str(products), str(result.pairs.rows), f"{seconds:.2f}", rate)
+            table.add_row(name, str(products), str(pairs), f"{seconds:.2f}", rate)
         Console().print(table)
 
 
