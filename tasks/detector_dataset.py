@@ -1,0 +1,122 @@
+"""The detector's training data: real labelled lunar images (COCO) as a grey YOLO dataset.
+
+The Chang'e-3/4 "Lunar Scene Analysis" export labels six categories; the detector knows
+three. rock and boulder become rock, crater stays crater, artifact stays artifact; rocky
+region and rover path are dropped (areas, not objects), and the model card says so. Images
+become single-channel PNGs, as NavCam images are. The test split is converted like the
+others but is for final evaluation only.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+
+from rovervision.synth.objects import CLASSES
+
+CATEGORY_MAP = {"crater": "crater", "rock": "rock", "boulder": "rock", "artifact": "artifact"}
+DROPPED = ("rocky region", "rover path")
+MIN_BOX_PX = 1.0
+SPLITS = {"train": "train", "valid": "val", "test": "test"}
+
+
+@dataclass
+class ConversionReport:
+    """What a conversion kept and dropped, per split, for the model card."""
+
+    images: dict[str, int] = field(default_factory=dict)
+    boxes: dict[str, dict[str, int]] = field(default_factory=dict)
+    dropped: dict[str, int] = field(default_factory=dict)
+
+
+def _yolo_lines(
+    annotations: list[dict],
+    names: dict[int, str],
+    width: int,
+    height: int,
+    report: ConversionReport,
+    split: str,
+) -> list[str]:
+    lines = []
+    for annotation in annotations:
+        name = names[annotation["category_id"]]
+        if name not in CATEGORY_MAP:
+            report.dropped[name] = report.dropped.get(name, 0) + 1
+            continue
+        x, y, w, h = annotation["bbox"]
+        x0, y0 = max(0.0, x), max(0.0, y)
+        x1, y1 = min(float(width), x + w), min(float(height), y + h)
+        if x1 - x0 < MIN_BOX_PX or y1 - y0 < MIN_BOX_PX:
+            report.dropped["sliver box"] = report.dropped.get("sliver box", 0) + 1
+            continue
+        cls = CATEGORY_MAP[name]
+        counts = report.boxes.setdefault(split, {c: 0 for c in CLASSES})
+        counts[cls] += 1
+        cx, cy = (x0 + x1) / 2 / width, (y0 + y1) / 2 / height
+        lines.append(
+            f"{CLASSES.index(cls)} {cx:.6f} {cy:.6f} {(x1 - x0) / width:.6f} {(y1 - y0) / height:.6f}"
+        )
+    return lines
+
+
+def convert_coco(source: Path, out: Path) -> ConversionReport:
+    """Convert the train/valid/test COCO splits under `source` into a YOLO dataset at `out`."""
+    report = ConversionReport()
+    present = []
+    for folder, split in SPLITS.items():
+        annotations_file = source / folder / "_annotations.coco.json"
+        if not annotations_file.exists():
+            continue
+        coco = json.loads(annotations_file.read_text())
+        names = {c["id"]: c["name"] for c in coco["categories"]}
+        unknown = set(names.values()) - set(CATEGORY_MAP) - set(DROPPED) - {"objects"}
+        if unknown:
+            raise ValueError(f"{annotations_file}: categories {sorted(unknown)} have no mapping")
+        by_image: dict[int, list[dict]] = {}
+        for annotation in coco["annotations"]:
+            by_image.setdefault(annotation["image_id"], []).append(annotation)
+        (out / "images" / split).mkdir(parents=True, exist_ok=True)
+        (out / "labels" / split).mkdir(parents=True, exist_ok=True)
+        for image in coco["images"]:
+            path = source / folder / image["file_name"]
+            pixels = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if pixels is None:
+                raise ValueError(f"{path}: does not decode as an image")
+            if pixels.shape != (image["height"], image["width"]):
+                raise ValueError(
+                    f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {image['width']}x{image['height']}"
+                )
+            stem = Path(image["file_name"]).stem
+            cv2.imwrite(str(out / "images" / split / f"{stem}.png"), pixels)
+            lines = _yolo_lines(
+                by_image.get(image["id"], []), names, image["width"], image["height"], report, split
+            )
+            (out / "labels" / split / f"{stem}.txt").write_text(
+                "".join(line + "\n" for line in lines)
+            )
+        report.images[split] = len(coco["images"])
+        present.append(split)
+    if not present:
+        raise FileNotFoundError(
+            f"{source}: no train/, valid/ or test/ folder with _annotations.coco.json"
+        )
+    yaml = [
+        f"# converted from {source.name} (COCO) by rover-vision",
+        f"nc: {len(CLASSES)}",
+        "names:",
+    ]
+    yaml += [f"  {i}: {name}" for i, name in enumerate(CLASSES)]
+    yaml += [f"{split}: images/{split}" for split in present]
+    (out / "data.yaml").write_text("\n".join(yaml) + "\n")
+    return report
+
+
+def grey_images_only(folder: Path) -> bool:
+    """Whether every PNG under `folder` is single-channel (what the detector is trained on)."""
+    return all(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).ndim == 2 for p in folder.rglob("*.png"))
+
+
+__all__ = ["CATEGORY_MAP", "DROPPED", "ConversionReport", "convert_coco", "grey_images_only"]
