@@ -1,0 +1,100 @@
+"""Training the detector: YOLO11n from its model yaml (no pretrained weights), offline, on
+every core, exported to ONNX with its class names and input size in the metadata.
+
+Training runs in a child process (`python -m tasks.yolo_worker`) whose environment is set
+before Ultralytics is imported: it would otherwise pin torch to one thread, look for a font
+on GitHub and try to install packages. Ultralytics is AGPL-3.0 and is needed only here;
+the inference path reads the ONNX file with onnxruntime and never imports it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class DetectorTrainConfig:
+    """The training run (the paper's settings: imgsz 480, batch 16, lr0 0.001)."""
+
+    model: str = "yolo11n.yaml"
+    imgsz: int = 480
+    epochs: int = 100
+    batch: int = 16
+    lr0: float = 0.001
+    patience: int = 15
+    seed: int = 0
+    threads: int = 2
+    # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
+    mosaic: float = 1.0
+    degrees: float = 10.0
+    translate: float = 0.2
+    scale: float = 0.6
+    fliplr: float = 0.5
+    hsv_v: float = 0.5
+    resume_from: str | None = None  # a last.pt to go on from
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where the run put its weights and ONNX export, and its final validation scores."""
+
+    weights: Path
+    onnx: Path
+    metrics: dict[str, float]
+    network_attempts: list[str]
+    torch_threads: int
+
+
+def worker_environment(config_dir: Path, threads: int, deny_network: bool) -> dict[str, str]:
+    """The environment of the training process: threads, offline Ultralytics, private settings."""
+    env = dict(os.environ)
+    env.update(
+        OMP_NUM_THREADS=str(threads),
+        MKL_NUM_THREADS=str(threads),
+        YOLO_CONFIG_DIR=str(config_dir),
+        YOLO_OFFLINE="1",
+        YOLO_AUTOINSTALL="false",
+        MPLCONFIGDIR=str(config_dir / "matplotlib"),
+    )
+    if deny_network:
+        env["ROVER_VISION_DENY_NETWORK"] = "1"
+    return env
+
+
+def train(
+    conf: DetectorTrainConfig, data_yaml: Path, out_dir: Path, *, deny_network: bool = True
+) -> TrainResult:
+    """Train on `data_yaml` into `out_dir` and export the best weights to ONNX."""
+    out_dir = Path(out_dir).absolute()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    request = out_dir / "request.json"
+    request.write_text(
+        json.dumps(
+            {"conf": asdict(conf), "data": str(Path(data_yaml).absolute()), "out": str(out_dir)}
+        )
+    )
+    env = worker_environment(out_dir / "ultralytics-config", conf.threads, deny_network)
+    completed = subprocess.run(
+        [sys.executable, "-m", "tasks.yolo_worker", str(request)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    result_file = out_dir / "result.json"
+    if completed.returncode != 0 or not result_file.exists():
+        tail = (completed.stdout + completed.stderr)[-3000:]
+        raise RuntimeError(f"detector training failed (exit {completed.returncode}):\n{tail}")
+    result = json.loads(result_file.read_text())
+    return TrainResult(
+        weights=Path(result["weights"]),
+        onnx=Path(result["onnx"]),
+        metrics=result["metrics"],
+        network_attempts=result["network_attempts"],
+        torch_threads=result["torch_threads"],
+    )

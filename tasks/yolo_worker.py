@@ -1,0 +1,105 @@
+"""The training process of tasks.train_detector: `python -m tasks.yolo_worker REQUEST.json`.
+
+Its environment (threads, offline switches, a private settings folder) was set by the
+parent before this interpreter started; here, before Ultralytics is imported, it blocks and
+records any connection to a host other than loopback (when asked to), puts a font where
+Ultralytics looks for one (else it downloads Arial.ttf), and lifts Ultralytics' one-thread
+default on the CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
+_attempts: list[str] = []
+
+
+def _deny_network(event: str, args: tuple) -> None:
+    if event == "socket.getaddrinfo":
+        host = args[0]
+    elif event == "socket.connect":
+        address = args[1]
+        host = address[0] if isinstance(address, tuple) else address
+    else:
+        return
+    host = host.decode() if isinstance(host, bytes) else str(host)
+    if host not in LOOPBACK:
+        _attempts.append(f"{event} {host}")
+        raise OSError(f"network access to {host} refused: training runs offline")
+
+
+def _place_font(config_dir: Path) -> None:
+    import matplotlib
+
+    font = Path(matplotlib.get_data_path()) / "fonts" / "ttf" / "DejaVuSans.ttf"
+    target = config_dir / "Ultralytics" / "Arial.ttf"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if not target.exists():
+        shutil.copyfile(font, target)
+
+
+def main(request_path: str) -> None:
+    request = json.loads(Path(request_path).read_text())
+    conf, out = request["conf"], Path(request["out"])
+    if os.environ.get("ROVER_VISION_DENY_NETWORK") == "1":
+        sys.addaudithook(_deny_network)
+    _place_font(Path(os.environ["YOLO_CONFIG_DIR"]))
+
+    from ultralytics import YOLO
+    from ultralytics.utils import torch_utils
+
+    torch_utils.NUM_THREADS = conf["threads"]
+    model = YOLO(conf["resume_from"] or conf["model"])
+    model.train(
+        data=request["data"],
+        epochs=conf["epochs"],
+        imgsz=conf["imgsz"],
+        batch=conf["batch"],
+        lr0=conf["lr0"],
+        patience=conf["patience"],
+        seed=conf["seed"],
+        deterministic=True,
+        device="cpu",
+        workers=0,
+        amp=False,
+        plots=False,
+        mosaic=conf["mosaic"],
+        degrees=conf["degrees"],
+        translate=conf["translate"],
+        scale=conf["scale"],
+        fliplr=conf["fliplr"],
+        hsv_v=conf["hsv_v"],
+        project=str(out),
+        name="run",
+        exist_ok=True,
+        resume=bool(conf["resume_from"]),
+        verbose=False,
+    )
+    weights = out / "run" / "weights" / "best.pt"
+    best = YOLO(str(weights))
+    onnx = Path(best.export(format="onnx", imgsz=conf["imgsz"], simplify=True))
+    metrics = {
+        k: float(v)
+        for k, v in best.val(
+            data=request["data"], imgsz=conf["imgsz"], plots=False, verbose=False
+        ).results_dict.items()
+    }
+    import torch
+
+    result = {
+        "weights": str(weights),
+        "onnx": str(onnx),
+        "metrics": metrics,
+        "network_attempts": _attempts,
+        "torch_threads": torch.get_num_threads(),
+    }
+    (out / "result.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
