@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, nightly, store, synth
+from cli import camera, nightly, store, synth, train
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -15,6 +15,8 @@ app.add_typer(store.app, name="store")
 app.command("synth")(synth.synth)
 app.command("nightly")(nightly.nightly)
 app.command("demo")(nightly.demo)
+app.command("train-detector")(train.train_detector)
+app.command("convert-coco")(train.convert_coco)
 
 
 @app.command()

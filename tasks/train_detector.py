@@ -36,6 +36,7 @@ class DetectorTrainConfig:
     scale: float = 0.6
     fliplr: float = 0.5
     hsv_v: float = 0.5
+    hours: float | None = None  # stop after this much training time (Ultralytics' time=)
     resume_from: str | None = None  # a last.pt to go on from
 
 

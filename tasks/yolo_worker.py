@@ -78,6 +78,7 @@ def main(request_path: str) -> None:
         name="run",
         exist_ok=True,
         resume=bool(conf["resume_from"]),
+        time=conf["hours"],
         verbose=False,
     )
     weights = out / "run" / "weights" / "best.pt"

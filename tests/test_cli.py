@@ -65,3 +65,29 @@ def test_units_are_required():
     result = runner.invoke(app, ["camera", "show", str(ISRO / "ch3_nav_left_cahv.txt")])
     assert result.exit_code != 0
     assert "--units" in result.output
+
+
+def test_train_detector_needs_a_data_file(tmp_path):
+    result = runner.invoke(
+        app, ["train-detector", "--data", str(tmp_path / "none.yaml"), "--out", str(tmp_path)]
+    )
+    assert result.exit_code == 2 and "no such data.yaml" in result.output
+
+
+def test_convert_coco_reports_what_it_did(tmp_path):
+    from test_detector_dataset import write_split
+
+    write_split(tmp_path / "coco", "train", [(4, [10, 10, 20, 10]), (5, [0, 0, 9, 9])])
+    result = runner.invoke(
+        app, ["convert-coco", "--coco", str(tmp_path / "coco"), "--out", str(tmp_path / "yolo")]
+    )
+    assert result.exit_code == 0, result.output
+    assert (
+        "train: 1 images" in result.output
+        and "1 rock" in result.output
+        and "rocky region" in result.output
+    )
+    missing = runner.invoke(
+        app, ["convert-coco", "--coco", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]
+    )
+    assert missing.exit_code == 2
