@@ -26,6 +26,7 @@ from schemas import (
 )
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from storage.drops import read_uri
+from tasks.caching import committed_cache_key
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
@@ -138,13 +139,11 @@ def run(
 
 
 def _cache_key(context, parameters: dict) -> str:
-    """The artifact key once committed; until then a key of this task run alone."""
+    """The enhanced artifact key (tasks.caching)."""
     conf = EnhanceConfig(**parameters["conf"])
     pairs = ArtifactRef.from_dict(parameters["pairs"])
     key = artifact_key(STAGE, STAGE_VERSION, asdict(conf), [pairs.key])
-    if open_store(parameters["store_uri"]).exists(STAGE, key):
-        return f"{STAGE}-{parameters['store_uri']}-{key}"
-    return f"{STAGE}-pending-{context.task_run.id}"
+    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
 
 
 @task(

@@ -35,6 +35,7 @@ from schemas import (
 )
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from storage.drops import Drop, open_drop
+from tasks.caching import committed_cache_key
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
@@ -361,13 +362,9 @@ def _summary(
 
 
 def _cache_key(context, parameters: dict) -> str:
-    """The products artifact key once it is committed in the store; until then a key of
-    this task run alone, so Prefect never serves a result the store does not hold."""
-    store_uri = parameters["store_uri"]
+    """The products artifact key (tasks.caching)."""
     key = ingest_key(IngestConfig(**parameters["conf"]), open_drop(parameters["drop_uri"]))
-    if open_store(store_uri).exists("products", key):
-        return f"ingest-{hashlib.sha256(store_uri.encode()).hexdigest()[:16]}-{key}"
-    return f"ingest-pending-{context.task_run.id}"
+    return committed_cache_key(context, "products", key, parameters["store_uri"])
 
 
 @task(

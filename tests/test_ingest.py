@@ -100,6 +100,20 @@ def test_the_nav_folder_itself_is_a_drop(drop, tmp_path):
     assert result.counts["products_new"] == 6
 
 
+def declare_file(label: Path, data: bytes) -> None:
+    """Make a label's file size and MD5 agree with new image bytes."""
+    text = label.read_text()
+    text = re.sub(
+        r'<file_size unit="byte">\d+</file_size>',
+        f'<file_size unit="byte">{len(data)}</file_size>',
+        text,
+    )
+    md5 = hashlib.md5(data).hexdigest()
+    label.write_text(
+        re.sub(r"<md5_checksum>\w+</md5_checksum>", f"<md5_checksum>{md5}</md5_checksum>", text)
+    )
+
+
 def break_label(label: Path, old: str, new: str) -> None:
     text = label.read_text()
     assert old in text, old
@@ -129,18 +143,7 @@ def test_truncated_png_whose_label_agrees(drop, tmp_path):
     png = label.with_suffix(".png")
     data = png.read_bytes()[:-40]
     png.write_bytes(data)
-    text = label.read_text()
-    text = re.sub(
-        r'<file_size unit="byte">\d+</file_size>',
-        f'<file_size unit="byte">{len(data)}</file_size>',
-        text,
-    )
-    text = re.sub(
-        r"<md5_checksum>\w+</md5_checksum>",
-        f"<md5_checksum>{hashlib.md5(data).hexdigest()}</md5_checksum>",
-        text,
-    )
-    label.write_text(text)
+    declare_file(label, data)
     rows = assert_one_refused(drop, tmp_path, "bad_image")
     assert "truncated" in next(r for r in rows if r["code"] == "bad_image")["message"]
 
@@ -244,18 +247,7 @@ def test_redelivered_product_is_a_new_version(drop, tmp_path):
     image[10:20, 10:20] = 255 - image[10:20, 10:20]
     data = cv2.imencode(".png", image)[1].tobytes()
     png.write_bytes(data)
-    text = label.read_text()
-    text = re.sub(
-        r'<file_size unit="byte">\d+</file_size>',
-        f'<file_size unit="byte">{len(data)}</file_size>',
-        text,
-    )
-    text = re.sub(
-        r"<md5_checksum>\w+</md5_checksum>",
-        f"<md5_checksum>{hashlib.md5(data).hexdigest()}</md5_checksum>",
-        text,
-    )
-    label.write_text(text)
+    declare_file(label, data)
     second = run(CONF, str(second_drop), store)
     rows = store.read_table(second.products).to_pylist()
     assert [(r["product_id"], r["version"], r["status"]) for r in rows] == [
