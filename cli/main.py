@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, nightly, store, synth, train
+from cli import camera, evaluate, nightly, store, synth, train
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -17,6 +17,7 @@ app.command("nightly")(nightly.nightly)
 app.command("demo")(nightly.demo)
 app.command("train-detector")(train.train_detector)
 app.command("convert-coco")(train.convert_coco)
+app.command("eval-detector")(evaluate.eval_detector)
 
 
 @app.command()

@@ -15,8 +15,9 @@ from rich.table import Table
 console = Console()
 
 
-def _prefect_defaults(home: Path) -> None:
+def prefect_defaults() -> None:
     """Quiet, offline, local Prefect unless the user configured one."""
+    home = Path(tempfile.gettempdir()) / "rover-vision-prefect"
     os.environ.setdefault("PREFECT_HOME", str(home))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
@@ -26,9 +27,9 @@ def _prefect_defaults(home: Path) -> None:
     )
 
 
-def run_nightly(drop: str, store: str, pair_window_s: float) -> dict:
+def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | None = None) -> dict:
     """Run the flow with a progress bar; returns its result (raises if the run failed)."""
-    _prefect_defaults(Path(tempfile.gettempdir()) / "rover-vision-prefect")
+    prefect_defaults()
     from flows.nightly import nightly
     from tasks.progress import add_listener, remove_listener
 
@@ -48,7 +49,7 @@ def run_nightly(drop: str, store: str, pair_window_s: float) -> dict:
 
         add_listener(listen)
         try:
-            return nightly(drop=drop, store=store, pair_window_s=pair_window_s)
+            return nightly(drop=drop, store=store, pair_window_s=pair_window_s, detector=detector)
         finally:
             remove_listener(listen)
 
@@ -61,7 +62,7 @@ def print_summary(result: dict, store: str) -> None:
     table = Table(title=title)
     table.add_column("outcome")
     table.add_column("count", justify="right")
-    for name in ("products_new", "products_redelivered", "pairs", "images_enhanced"):
+    for name in ("products_new", "products_redelivered", "pairs", "images_enhanced", "detections"):
         table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
     for name, count in sorted(counts.items()):
         if name.startswith("quarantined_"):
@@ -70,6 +71,33 @@ def print_summary(result: dict, store: str) -> None:
     console.print(
         f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"
     )
+
+
+def print_detections(result: dict, store: str, limit: int = 15) -> None:
+    """The detections table of the run: counts by class, then the highest-scoring boxes."""
+    from schemas import ArtifactRef
+    from storage import open_store
+
+    table = open_store(store).read_table(ArtifactRef.from_dict(result["detections"])).to_pylist()
+    if not table:
+        console.print("detections: none")
+        return
+    by_class: dict[str, int] = {}
+    for row in table:
+        by_class[row["class"]] = by_class.get(row["class"], 0) + 1
+    shown = sorted(table, key=lambda row: -row["score"])[:limit]
+    view = Table(
+        title=f"detections: {len(table)} ("
+        + ", ".join(f"{n} {c}" for c, n in sorted(by_class.items()))
+        + f"); the {len(shown)} highest scores"
+    )
+    for column in ("pair", "side", "class", "score", "box x0 y0 x1 y1 (px)"):
+        view.add_column(column, justify="right" if column == "score" else "left")
+    for row in shown:
+        box = " ".join(f"{row[k]:.0f}" for k in ("x0", "y0", "x1", "y1"))
+        view.add_row(row["pair_id"], row["side"], row["class"], f"{row['score']:.2f}", box)
+    console.print(view)
+    console.print(f"model sha256 {table[0]['model_sha256'][:16]}...")
 
 
 def nightly(
@@ -83,10 +111,13 @@ def nightly(
     pair_window_s: Annotated[
         float, typer.Option(help="Longest left-to-right delay of a stereo pair, seconds.")
     ] = 120.0,
+    detector: Annotated[
+        Path | None, typer.Option(help="A detector ONNX model (default: the shipped one).")
+    ] = None,
 ) -> None:
-    """Run the nightly flow on a drop: ingest (products, pairs, quarantine)."""
+    """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect."""
     try:
-        result = run_nightly(drop, store, pair_window_s)
+        result = run_nightly(drop, store, pair_window_s, str(detector) if detector else None)
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
         raise typer.Exit(1) from None
@@ -115,4 +146,5 @@ def demo(
         console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
         raise typer.Exit(1) from None
     print_summary(result, str(store))
+    print_detections(result, str(store))
     console.print(f"inspect: rover-vision store catalog {store}")

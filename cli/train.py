@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
 
@@ -20,10 +21,22 @@ def train_detector(
     hours: Annotated[float | None, typer.Option(help="Stop after this much training time.")] = None,
     imgsz: Annotated[int, typer.Option(help="Input size.")] = 480,
     batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
+    patience: Annotated[int, typer.Option(help="Epochs without improvement before stopping.")] = 15,
     resume: Annotated[Path | None, typer.Option(help="A last.pt to go on from.")] = None,
+    init_weights: Annotated[
+        Path | None,
+        typer.Option(help="A .pt of our own to start from (e.g. synthetic pre-training)."),
+    ] = None,
+    eval_synth: Annotated[
+        Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
+    ] = None,
+    eval_coco: Annotated[
+        Path | None, typer.Option(help="Score the export on this COCO split folder.")
+    ] = None,
 ) -> None:
-    """Train the detector from scratch (no pretrained weights), offline, on every core."""
-    from tasks.train_detector import DetectorTrainConfig, train
+    """Train the detector (no downloaded weights), offline, on every core, then score it."""
+    from cli.nightly import prefect_defaults
+    from tasks.train_detector import DetectorTrainConfig
 
     if not data.is_file():
         console.print(f"[red]error:[/red] {data}: no such data.yaml")
@@ -33,17 +46,33 @@ def train_detector(
         hours=hours,
         imgsz=imgsz,
         batch=batch,
+        patience=patience,
         resume_from=str(resume) if resume else None,
+        init_weights=str(init_weights) if init_weights else None,
     )
+    prefect_defaults()
+    from flows.train_detector import train_detector as flow
+
     with console.status(f"training YOLO11n on {data} (see {out}/run)"):
         try:
-            result = train(conf, data, out)
+            result = flow(
+                data=str(data),
+                out=str(out),
+                conf=asdict(conf),
+                eval_synth=str(eval_synth) if eval_synth else None,
+                eval_coco=str(eval_coco) if eval_coco else None,
+            )
         except RuntimeError as err:
             console.print(f"[red]error:[/red] {err}")
             raise typer.Exit(1) from None
-    console.print(f"weights: {result.weights}\nonnx:    {result.onnx}")
-    for name, value in sorted(result.metrics.items()):
+    console.print(f"weights: {result['weights']}\nonnx:    {result['onnx']}")
+    for name, value in sorted(result["metrics"].items()):
         console.print(f"  {name}: {value:.4f}")
+    for name, scores in result["scores"].items():
+        console.print(
+            f"{name}: mAP50 {scores['map50']:.3f}, mAP50-95 {scores['map50_95']:.3f}, "
+            f"precision {scores['precision']:.3f}, recall {scores['recall']:.3f}"
+        )
 
 
 def convert_coco(

@@ -1,5 +1,5 @@
-"""The nightly flow: a new archive drop in, products and pairs (and, as stages join, the
-objects and their distances) out. Its first stage is ingest."""
+"""The nightly flow: a new archive drop in, products and pairs, their enhanced images and the
+objects detected in them out (and, as stages join, the objects' distances)."""
 
 from __future__ import annotations
 
@@ -8,19 +8,30 @@ from dataclasses import asdict
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
+from tasks.detect import DetectConfig, detect
 from tasks.enhance import EnhanceConfig, enhance
 from tasks.ingest import IngestConfig, ingest
 
 
 @flow(name="nightly", log_prints=False)
-def nightly(drop: str, store: str, pair_window_s: float = 120.0) -> dict:
-    """Ingest `drop` (a folder or s3:// prefix holding nav/) into `store`, then enhance its pairs."""
+def nightly(
+    drop: str, store: str, pair_window_s: float = 120.0, detector: str | None = None
+) -> dict:
+    """Ingest `drop` (a folder or s3:// prefix holding nav/) into `store`, enhance its pairs
+    and detect objects in them (with the shipped detector unless `detector` names a model)."""
     result = ingest(asdict(IngestConfig(pair_window_s=pair_window_s)), drop, store)
     enhanced = enhance(asdict(EnhanceConfig()), result["pairs"], store)
+    detect_conf = DetectConfig(model=detector) if detector else DetectConfig()
+    detections = detect(asdict(detect_conf), enhanced, store)
     result = {
         **result,
         "enhanced": enhanced,
-        "counts": {**result["counts"], "images_enhanced": enhanced["rows"]},
+        "detections": detections,
+        "counts": {
+            **result["counts"],
+            "images_enhanced": enhanced["rows"],
+            "detections": detections["rows"],
+        },
     }
     rows = [{"outcome": name, "count": count} for name, count in sorted(result["counts"].items())]
     create_table_artifact(key="nightly-outcomes", table=rows, description=f"nightly run on {drop}")

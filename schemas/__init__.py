@@ -3,6 +3,7 @@
 Importing this package registers every schema, so any reader knows them all.
 """
 
+from schemas.detections import DETECTIONS
 from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
@@ -13,6 +14,7 @@ from schemas.refs import ArtifactRef
 from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
 
 __all__ = [
+    "DETECTIONS",
     "ENHANCED",
     "MANIFEST",
     "MODEL_REGISTRY",

@@ -27,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import os
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
@@ -209,14 +209,10 @@ class ArtifactStore:
         """The reference to a committed artifact, for a task that finds its output done."""
         return self.manifest(stage, key).ref()
 
-    def read_table(
-        self, ref: ArtifactRef, columns: Sequence[str] | None = None, verify: bool = True
-    ) -> pa.Table:
-        """All rows of a committed artifact, from the files its manifest lists.
-
-        Each file's schema stamp and row count are checked, and with `verify` (the
-        default) its sha256 too, which costs reading every file whole.
-        """
+    def _file_reader(
+        self, ref: ArtifactRef, columns: Sequence[str] | None, verify: bool
+    ) -> tuple[Manifest, SchemaSpec, Callable[[FileEntry], pa.Table]]:
+        """The manifest of `ref`, its spec, and a checked reader of one of its files."""
         manifest = self.manifest(ref)
         source = self.describe(layout.manifest_path(ref.stage, ref.key))
         spec = get_spec(manifest.schema_name)
@@ -240,7 +236,27 @@ class ArtifactStore:
                 )
             return table
 
+        return manifest, spec, read
+
+    def read_table(
+        self, ref: ArtifactRef, columns: Sequence[str] | None = None, verify: bool = True
+    ) -> pa.Table:
+        """All rows of a committed artifact, from the files its manifest lists.
+
+        Each file's schema stamp and row count are checked, and with `verify` (the
+        default) its sha256 too, which costs reading every file whole.
+        """
+        manifest, spec, read = self._file_reader(ref, columns, verify)
         return _concat(_parallel(read, manifest.files), spec, columns)
+
+    def iter_tables(
+        self, ref: ArtifactRef, columns: Sequence[str] | None = None, verify: bool = True
+    ) -> Iterator[pa.Table]:
+        """The artifact's rows file by file (as written, one chunk each), checked like
+        read_table, so a stage over image bytes holds one chunk in memory, not the drop."""
+        manifest, _, read = self._file_reader(ref, columns, verify)
+        for entry in manifest.files:
+            yield read(entry)
 
     def catalog(self, stage: str | None = None) -> pa.Table:
         """One row per committed artifact (its manifest), sorted by stage and key."""

@@ -3,7 +3,8 @@
 The Chang'e-3/4 "Lunar Scene Analysis" export labels six categories; the detector knows
 three. rock and boulder become rock, crater stays crater, artifact stays artifact; rocky
 region and rover path are dropped (areas, not objects), and the model card says so. Images
-become single-channel PNGs, as NavCam images are. The test split is converted like the
+become single-channel PNGs, as NavCam images are, CLAHE-enhanced as the detect stage sees
+them. The test split is converted like the
 others but is for final evaluation only.
 """
 
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import cv2
 
+from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
 
 CATEGORY_MAP = {"crater": "crater", "rock": "rock", "boulder": "rock", "artifact": "artifact"}
@@ -90,7 +92,7 @@ def convert_coco(source: Path, out: Path) -> ConversionReport:
                     f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {image['width']}x{image['height']}"
                 )
             stem = Path(image["file_name"]).stem
-            cv2.imwrite(str(out / "images" / split / f"{stem}.png"), pixels)
+            cv2.imwrite(str(out / "images" / split / f"{stem}.png"), clahe(pixels))
             lines = _yolo_lines(
                 by_image.get(image["id"], []), names, image["width"], image["height"], report, split
             )

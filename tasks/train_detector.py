@@ -16,6 +16,9 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
 
 @dataclass(frozen=True)
 class DetectorTrainConfig:
@@ -27,6 +30,7 @@ class DetectorTrainConfig:
     batch: int = 16
     lr0: float = 0.001
     patience: int = 15
+    nbs: int = 16  # nominal batch: 16 = one optimiser step per batch (64 gives 4x fewer)
     seed: int = 0
     threads: int = 2
     # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
@@ -37,7 +41,8 @@ class DetectorTrainConfig:
     fliplr: float = 0.5
     hsv_v: float = 0.5
     hours: float | None = None  # stop after this much training time (Ultralytics' time=)
-    resume_from: str | None = None  # a last.pt to go on from
+    resume_from: str | None = None  # a last.pt to go on from, schedule and all
+    init_weights: str | None = None  # a .pt to start a new schedule from (our own pre-training)
 
 
 @dataclass(frozen=True)
@@ -99,3 +104,16 @@ def train(
         network_attempts=result["network_attempts"],
         torch_threads=result["torch_threads"],
     )
+
+
+@task(name="train-detector", cache_policy=NO_CACHE)
+def train_task(conf: dict, data_yaml: str, out_dir: str) -> dict:
+    """Prefect task: one training run; returns where its weights and ONNX model are."""
+    result = train(DetectorTrainConfig(**conf), Path(data_yaml), Path(out_dir))
+    return {
+        "weights": str(result.weights),
+        "onnx": str(result.onnx),
+        "metrics": result.metrics,
+        "network_attempts": result.network_attempts,
+        "torch_threads": result.torch_threads,
+    }

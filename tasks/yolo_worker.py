@@ -43,6 +43,18 @@ def _place_font(config_dir: Path) -> None:
         shutil.copyfile(font, target)
 
 
+def _neutral_description(onnx_path: Path) -> None:
+    """Ultralytics writes the data.yaml path into the model's description: drop it, so a
+    shipped model names no folder of the machine that trained it."""
+    import onnx
+
+    model = onnx.load(str(onnx_path))
+    for prop in model.metadata_props:
+        if prop.key == "description":
+            prop.value = "YOLO detector trained by rover-vision (tasks.train_detector)"
+    onnx.save(model, str(onnx_path))
+
+
 def main(request_path: str) -> None:
     request = json.loads(Path(request_path).read_text())
     conf, out = request["conf"], Path(request["out"])
@@ -54,7 +66,7 @@ def main(request_path: str) -> None:
     from ultralytics.utils import torch_utils
 
     torch_utils.NUM_THREADS = conf["threads"]
-    model = YOLO(conf["resume_from"] or conf["model"])
+    model = YOLO(conf["resume_from"] or conf["init_weights"] or conf["model"])
     model.train(
         data=request["data"],
         epochs=conf["epochs"],
@@ -62,6 +74,7 @@ def main(request_path: str) -> None:
         batch=conf["batch"],
         lr0=conf["lr0"],
         patience=conf["patience"],
+        nbs=conf["nbs"],
         seed=conf["seed"],
         deterministic=True,
         device="cpu",
@@ -83,7 +96,8 @@ def main(request_path: str) -> None:
     )
     weights = out / "run" / "weights" / "best.pt"
     best = YOLO(str(weights))
-    onnx = Path(best.export(format="onnx", imgsz=conf["imgsz"], simplify=True))
+    onnx = Path(best.export(format="onnx", imgsz=conf["imgsz"], simplify=True, dynamic=True))
+    _neutral_description(onnx)
     metrics = {
         k: float(v)
         for k, v in best.val(

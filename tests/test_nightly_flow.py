@@ -11,7 +11,12 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from rovervision.synth.generate import SynthOptions, generate
+from schemas import ArtifactRef
 from storage import open_store, read_quarantine
+
+
+def _ref(data: dict) -> ArtifactRef:
+    return ArtifactRef.from_dict(data)
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +45,12 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
     store = tmp_path / "store"
     first = nightly(drop=str(small_drop), store=str(store))
     assert first["counts"]["images_enhanced"] == 4 and first["enhanced"]["stage"] == "enhance"
+    assert first["detections"]["stage"] == "detect"
+    assert first["counts"]["detections"] == first["detections"]["rows"]
+    detections = open_store(str(store)).read_table(_ref(first["detections"]))
+    assert set(detections.column("pair_id").to_pylist()) <= {
+        r["pair_id"] for r in open_store(str(store)).read_table(_ref(first["pairs"])).to_pylist()
+    }
     assert (
         first["counts"]["products_new"] == 4
         and first["counts"]["pairs"] == 2
@@ -70,3 +81,12 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     assert read_quarantine(open_store(str(store))).num_rows >= 1
     missing = CliRunner().invoke(app, ["nightly", str(tmp_path / "nowhere"), "--store", str(store)])
     assert missing.exit_code == 1 and "nightly run failed" in missing.output
+
+
+def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
+    result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
+    assert result.exit_code == 0, result.output
+    assert "pairs" in result.output and "detections:" in result.output
+    assert (tmp_path / "demo" / "drop" / "preview.png").is_file()
+    again = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
+    assert again.exit_code == 0 and "drop already ingested" in again.output

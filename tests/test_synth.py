@@ -223,6 +223,8 @@ def test_objects_cut_by_the_frame_edge_are_truncated(drop):
         if r["left_visible_px"] > 50
         and 5 < r["left_x0"]
         and r["left_x1"] < 314
+        and 5 < r["left_y0"]
+        and r["left_y1"] < 314
         and r["class"] == "rock"
     ]
     assert at_edge and inside

@@ -1,37 +1,58 @@
-"""A tiny detector training run completes offline, on both cores, and exports an ONNX model
-carrying its classes and input size. (Slow: one real Ultralytics epoch.)"""
+"""A tiny detector training flow completes offline, on both cores, exports an ONNX model
+carrying its classes and input size that the onnxruntime detector runs in batches, and
+scores it on held-out sites. (Slow: one real Ultralytics epoch.)"""
 
 from __future__ import annotations
 
 import ast
+import json
 
+import cv2
 import pytest
+from prefect.testing.utilities import prefect_test_harness
 
+from rovervision.detect import Detector
 from rovervision.synth.generate import SynthOptions, generate
-from tasks.train_detector import DetectorTrainConfig, train
+from tasks.train_detector import DetectorTrainConfig
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 onnx = pytest.importorskip("onnx")
 
 
 @pytest.mark.slow
-def test_tiny_training_run_offline(tmp_path):
+def test_tiny_training_flow_offline(tmp_path, monkeypatch):
+    from dataclasses import asdict
+
+    from flows.train_detector import train_detector
+
     generate(
         tmp_path / "drop",
         SynthOptions(
-            sites=2, frames=1, seed=3, size=(128, 128), val_fraction=0.5, test_fraction=0.0
+            sites=3, frames=1, seed=3, size=(128, 128), val_fraction=0.34, test_fraction=0.34
         ),
     )
     data = tmp_path / "drop" / "yolo" / "data.yaml"
     conf = DetectorTrainConfig(imgsz=64, epochs=1, batch=2, threads=2)
-    result = train(conf, data, tmp_path / "run", deny_network=True)
-    assert result.network_attempts == []
-    assert result.torch_threads == 2  # Ultralytics alone would have used one
-    assert result.weights.is_file() and result.onnx.is_file()
-    model = onnx.load(str(result.onnx))
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    with prefect_test_harness(server_startup_timeout=90):
+        result = train_detector(
+            data=str(data),
+            out=str(tmp_path / "run"),
+            conf=asdict(conf),
+            eval_synth=str(tmp_path / "drop"),
+        )
+    assert result["network_attempts"] == []
+    assert result["torch_threads"] == 2  # Ultralytics alone would have used one
+    model = onnx.load(result["onnx"])
     metadata = {p.key: p.value for p in model.metadata_props}
     assert ast.literal_eval(metadata["names"]) == {0: "crater", 1: "rock", 2: "artifact"}
     assert ast.literal_eval(metadata["imgsz"]) == [64, 64]
-    assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result.metrics)
+    assert str(tmp_path) not in metadata["description"]  # names no folder of this machine
+    assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result["metrics"])
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
+    frame = cv2.imread(str(next((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))), 0)
+    assert len(Detector(result["onnx"]).detect([frame, frame])) == 2  # a batch of two
+    scores = json.loads((tmp_path / "run" / "eval.json").read_text())["synthetic_test_sites"]
+    assert {"map50", "map50_95", "precision", "recall", "per_class"} <= set(scores)
+    assert set(scores["per_class"]) == {"crater", "rock", "artifact"}

@@ -109,7 +109,10 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 _SPHERES = {k: _icosphere(k) for k in (1, 2, 3)}
-GRAVEL_PER_M2 = 12.0  # 1.5-5 cm stones: texture, not objects (instance 0)
+# 1.5-5 cm stones near the start of the traverse. They are rocks like the others, with an
+# instance each: a 4 cm stone 1.5 m away is 37 px across, as big in the image as a labelled
+# rock, and the detection set labels by apparent size (synth.yolo), as a person would.
+GRAVEL_PER_M2 = 12.0
 GRAVEL_HALF_M = 8.0
 
 
@@ -283,7 +286,9 @@ def place_objects(
         size = rng.uniform(0.015, 0.05)
         local, f = rock_mesh(rng, size)
         v = local @ _rotation_z(rng.uniform(0, 2 * np.pi)).T + np.array([x, y, ground])
-        add(v, f, 0, STONE, float(rng.uniform(0.12, 0.22)))
+        add(v, f, next_id, STONE, float(rng.uniform(0.12, 0.22)))
+        objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
+        next_id += 1
     if lander:  # in view of the first stop, off the path
         start = path[0]
         for _ in range(50):

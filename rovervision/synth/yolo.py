@@ -1,7 +1,7 @@
 """The truth of a synthetic drop as a YOLO detection dataset, split by site.
 
 DIR/yolo/data.yaml               classes and split folders (relative: the folder moves)
-DIR/yolo/images/<split>/<product>.png
+DIR/yolo/images/<split>/<product>.png   CLAHE-enhanced, as the detect stage sees them
 DIR/yolo/labels/<split>/<product>.txt   one "class cx cy w h" line per object, normalized
 """
 
@@ -11,11 +11,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
+
+from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
 from rovervision.synth.truth import VisibleObject
 
+# The labelling policy. The detector sees a frame shrunk to its 480 px input, where a box
+# under 7.5 px (16 px of a 1024 px frame) is about the smallest thing a stride-8 head can
+# learn, and about what a person labelling the frame still marks (the Chang'e labels go as
+# small). Smaller objects stay in the truth tables, not in the detection set.
+DETECTOR_INPUT_PX = 480
+MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
-MIN_BOX_PX = 4
 MAX_OCCLUSION = 0.85
 
 
@@ -30,10 +39,11 @@ class YoloExample:
     size: tuple[int, int]
 
 
-def keep_for_training(seen: VisibleObject) -> bool:
-    """Objects a detector should be asked to find: big enough and not mostly hidden."""
+def keep_for_training(seen: VisibleObject, image_size: tuple[int, int]) -> bool:
+    """Objects a detector should be asked to find: big enough at its input, not mostly hidden."""
     x0, y0, x1, y1 = seen.box
-    big = seen.visible_px >= MIN_VISIBLE_PX and min(x1 - x0 + 1, y1 - y0 + 1) >= MIN_BOX_PX
+    min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
+    big = seen.visible_px >= MIN_VISIBLE_PX and min(x1 - x0 + 1, y1 - y0 + 1) >= min_box
     return big and seen.occlusion <= MAX_OCCLUSION
 
 
@@ -52,7 +62,9 @@ def write_yolo(root: Path, examples: Sequence[YoloExample]) -> list[Path]:
     base = root / "yolo"
     files = []
     for example in examples:
-        for kind, data in (("images", example.png), ("labels", label_lines(example).encode())):
+        image = cv2.imdecode(np.frombuffer(example.png, np.uint8), cv2.IMREAD_UNCHANGED)
+        enhanced = cv2.imencode(".png", clahe(image))[1].tobytes()
+        for kind, data in (("images", enhanced), ("labels", label_lines(example).encode())):
             suffix = ".png" if kind == "images" else ".txt"
             path = base / kind / example.split / f"{example.product}{suffix}"
             path.parent.mkdir(parents=True, exist_ok=True)

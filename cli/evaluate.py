@@ -1,0 +1,89 @@
+"""`rover-vision eval-detector`: score a detector model on labelled real or synthetic images."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console()
+
+
+def _cell(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.3f}"
+
+
+def print_scores(scores: dict, title: str) -> None:
+    table = Table(title=title)
+    for column in ("class", "boxes", "mAP50", "mAP50-95", "precision", "recall"):
+        table.add_column(column, justify="left" if column == "class" else "right")
+    for name, four in scores["per_class"].items():
+        table.add_row(
+            name,
+            str(scores["n_truth"][name]),
+            *(_cell(four[k]) for k in ("map50", "map50_95", "precision", "recall")),
+        )
+    table.add_row(
+        "all",
+        str(sum(scores["n_truth"].values())),
+        *(_cell(scores[k]) for k in ("map50", "map50_95", "precision", "recall")),
+    )
+    console.print(table)
+    console.print(
+        f"precision and recall at score >= {scores['score_threshold']}; "
+        f"model sha256 {scores['model_sha256'][:16]}..."
+    )
+
+
+def eval_detector(
+    json_out: Annotated[Path, typer.Option("--json", help="Where to write the scores (JSON).")],
+    model: Annotated[
+        Path | None, typer.Option(help="The detector ONNX model (default: the shipped one).")
+    ] = None,
+    coco: Annotated[
+        Path | None,
+        typer.Option(help="A COCO split folder (_annotations.coco.json beside its images)."),
+    ] = None,
+    synth: Annotated[
+        Path | None, typer.Option(help="A `rover-vision synth` output folder (its held-out sites).")
+    ] = None,
+    split: Annotated[str, typer.Option(help="Which split of --synth to score.")] = "test",
+    overlay: Annotated[
+        Path | None, typer.Option(help="Write each image with true and predicted boxes here.")
+    ] = None,
+    score_threshold: Annotated[
+        float, typer.Option(help="Operating threshold for precision, recall and overlays.")
+    ] = 0.25,
+    threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 2,
+) -> None:
+    """Score a detector: mAP50, mAP50-95, precision and recall, overall and per class."""
+    from rovervision.shipped import DETECTOR, shipped_model
+    from tasks.eval_detector import coco_images, evaluate_model, json_safe, synth_images
+
+    if (coco is None) == (synth is None):
+        console.print("[red]error:[/red] give exactly one of --coco DIR and --synth DIR")
+        raise typer.Exit(2)
+    try:
+        model_path = model or shipped_model(DETECTOR)
+        images = coco_images(coco) if coco else synth_images(synth, split)
+        with console.status(f"detecting in {len(images)} images"):
+            scores = evaluate_model(
+                model_path,
+                images,
+                score_threshold=score_threshold,
+                threads=threads,
+                overlay=overlay,
+            )
+    except (FileNotFoundError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    scores = {**scores, "model": model_path.name, "data": str(coco or synth), "split": split}
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(json_safe(scores), indent=2, allow_nan=False) + "\n")
+    print_scores(scores, f"{model_path.name} on {coco or synth}")
+    console.print(f"scores: {json_out}" + (f"  overlays: {overlay}" if overlay else ""))

@@ -1,0 +1,70 @@
+"""The detect stage on an ingested, enhanced synthetic drop, on a local store and on S3."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rovervision.detect import Detector, DetectorConfig, file_sha256
+from rovervision.synth.generate import SynthOptions, generate
+from tasks import detect, enhance, ingest
+
+
+@pytest.fixture(scope="module")
+def drop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("detect-drop")
+    generate(root, SynthOptions(sites=1, frames=3, seed=5, size=(256, 256)))
+    return root
+
+
+@pytest.fixture()
+def enhanced(drop, store):
+    result = ingest.run(ingest.IngestConfig(), str(drop), store)
+    return enhance.run(enhance.EnhanceConfig(chunk_pairs=2), result.pairs, store)
+
+
+def test_detections_are_the_detectors_on_each_pair(store, enhanced):
+    conf = detect.DetectConfig(score_threshold=0.05, chunk_pairs=2, threads=1)
+    ref = detect.run(conf, enhanced, store)
+    rows = store.read_table(ref).to_pylist()
+    assert ref.stage == "detect" and ref.rows == len(rows) > 0
+    sha = file_sha256(conf.model)
+    assert {r["model_sha256"] for r in rows} == {sha}
+    images = store.read_table(enhanced).to_pylist()
+    detector = Detector(conf.model, DetectorConfig(score_threshold=0.05))
+    first = [r for r in images if r["pair_id"] == images[0]["pair_id"]]
+    pair = sorted(first, key=lambda r: r["side"])
+    decoded = [cv2.imdecode(np.frombuffer(r["png"], np.uint8), cv2.IMREAD_UNCHANGED) for r in pair]
+    expected = detector.detect(decoded)
+    for image, found in zip(pair, expected, strict=True):
+        stored = sorted(
+            (r for r in rows if r["product_id"] == image["product_id"]),
+            key=lambda r: r["detection"],
+        )
+        assert [r["class"] for r in stored] == [d.cls for d in found]
+        np.testing.assert_allclose(
+            [[r["x0"], r["y0"], r["x1"], r["y1"]] for r in stored],
+            [d.box for d in found],
+            atol=1e-3,
+        )
+        assert {r["side"] for r in stored} <= {image["side"]}
+    manifest = store.manifest(ref)
+    assert sha in manifest.params and manifest.inputs == (enhanced.key,)
+    assert detect.run(conf, enhanced, store) == ref  # done before: nothing recomputed
+
+
+def test_the_key_follows_the_model_and_thresholds_not_the_threads(store, enhanced, tmp_path):
+    conf = detect.DetectConfig(score_threshold=0.3)
+    key = detect.detect_key(conf, enhanced)
+    assert detect.detect_key(replace(conf, threads=1), enhanced) == key
+    assert detect.detect_key(replace(conf, score_threshold=0.4), enhanced) != key
+    copy = tmp_path / "same-model.onnx"
+    copy.write_bytes(Path(conf.model).read_bytes())
+    assert detect.detect_key(replace(conf, model=str(copy)), enhanced) == key  # bytes, not path
+    other = tmp_path / "other.onnx"
+    other.write_bytes(Path(conf.model).read_bytes() + b"\0")
+    assert detect.detect_key(replace(conf, model=str(other)), enhanced) != key

@@ -1,0 +1,110 @@
+"""`rover-vision eval-detector` on a synthetic drop's held-out sites and on a COCO split."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.synth.generate import SynthOptions, generate
+from tasks.eval_detector import coco_images, synth_images
+
+KEYS = {"map50", "map50_95", "precision", "recall"}
+
+
+@pytest.fixture(scope="module")
+def drop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval-drop")
+    generate(
+        root,
+        SynthOptions(
+            sites=2, frames=2, seed=21, size=(320, 320), val_fraction=0.0, test_fraction=0.5
+        ),
+    )
+    return root
+
+
+def test_synthetic_test_sites_are_scored_with_overlays(drop, tmp_path):
+    out = tmp_path / "scores.json"
+    result = CliRunner().invoke(
+        app,
+        [
+            "eval-detector",
+            "--synth",
+            str(drop),
+            "--json",
+            str(out),
+            "--overlay",
+            str(tmp_path / "ov"),
+            "--threads",
+            "1",
+        ],
+        terminal_width=120,
+    )
+    assert result.exit_code == 0, result.output
+    scores = json.loads(out.read_text())
+    assert KEYS <= set(scores) and set(scores["per_class"]) == {"crater", "rock", "artifact"}
+    assert all(KEYS == set(v) for v in scores["per_class"].values())
+    images = synth_images(drop)
+    assert scores["n_images"] == len(images) == 4  # one test site, two pairs, both cameras
+    assert sum(scores["n_truth"].values()) == sum(len(i.truth) for i in images) > 0
+    assert len(list((tmp_path / "ov").glob("*.png"))) == 4
+    assert "mAP50" in result.output and len(scores["model_sha256"]) == 64
+
+
+def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
+    split = tmp_path / "test"
+    split.mkdir()
+    images = synth_images(drop)[:2]
+    categories = [
+        {"id": 1, "name": "artifact"},
+        {"id": 2, "name": "boulder"},
+        {"id": 3, "name": "crater"},
+        {"id": 4, "name": "rock"},
+        {"id": 5, "name": "rocky region"},
+    ]
+    coco = {"categories": categories, "images": [], "annotations": []}
+    for k, image in enumerate(images):
+        name = f"{k}.jpg"
+        cv2.imwrite(
+            str(split / name), cv2.cvtColor(cv2.imread(str(image.path), 0), cv2.COLOR_GRAY2BGR)
+        )
+        coco["images"].append({"id": k, "file_name": name, "width": 320, "height": 320})
+        coco["annotations"].append(
+            {"id": 10 * k, "image_id": k, "category_id": 2, "bbox": [10, 10, 30, 30]}
+        )
+        coco["annotations"].append(
+            {"id": 10 * k + 1, "image_id": k, "category_id": 5, "bbox": [0, 0, 300, 300]}
+        )
+    (split / "_annotations.coco.json").write_text(json.dumps(coco))
+    loaded = coco_images(split)
+    assert [[t.cls for t in i.truth] for i in loaded] == [["rock"], ["rock"]]
+    out = tmp_path / "coco.json"
+    result = CliRunner().invoke(app, ["eval-detector", "--coco", str(split), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    scores = json.loads(out.read_text())
+    assert scores["n_truth"] == {"crater": 0, "rock": 2, "artifact": 0}
+    assert scores["per_class"]["crater"]["map50"] is None  # no true craters: null, not NaN
+
+
+def test_bad_input_is_named(drop, tmp_path):
+    runner = CliRunner()
+    both = runner.invoke(
+        app, ["eval-detector", "--synth", str(drop), "--coco", str(drop), "--json", "x"]
+    )
+    assert both.exit_code == 2 and "exactly one" in both.output
+    missing = runner.invoke(app, ["eval-detector", "--coco", str(tmp_path), "--json", "x"])
+    assert missing.exit_code == 2 and "_annotations.coco.json" in missing.output
+    broken = tmp_path / "broken"
+    shutil.copytree(drop / "yolo", broken / "yolo")
+    shutil.copytree(drop / "nav", broken / "nav")
+    label = next((broken / "yolo" / "labels" / "test").glob("*.txt"))
+    label.write_text("rock 0.5 0.5 0.1\n")
+    bad = runner.invoke(
+        app, ["eval-detector", "--synth", str(broken), "--json", "x"], terminal_width=200
+    )
+    assert bad.exit_code == 2 and f"{label.name}:1" in bad.output
