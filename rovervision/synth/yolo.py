@@ -19,9 +19,10 @@ from rovervision.synth.objects import CLASSES
 from rovervision.synth.truth import VisibleObject
 
 # The labelling policy. The detector sees a frame shrunk to its 480 px input, where a box
-# under 7.5 px (16 px of a 1024 px frame) is about the smallest thing a stride-8 head can
-# learn, and about what a person labelling the frame still marks (the Chang'e labels go as
-# small). Smaller objects stay in the truth tables, not in the detection set.
+# under 7.5 px across (the square root of its area; 16 px of a 1024 px frame) is about the
+# smallest thing a stride-8 head can learn, and about what a person labelling the frame still
+# marks (the Chang'e labels go as small). Rocks seen at a grazing angle are flat, so the short
+# side may be half that. Smaller objects stay in the truth tables, not in the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
@@ -43,7 +44,9 @@ def keep_for_training(seen: VisibleObject, image_size: tuple[int, int]) -> bool:
     """Objects a detector should be asked to find: big enough at its input, not mostly hidden."""
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
-    big = seen.visible_px >= MIN_VISIBLE_PX and min(x1 - x0 + 1, y1 - y0 + 1) >= min_box
+    width, height = x1 - x0 + 1, y1 - y0 + 1
+    big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_box / 2
+    big = big and seen.visible_px >= MIN_VISIBLE_PX
     return big and seen.occlusion <= MAX_OCCLUSION
 
 
