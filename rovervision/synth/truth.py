@@ -7,6 +7,7 @@ craters it is the projected disc inside the rim (their bowls are part of the ter
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import cv2
@@ -17,6 +18,9 @@ from rovervision.camera import CameraModel
 from rovervision.synth.objects import CRATER, SiteObject
 from rovervision.synth.render import SiteScene, ViewTruth
 
+# Each object's own ray-casting scene is kept for the next views of it, but only so many:
+# thousands of live Embree scenes (a site's gravel) crashed Open3D.
+MAX_CACHED_SCENES = 256
 MAX_SILHOUETTE_RAYS = 250_000  # larger silhouettes are sampled on a coarser pixel lattice
 
 
@@ -56,10 +60,10 @@ def visible_stats(view: ViewTruth) -> dict[int, tuple[tuple[int, int, int, int],
 
 @dataclass
 class SilhouetteCaster:
-    """Whole silhouettes of objects, with a small ray-casting scene per object, built once."""
+    """Whole silhouettes of objects, each cast against a small scene of that object alone."""
 
     scene: SiteScene
-    _scenes: dict[int, o3d.t.geometry.RaycastingScene] = field(default_factory=dict)
+    _scenes: OrderedDict[int, o3d.t.geometry.RaycastingScene] = field(default_factory=OrderedDict)
     _triangles: dict[int, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -72,7 +76,9 @@ class SilhouetteCaster:
                 self._triangles[int(inst)] = order[bounds[k] : bounds[k + 1]]
 
     def _object_scene(self, instance: int) -> o3d.t.geometry.RaycastingScene:
-        if instance not in self._scenes:
+        if instance in self._scenes:
+            self._scenes.move_to_end(instance)
+        else:
             objects = self.scene.objects
             triangles = objects.triangles[self._triangles[instance]]
             used, local = np.unique(triangles, return_inverse=True)
@@ -82,6 +88,8 @@ class SilhouetteCaster:
                 o3d.core.Tensor(local.reshape(-1, 3).astype(np.uint32)),
             )
             self._scenes[instance] = scene
+            if len(self._scenes) > MAX_CACHED_SCENES:
+                self._scenes.popitem(last=False)
         return self._scenes[instance]
 
     def _window(self, camera: CameraModel, points: np.ndarray) -> tuple[np.ndarray, int] | None:

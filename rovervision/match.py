@@ -1,0 +1,208 @@
+"""Stage 4's science: SIFT keypoints inside the detected boxes, matched left to right.
+
+SIFT runs on a crop of each box (with a margin), not on a masked whole frame: a mask gives
+the same keypoints but still builds the whole image pyramid (159 ms against 35 ms here).
+Descriptors are brute-force matched both ways (a match stands only if each keypoint is the
+other's best), then checked against the camera models: the two rays must nearly meet
+(their miss distance, seen from the left camera, under `max_epipolar_px`) in front of both
+cameras within the range bracket. A left box is paired with the right box that holds most
+of its surviving matches, each right box once. Objects left with fewer than `min_matches`
+are dropped and counted by reason, as VICAR's marsxyz prints its rejection table.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from rovervision.camera import CameraModel, StereoRig, triangulate
+from rovervision.detect import Detection
+
+# why an object was dropped
+NO_KEYPOINTS = "no_keypoints"  # SIFT found too few keypoints in the left box
+OUTSIDE_OVERLAP = "outside_overlap"  # the box cannot be seen by the right camera
+NO_RIGHT_BOX = "no_right_box"  # no right detection where the box can appear
+FEW_MATCHES = "few_matches"  # fewer than min_matches survived the checks
+REASONS = (NO_KEYPOINTS, OUTSIDE_OVERLAP, NO_RIGHT_BOX, FEW_MATCHES)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Crop margin, the geometric check and the minimum support of an object."""
+
+    margin_px: int = 8
+    max_epipolar_px: float = 1.5
+    min_range_m: float = 0.3
+    max_range_m: float = 200.0
+    min_matches: int = 4
+    max_keypoints: int = 400  # per box: a big crater need not yield thousands
+
+
+@dataclass(frozen=True)
+class MatchedObject:
+    """One object seen in both images: its boxes and its matched keypoints (pixels)."""
+
+    left: int  # index into the left detections
+    right: int  # index into the right detections
+    px_left: np.ndarray  # (N, 2) x, y in the left image
+    px_right: np.ndarray  # (N, 2) in the right image
+
+
+@dataclass(frozen=True)
+class PairMatches:
+    """The objects of a pair that were matched, and how many were dropped, by reason."""
+
+    objects: list[MatchedObject]
+    rejected: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Keypoints:
+    xy: np.ndarray  # (N, 2)
+    descriptors: np.ndarray  # (N, 128) float32
+
+
+def _crop(image: np.ndarray, box: tuple[float, ...], margin: int) -> tuple[int, int, np.ndarray]:
+    height, width = image.shape[:2]
+    x0 = max(0, int(np.floor(box[0])) - margin)
+    y0 = max(0, int(np.floor(box[1])) - margin)
+    x1 = min(width, int(np.ceil(box[2])) + margin)
+    y1 = min(height, int(np.ceil(box[3])) + margin)
+    return x0, y0, image[y0:y1, x0:x1]
+
+
+def box_keypoints(
+    sift: cv2.SIFT, image: np.ndarray, box: tuple[float, ...], conf: MatchConfig
+) -> _Keypoints:
+    """SIFT keypoints of the crop around `box`, in full-image pixels (JPL: pixel centres)."""
+    x0, y0, crop = _crop(image, box, conf.margin_px)
+    if crop.shape[0] < 8 or crop.shape[1] < 8:
+        return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    keypoints, descriptors = sift.detectAndCompute(crop, None)
+    if descriptors is None or not keypoints:
+        return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    xy = np.array([k.pt for k in keypoints], np.float64) + (x0, y0)
+    if len(xy) > conf.max_keypoints:
+        strongest = np.argsort([-k.response for k in keypoints], kind="stable")
+        keep = strongest[: conf.max_keypoints]
+        xy, descriptors = xy[keep], descriptors[keep]
+    return _Keypoints(xy, descriptors)
+
+
+def _reach(left: CameraModel, right: CameraModel, box, conf: MatchConfig) -> np.ndarray | None:
+    """The right-image rectangle (x0, y0, x1, y1) where the left box can appear, or None."""
+    x0, y0, x1, y1 = box
+    corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1], [(x0 + x1) / 2, (y0 + y1) / 2]])
+    origins, directions = left.unproject(corners)
+    ranges = np.array([conf.min_range_m, conf.max_range_m])
+    points = (origins[:, None, :] + ranges[None, :, None] * directions[:, None, :]).reshape(-1, 3)
+    projected = right.project(points)
+    projected = projected[np.all(np.isfinite(projected), axis=1)]
+    if projected.size == 0:
+        return None
+    lo, hi = projected.min(axis=0), projected.max(axis=0)
+    width, height = right.image_size
+    if hi[0] < -0.5 or hi[1] < -0.5 or lo[0] > width - 0.5 or lo[1] > height - 0.5:
+        return None
+    return np.array([lo[0], lo[1], hi[0], hi[1]])
+
+
+def _overlaps(region: np.ndarray, box: tuple[float, ...], slack: float) -> bool:
+    return not (
+        box[2] < region[0] - slack
+        or box[0] > region[2] + slack
+        or box[3] < region[1] - slack
+        or box[1] > region[3] + slack
+    )
+
+
+def _mutual(left: _Keypoints, right: _Keypoints) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of mutual-best descriptor pairs (each is the other's nearest)."""
+    if len(left.xy) == 0 or len(right.xy) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    matcher = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+    found = matcher.match(left.descriptors, right.descriptors)
+    return np.array([m.queryIdx for m in found], int), np.array([m.trainIdx for m in found], int)
+
+
+def geometric_inliers(
+    rig: StereoRig, px_left: np.ndarray, px_right: np.ndarray, conf: MatchConfig
+) -> np.ndarray:
+    """Which matches the camera models accept: rays meeting in front, within the bracket,
+    with a miss distance under `max_epipolar_px` as seen from the left camera."""
+    if len(px_left) == 0:
+        return np.zeros(0, bool)
+    points, miss = triangulate(rig.left, rig.right, px_left, px_right)
+    ranges = np.linalg.norm(points - rig.left.center, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        miss_px = miss / ranges * rig.left.hs
+        return (
+            np.isfinite(ranges)
+            & (ranges >= conf.min_range_m)
+            & (ranges <= conf.max_range_m)
+            & (miss_px <= conf.max_epipolar_px)
+        )
+
+
+def match_objects(
+    left_image: np.ndarray,
+    right_image: np.ndarray,
+    left_boxes: Sequence[Detection],
+    right_boxes: Sequence[Detection],
+    rig: StereoRig,
+    conf: MatchConfig | None = None,
+) -> PairMatches:
+    """The detected objects of a pair matched left to right, with their keypoint matches."""
+    conf = conf or MatchConfig()
+    sift = cv2.SIFT_create()
+    right_points = [box_keypoints(sift, right_image, d.box, conf) for d in right_boxes]
+    rejected: Counter[str] = Counter()
+    candidates = []  # (support, left index, right index, px_left, px_right)
+    for i, detection in enumerate(left_boxes):
+        region = _reach(rig.left, rig.right, detection.box, conf)
+        if region is None:
+            rejected[OUTSIDE_OVERLAP] += 1
+            continue
+        mine = box_keypoints(sift, left_image, detection.box, conf)
+        if len(mine.xy) < conf.min_matches:
+            rejected[NO_KEYPOINTS] += 1
+            continue
+        near = [
+            j
+            for j, d in enumerate(right_boxes)
+            if len(right_points[j].xy) and _overlaps(region, d.box, conf.margin_px)
+        ]
+        if not near:
+            rejected[NO_RIGHT_BOX] += 1
+            continue
+        pool = _Keypoints(
+            np.concatenate([right_points[j].xy for j in near]),
+            np.concatenate([right_points[j].descriptors for j in near]),
+        )
+        owner = np.concatenate([np.full(len(right_points[j].xy), j) for j in near])
+        li, ri = _mutual(mine, pool)
+        good = geometric_inliers(rig, mine.xy[li], pool.xy[ri], conf)
+        li, ri = li[good], ri[good]
+        if len(li) < conf.min_matches:
+            rejected[FEW_MATCHES] += 1
+            continue
+        votes = Counter(owner[ri].tolist())
+        for j, support in votes.most_common():
+            chosen = owner[ri] == j
+            candidates.append((support, i, j, mine.xy[li[chosen]], pool.xy[ri[chosen]]))
+    objects, used_left, used_right = [], set(), set()
+    for support, i, j, px_left, px_right in sorted(candidates, key=lambda c: (-c[0], c[1], c[2])):
+        if i in used_left or j in used_right:
+            continue
+        if support < conf.min_matches:
+            continue
+        used_left.add(i)
+        used_right.add(j)
+        objects.append(MatchedObject(i, j, px_left, px_right))
+    rejected[FEW_MATCHES] += len({c[1] for c in candidates} - used_left)  # lost its right box
+    objects.sort(key=lambda o: o.left)
+    return PairMatches(objects, {reason: rejected.get(reason, 0) for reason in REASONS})

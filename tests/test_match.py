@@ -1,0 +1,120 @@
+"""SIFT in boxes, matched both ways and checked by the camera models, then per-object
+distances, on a synthetic pair whose truth gives the boxes and the distances."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from rovervision.camera import StereoRig, read_model
+from rovervision.detect import Detection
+from rovervision.distances import CahvLeastSquares, object_distances
+from rovervision.enhance import clahe
+from rovervision.match import REASONS, MatchConfig, box_keypoints, geometric_inliers, match_objects
+from rovervision.synth.generate import SynthOptions, generate
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """Left and right CLAHE frames, the rig, and truth boxes of objects seen by both cameras."""
+    root = tmp_path_factory.mktemp("match")
+    generate(root, SynthOptions(sites=1, frames=1, seed=4))
+    rig = StereoRig(
+        read_model(root / "truth" / "rig" / "left.cahv", units="m"),
+        read_model(root / "truth" / "rig" / "right.cahv", units="m"),
+    )
+    frames = {p.stem: p for p in (root / "nav" / "data").rglob("*.png")}
+    rows = [
+        o
+        for o in pq.read_table(root / "truth" / "objects.parquet").to_pylist()
+        if (o["left_visible_px"] or 0) > 200 and (o["right_visible_px"] or 0) > 200
+    ]
+    images = [
+        clahe(cv2.imread(str(frames[rows[0][f"{side}_product"]]), cv2.IMREAD_UNCHANGED))
+        for side in ("left", "right")
+    ]
+
+    def boxes(side):
+        return [
+            Detection(
+                o["class"],
+                0.9,
+                o[f"{side}_x0"],
+                o[f"{side}_y0"],
+                o[f"{side}_x1"] + 1,
+                o[f"{side}_y1"] + 1,
+            )
+            for o in rows
+        ]
+
+    return images, rig, boxes("left"), boxes("right"), rows
+
+
+def test_keypoints_come_from_the_box_in_full_image_pixels(pair):
+    (left, _), _, boxes, _, _ = pair
+    sift = cv2.SIFT_create()
+    conf = MatchConfig(margin_px=8)
+    box = max(boxes, key=lambda d: (d.x1 - d.x0) * (d.y1 - d.y0))
+    found = box_keypoints(sift, left, box.box, conf)
+    assert len(found.xy) > 4 and found.descriptors.shape == (len(found.xy), 128)
+    assert (found.xy[:, 0] >= box.x0 - 8).all() and (found.xy[:, 0] <= box.x1 + 8).all()
+    assert (found.xy[:, 1] >= box.y0 - 8).all() and (found.xy[:, 1] <= box.y1 + 8).all()
+    whole, _ = sift.detectAndCompute(left, None)  # the same keypoints as SIFT on the frame
+    whole_xy = np.array([k.pt for k in whole])
+    inner = found.xy[
+        (found.xy[:, 0] > box.x0 + 4)
+        & (found.xy[:, 0] < box.x1 - 4)
+        & (found.xy[:, 1] > box.y0 + 4)
+        & (found.xy[:, 1] < box.y1 - 4)
+    ]
+    nearest = np.min(np.linalg.norm(inner[:, None] - whole_xy[None], axis=2), axis=1)
+    assert np.median(nearest) < 0.5
+
+
+def test_objects_pair_with_their_own_right_box_and_truthful_distances(pair):
+    (left, right), rig, left_boxes, right_boxes, rows = pair
+    result = match_objects(left, right, left_boxes, right_boxes, rig)
+    assert set(result.rejected) == set(REASONS)
+    assert len(result.objects) + sum(result.rejected.values()) == len(left_boxes)
+    assert len(result.objects) >= 0.6 * len(left_boxes)
+    assert all(o.left == o.right for o in result.objects)  # truth boxes share an order
+    assert all(len(o.px_left) >= 4 for o in result.objects)
+    found = object_distances(result.objects, left_boxes, right_boxes, rig, CahvLeastSquares(rig))
+    errors = [
+        abs(d.range_m - rows[d.left]["left_median_range_m"]) / rows[d.left]["left_median_range_m"]
+        for d in found
+        if 1.0 <= rows[d.left]["left_median_range_m"] <= 10.0
+    ]
+    assert len(errors) >= 5 and np.median(errors) < 0.02
+    for d in found:
+        assert d.range_q25_m <= d.range_m <= d.range_q75_m and d.method == "cahv"
+        assert d.miss_m < 0.01 and d.n_keypoints >= 4
+        assert np.hypot(np.hypot(d.x_m, d.y_m), d.z_m) == pytest.approx(d.range_m, rel=0.2)
+
+
+def test_the_geometric_check_refuses_what_the_rig_cannot_see(pair):
+    (left, right), rig, left_boxes, right_boxes, _ = pair
+    point = np.array([[5.0, 0.3, 0.4]])  # 5 m ahead in the rig frame
+    px_left, px_right = rig.left.project(point), rig.right.project(point)
+    conf = MatchConfig()
+    assert geometric_inliers(rig, px_left, px_right, conf).tolist() == [True]
+    assert geometric_inliers(rig, px_left, px_right + [0, 6], conf).tolist() == [
+        False
+    ]  # off the epipolar line
+    behind = np.array([[px_left[0, 0] + 50, px_right[0, 1]]])  # rays diverge: meet behind
+    assert geometric_inliers(rig, px_left, behind, conf).tolist() == [False]
+    swapped = match_objects(left, right, left_boxes[:5], right_boxes[5:10], rig)
+    assert sum(swapped.rejected.values()) + len(swapped.objects) == 5
+    assert len(swapped.objects) <= 1  # other objects' boxes hold no consistent matches
+
+
+def test_a_box_the_right_camera_cannot_see_is_counted_outside_the_overlap(pair):
+    (left, right), rig, left_boxes, right_boxes, _ = pair
+    conf = MatchConfig(
+        max_range_m=1.0
+    )  # near objects only: the far left edge leaves the right frame
+    edge = Detection("rock", 0.9, 0.0, 500.0, 20.0, 520.0)
+    result = match_objects(left, right, [edge], right_boxes, rig, conf)
+    assert result.rejected["outside_overlap"] == 1 and not result.objects
