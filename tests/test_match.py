@@ -111,7 +111,7 @@ def test_the_geometric_check_refuses_what_the_rig_cannot_see(pair):
 
 
 def test_a_box_the_right_camera_cannot_see_is_counted_outside_the_overlap(pair):
-    (left, right), rig, left_boxes, right_boxes, _ = pair
+    (left, right), rig, _, right_boxes, _ = pair
     conf = MatchConfig(
         max_range_m=1.0
     )  # near objects only: the far left edge leaves the right frame
