@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, evaluate, nightly, store, synth, train
+from cli import camera, evaluate, nightly, perceive, store, synth, train
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -18,6 +18,7 @@ app.command("demo")(nightly.demo)
 app.command("train-detector")(train.train_detector)
 app.command("convert-coco")(train.convert_coco)
 app.command("eval-detector")(evaluate.eval_detector)
+app.command("perceive")(perceive.perceive)
 
 
 @app.command()

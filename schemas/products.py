@@ -50,7 +50,7 @@ PRODUCTS = register(
 PAIRS = register(
     SchemaSpec(
         "pairs",
-        1,
+        2,
         pa.schema(
             [
                 ("pair_id", pa.string()),
@@ -65,6 +65,8 @@ PAIRS = register(
                 ("station", pa.string()),
                 ("processing", pa.string()),
                 ("rig_id", pa.string()),
+                ("left_model", pa.string()),  # JPL text, metres: what stages 4-5 triangulate with
+                ("right_model", pa.string()),
                 *_PARTITIONS,
             ]
         ),

@@ -23,7 +23,7 @@ from rovervision.archive import pds4_ch3
 from rovervision.archive.pairing import make_pairs
 from rovervision.archive.readers import is_image, label_paths, read_product
 from rovervision.archive.records import ProductError, ProductRecord
-from rovervision.camera import StereoRig, format_model
+from rovervision.camera import CameraModel, StereoRig, format_model
 from schemas import (
     PAIRS,
     PRODUCTS,
@@ -40,7 +40,7 @@ from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
 STAGE = "ingest"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: pairs carry their camera models
 CHUNK_PRODUCTS = 64
 
 
@@ -275,8 +275,15 @@ def run(
         versions.setdefault(r["product_id"], r["version"])
     pairs, unpaired = make_pairs(new_records + earlier_pool, conf.pair_window_s)
     new_ids = {r.product_id for r in new_records}
+    drop_rig = {
+        "rig_id": rig_id,
+        "left": models.get("left"),
+        "right": models.get("right"),
+        "rig_of": {r["product_id"]: r["rig_id"] for r in earlier}
+        | {r["product_id"]: r["rig_id"] for r in rows},
+    }
     pair_rows = [
-        _pair_row(p, versions, rig_id)
+        _pair_row(p, versions, drop_rig)
         for p in pairs
         if {p.left.product_id, p.right.product_id} & new_ids
     ]
@@ -313,9 +320,20 @@ def run(
     return _summary(store, key, pairs_key, quarantine_path, reused=False)
 
 
-def _pair_row(pair, versions: dict[str, int], rig_id: str | None) -> dict:
+def _side_model(record: ProductRecord, side: str, drop_rig: dict) -> CameraModel | None:
+    """A product's camera model: its label's own, or the drop's calibration for its camera
+    when the product was recorded with this drop's rig."""
+    if record.model is not None:
+        return record.model
+    if drop_rig["rig_of"].get(record.product_id) == drop_rig["rig_id"]:
+        return drop_rig[side]
+    return None
+
+
+def _pair_row(pair, versions: dict[str, int], drop_rig: dict) -> dict:
     left, right = pair.left, pair.right
     left_v, right_v = versions[left.product_id], versions[right.product_id]
+    models = (_side_model(left, "left", drop_rig), _side_model(right, "right", drop_rig))
     return {
         "pair_id": f"{left.product_id}.v{left_v}+{right.product_id}.v{right_v}",
         "left_product_id": left.product_id,
@@ -330,7 +348,9 @@ def _pair_row(pair, versions: dict[str, int], rig_id: str | None) -> dict:
         "processing": left.processing,
         "rig_id": StereoRig(left.model, right.model).rig_id
         if left.model and right.model
-        else rig_id,
+        else drop_rig["rig_id"],
+        "left_model": format_model(models[0], units="m", header=False) if models[0] else None,
+        "right_model": format_model(models[1], units="m", header=False) if models[1] else None,
         "mission": left.mission,
         "instrument": left.instrument,
         "acquisition_date": left.start_time.date().isoformat(),

@@ -9,11 +9,13 @@ import shutil
 from pathlib import Path
 
 import boto3
+import numpy as np
 import pyarrow.compute as pc
 import pytest
 
 from rovervision.archive.pds4_ch3 import parse_xml
 from rovervision.archive.records import ProductError
+from rovervision.camera import parse_model, read_model
 from rovervision.synth.generate import SynthOptions, generate
 from storage import open_store, read_quarantine
 from tasks.ingest import IngestConfig, run
@@ -270,6 +272,16 @@ def test_later_drop_adds_only_its_new_products(drop, tmp_path):
     second = run(CONF, str(drop), store)
     assert first.counts["products_new"] == 4 and second.counts["products_new"] == 2
     assert first.pairs.rows + second.pairs.rows == 3
+    rig = [
+        read_model(drop / "nav" / "calibration" / f"ch3_nav_{side}_cahv.txt", units="mm")
+        for side in ("left", "right")
+    ]
+    for ref in (first.pairs, second.pairs):  # models carried, also for an earlier drop's product
+        for row in store.read_table(ref).to_pylist():
+            for side, model in zip(("left", "right"), rig, strict=True):
+                carried = parse_model(row[f"{side}_model"], units="m")
+                np.testing.assert_allclose(carried.c, model.c, atol=1e-9)
+                np.testing.assert_allclose(carried.h, model.h, atol=1e-6)
 
 
 def test_real_isro_calibration_labels_parse():
