@@ -62,7 +62,15 @@ def print_summary(result: dict, store: str) -> None:
     table = Table(title=title)
     table.add_column("outcome")
     table.add_column("count", justify="right")
-    for name in ("products_new", "products_redelivered", "pairs", "images_enhanced", "detections"):
+    for name in (
+        "products_new",
+        "products_redelivered",
+        "pairs",
+        "images_enhanced",
+        "detections",
+        "matched_keypoints",
+        "objects",
+    ):
         table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
     for name, count in sorted(counts.items()):
         if name.startswith("quarantined_"):
@@ -98,6 +106,37 @@ def print_detections(result: dict, store: str, limit: int = 15) -> None:
         view.add_row(row["pair_id"], row["side"], row["class"], f"{row['score']:.2f}", box)
     console.print(view)
     console.print(f"model sha256 {table[0]['model_sha256'][:16]}...")
+
+
+def print_objects(result: dict, store: str, limit: int = 15) -> None:
+    """The objects table of the run (nearest first) and its rejection counts."""
+    from schemas import ArtifactRef
+    from storage import open_store
+
+    opened = open_store(store)
+    objects = opened.read_table(ArtifactRef.from_dict(result["objects"])).to_pylist()
+    refused: dict[str, int] = {}
+    for row in opened.read_table(ArtifactRef.from_dict(result["match_rejections"])).to_pylist():
+        refused[row["reason"]] = refused.get(row["reason"], 0) + row["objects"]
+    shown = sorted(objects, key=lambda row: row["range_m"])[:limit]
+    view = Table(title=f"objects: {len(objects)} with a distance; the {len(shown)} nearest")
+    for column in ("pair", "class", "score", "range m", "IQR m", "X Y Z (rig, m)", "kp", "method"):
+        view.add_column(column, justify="left" if column in ("pair", "class") else "right")
+    for row in shown:
+        xyz = " ".join(f"{row[k]:.2f}" for k in ("x_m", "y_m", "z_m"))
+        view.add_row(
+            row["pair_id"].split("+")[0],
+            row["class"],
+            f"{row['score']:.2f}",
+            f"{row['range_m']:.3f}",
+            f"{row['range_q25_m']:.2f}-{row['range_q75_m']:.2f}",
+            xyz,
+            str(row["n_keypoints"]),
+            row["method"],
+        )
+    console.print(view)
+    dropped = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in sorted(refused.items()))
+    console.print(f"objects dropped before triangulation: {dropped or 'none'}")
 
 
 def nightly(
@@ -147,4 +186,5 @@ def demo(
         raise typer.Exit(1) from None
     print_summary(result, str(store))
     print_detections(result, str(store))
+    print_objects(result, str(store))
     console.print(f"inspect: rover-vision store catalog {store}")

@@ -8,6 +8,7 @@ from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
 from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from schemas.objects import MATCH_REJECTIONS, MATCHES, OBJECTS
 from schemas.products import PAIRS, PRODUCTS
 from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
 from schemas.refs import ArtifactRef
@@ -17,7 +18,10 @@ __all__ = [
     "DETECTIONS",
     "ENHANCED",
     "MANIFEST",
+    "MATCHES",
+    "MATCH_REJECTIONS",
     "MODEL_REGISTRY",
+    "OBJECTS",
     "PAIRS",
     "PRODUCTS",
     "QUARANTINE",

@@ -8,12 +8,10 @@ every row: a new model gives new detections, the same model finds them committed
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pyarrow as pa
 from prefect import task
 
@@ -22,6 +20,7 @@ from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from tasks.caching import committed_cache_key
+from tasks.pair_images import decode_image, pairs_of
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
@@ -53,21 +52,6 @@ class DetectConfig:
         )
 
 
-def _pairs_of(store: ArtifactStore, enhanced: ArtifactRef) -> Iterator[list[dict]]:
-    """The enhanced rows grouped by pair (left first), as soon as both sides are read; a
-    pair with one image left (the other was quarantined) comes at the end, alone."""
-    pending: dict[str, list[dict]] = {}
-    sides = {}
-    for row in store.read_table(enhanced, columns=["pair_id", "side"]).to_pylist():
-        sides.setdefault(row["pair_id"], set()).add(row["side"])
-    for table in store.iter_tables(enhanced):
-        for row in table.to_pylist():
-            group = pending.setdefault(row["pair_id"], [])
-            group.append(row)
-            if len(group) == len(sides[row["pair_id"]]):
-                yield sorted(pending.pop(row["pair_id"]), key=lambda r: r["side"])
-
-
 def _rows(pair: list[dict], found: list, sha256: str) -> list[dict]:
     rows = []
     for image, detections in zip(pair, found, strict=True):
@@ -87,13 +71,6 @@ def _rows(pair: list[dict], found: list, sha256: str) -> list[dict]:
                 }
             )
     return rows
-
-
-def _decode(row: dict) -> np.ndarray:
-    image = cv2.imdecode(np.frombuffer(row["png"], np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ValueError(f"enhanced image of {row['product_id']} does not decode")
-    return image
 
 
 def detect_key(conf: DetectConfig, enhanced: ArtifactRef) -> str:
@@ -126,8 +103,8 @@ def run(
     ) as out:
         rows: list[dict] = []
         done = 0
-        for pair in _pairs_of(store, enhanced):
-            rows += _rows(pair, detector.detect([_decode(image) for image in pair]), sha256)
+        for pair in pairs_of(store, enhanced):
+            rows += _rows(pair, detector.detect([decode_image(image) for image in pair]), sha256)
             done += 1
             if done % conf.chunk_pairs == 0:
                 out.write(pa.Table.from_pylist(rows, schema=DETECTIONS.schema))

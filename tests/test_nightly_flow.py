@@ -46,6 +46,8 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
     first = nightly(drop=str(small_drop), store=str(store))
     assert first["counts"]["images_enhanced"] == 4 and first["enhanced"]["stage"] == "enhance"
     assert first["detections"]["stage"] == "detect"
+    assert first["objects"]["stage"] == "triangulate" and first["matches"]["stage"] == "match"
+    assert first["counts"]["objects"] == first["objects"]["rows"]
     assert first["counts"]["detections"] == first["detections"]["rows"]
     detections = open_store(str(store)).read_table(_ref(first["detections"]))
     assert set(detections.column("pair_id").to_pylist()) <= {
@@ -87,6 +89,7 @@ def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert result.exit_code == 0, result.output
     assert "pairs" in result.output and "detections:" in result.output
+    assert "objects:" in result.output and "objects dropped before triangulation" in result.output
     assert (tmp_path / "demo" / "drop" / "preview.png").is_file()
     again = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert again.exit_code == 0 and "drop already ingested" in again.output

@@ -1,0 +1,172 @@
+"""Stage 5, triangulate: the matched keypoints of every object to 3D, and per object its
+distance, as the `objects` table (the paper's figure 2, with method and model ids).
+
+The method here is CAHV least squares on the pair's own camera models; the distance
+network joins through the same `rovervision.distances.PointMethod` interface.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pyarrow as pa
+from prefect import task
+
+from rovervision.distances import CahvLeastSquares, object_distances
+from rovervision.match import MatchedObject
+from schemas import OBJECTS, ArtifactRef, artifact_key
+from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
+from tasks.caching import committed_cache_key
+from tasks.match import PARTITIONS, detections_by_image, pair_rigs
+from tasks.progress import report_progress
+from tasks.retry import failed_on_io
+
+STAGE = "triangulate"
+STAGE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TriangulateConfig:
+    """The method (part of the key) and pairs per chunk."""
+
+    method: str = "cahv"
+    chunk_pairs: int = 64
+
+    def __post_init__(self) -> None:
+        if self.method != "cahv":
+            raise ValueError(f"unknown triangulation method {self.method!r} (known: cahv)")
+
+
+def _matched(rows: list[dict]) -> list[MatchedObject]:
+    objects: dict[int, list[dict]] = {}
+    for row in rows:
+        objects.setdefault(row["object"], []).append(row)
+    return [
+        MatchedObject(
+            group[0]["left_detection"],
+            group[0]["right_detection"],
+            np.array([[r["x_left"], r["y_left"]] for r in group]),
+            np.array([[r["x_right"], r["y_right"]] for r in group]),
+        )
+        for _, group in sorted(objects.items())
+    ]
+
+
+def triangulate_key(conf: TriangulateConfig, inputs: list[ArtifactRef]) -> str:
+    return artifact_key(STAGE, STAGE_VERSION, asdict(conf), [ref.key for ref in inputs])
+
+
+def run(
+    conf: TriangulateConfig,
+    pairs: ArtifactRef,
+    detections: ArtifactRef,
+    matches: ArtifactRef,
+    store: ArtifactStore,
+    progress: Callable[[int, int], None] | None = None,
+) -> ArtifactRef:
+    """The objects table of the matched objects; returns at once if this was done before."""
+    inputs = [pairs, detections, matches]
+    key = triangulate_key(conf, inputs)
+    if store.exists(STAGE, key):
+        return store.ref(STAGE, key)
+    rigs = pair_rigs(store, pairs)
+    rig_ids = {
+        r["pair_id"]: r["rig_id"]
+        for r in store.read_table(pairs, columns=["pair_id", "rig_id"]).to_pylist()
+    }
+    boxes = detections_by_image(store, detections)
+    detector = {
+        r["pair_id"]: r["model_sha256"]
+        for r in store.read_table(detections, columns=["pair_id", "model_sha256"]).to_pylist()
+    }
+    by_pair: dict[str, list[dict]] = {}
+    for row in store.read_table(matches).to_pylist():
+        by_pair.setdefault(row["pair_id"], []).append(row)
+    with store.writer(
+        STAGE,
+        OBJECTS,
+        stage_version=STAGE_VERSION,
+        params=asdict(conf),
+        inputs=inputs,
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        ordered = sorted(by_pair)
+        for start in range(0, len(ordered), conf.chunk_pairs):
+            rows = []
+            for pair_id in ordered[start : start + conf.chunk_pairs]:
+                rig, matched = rigs[pair_id], by_pair[pair_id]
+                left, right = boxes[(pair_id, "left")], boxes[(pair_id, "right")]
+                where = {name: matched[0][name] for name in PARTITIONS}
+                found = object_distances(_matched(matched), left, right, rig, CahvLeastSquares(rig))
+                for index, o in enumerate(found):
+                    rows.append(
+                        {
+                            "pair_id": pair_id,
+                            "object": index,
+                            "class": o.cls,
+                            "score": o.score,
+                            **dict(
+                                zip(
+                                    ("left_x0", "left_y0", "left_x1", "left_y1"),
+                                    o.box_left,
+                                    strict=True,
+                                )
+                            ),
+                            **dict(
+                                zip(
+                                    ("right_x0", "right_y0", "right_x1", "right_y1"),
+                                    o.box_right,
+                                    strict=True,
+                                )
+                            ),
+                            "n_keypoints": o.n_keypoints,
+                            "range_m": o.range_m,
+                            "range_q25_m": o.range_q25_m,
+                            "range_q75_m": o.range_q75_m,
+                            "x_m": o.x_m,
+                            "y_m": o.y_m,
+                            "z_m": o.z_m,
+                            "miss_m": None if np.isnan(o.miss_m) else o.miss_m,
+                            "method": o.method,
+                            "model_sha256": o.model_sha256,
+                            "detector_sha256": detector.get(pair_id),
+                            "rig_id": rig_ids.get(pair_id),
+                            **where,
+                        }
+                    )
+            out.write(pa.Table.from_pylist(rows, schema=OBJECTS.schema))
+            if progress:
+                progress(min(start + conf.chunk_pairs, len(ordered)), len(ordered))
+        if not ordered:
+            out.write(pa.Table.from_pylist([], schema=OBJECTS.schema))
+    return out.ref
+
+
+def _cache_key(context, parameters: dict) -> str:
+    """The objects artifact key (tasks.caching)."""
+    inputs = [ArtifactRef.from_dict(parameters[k]) for k in ("pairs", "detections", "matches")]
+    key = triangulate_key(TriangulateConfig(**parameters["conf"]), inputs)
+    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
+
+
+@task(
+    name="triangulate",
+    cache_key_fn=_cache_key,
+    persist_result=True,
+    retries=2,
+    retry_delay_seconds=[2, 10],
+    retry_condition_fn=failed_on_io,
+)
+def triangulate(conf: dict, pairs: dict, detections: dict, matches: dict, store_uri: str) -> dict:
+    """Prefect task: the objects table; returns its reference."""
+    ref = run(
+        TriangulateConfig(**conf),
+        ArtifactRef.from_dict(pairs),
+        ArtifactRef.from_dict(detections),
+        ArtifactRef.from_dict(matches),
+        open_store(store_uri),
+        report_progress(STAGE),
+    )
+    return ref.to_dict()

@@ -1,0 +1,123 @@
+"""The match and triangulate stages on an ingested synthetic drop, fed the truth's boxes as
+its detections artifact, so the distances can be held to the truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from rovervision.match import REASONS
+from rovervision.synth.generate import SynthOptions, generate
+from schemas import DETECTIONS, PAIRS
+from storage import IMAGE_PARTITIONS, open_store
+from tasks import enhance, ingest, match, triangulate
+
+
+
+@pytest.fixture(scope="module")
+def staged(tmp_path_factory):
+    root = tmp_path_factory.mktemp("distance-stages")
+    generate(root / "drop", SynthOptions(sites=1, frames=2, seed=4))
+    store = open_store(str(root / "store"))
+    ingested = ingest.run(ingest.IngestConfig(), str(root / "drop"), store)
+    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
+    truth = pq.read_table(root / "drop" / "truth" / "objects.parquet").to_pylist()
+    pairs = store.read_table(ingested.pairs).to_pylist()
+    rows, truth_of = [], {}
+    for pair in pairs:
+        seen = [
+            o
+            for o in truth
+            if o["left_product"] == pair["left_product_id"]
+            and (o["left_visible_px"] or 0) > 200
+            and (o["right_visible_px"] or 0) > 200
+        ]
+        for side in ("left", "right"):
+            for index, o in enumerate(seen):
+                truth_of[(pair["pair_id"], index)] = o
+                rows.append(
+                    {
+                        "pair_id": pair["pair_id"],
+                        "side": side,
+                        "product_id": pair[f"{side}_product_id"],
+                        "version": 1,
+                        "detection": index,
+                        "class": o["class"],
+                        "score": 0.9,
+                        "x0": o[f"{side}_x0"],
+                        "y0": o[f"{side}_y0"],
+                        "x1": o[f"{side}_x1"] + 1,
+                        "y1": o[f"{side}_y1"] + 1,
+                        "model_sha256": "truth",
+                        "mission": pair["mission"],
+                        "instrument": pair["instrument"],
+                        "acquisition_date": pair["acquisition_date"],
+                    }
+                )
+    with store.writer(
+        "detect",
+        DETECTIONS,
+        stage_version=1,
+        params={"source": "truth boxes"},
+        inputs=[enhanced],
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        out.write(pa.Table.from_pylist(rows, schema=DETECTIONS.schema))
+    return store, ingested.pairs, enhanced, out.ref, truth_of
+
+
+def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
+    store, pairs, enhanced, detections, truth_of = staged
+    conf = match.MatchStageConfig(chunk_pairs=1)
+    matches, rejections = match.run(conf, pairs, enhanced, detections, store)
+    objects_ref = triangulate.run(
+        triangulate.TriangulateConfig(), pairs, detections, matches, store
+    )
+    objects = store.read_table(objects_ref).to_pylist()
+    refused = store.read_table(rejections).to_pylist()
+    assert {r["reason"] for r in refused} <= set(REASONS)
+    left_boxes = sum(1 for (pair_id, _) in truth_of)
+    assert len(objects) + sum(r["objects"] for r in refused) == left_boxes
+    matched = store.read_table(matches).to_pylist()
+    assert len(objects) == len({(m["pair_id"], m["object"]) for m in matched})
+    errors = []
+    for o in objects:
+        keypoints = [
+            m for m in matched if m["pair_id"] == o["pair_id"] and m["object"] == o["object"]
+        ]
+        assert o["n_keypoints"] == len(keypoints) >= 4
+        assert o["method"] == "cahv" and o["model_sha256"] is None and o["rig_id"]
+        assert o["detector_sha256"] == "truth" and o["miss_m"] < 0.01
+        true = truth_of[(o["pair_id"], keypoints[0]["left_detection"])]["left_median_range_m"]
+        if 1.0 <= true <= 10.0:
+            errors.append(abs(o["range_m"] - true) / true)
+    assert len(errors) >= 10 and np.median(errors) < 0.02
+    again = match.run(conf, pairs, enhanced, detections, store)
+    assert again == (matches, rejections)  # done before: nothing recomputed
+    assert (
+        triangulate.run(triangulate.TriangulateConfig(), pairs, detections, matches, store)
+        == objects_ref
+    )
+
+
+def test_pairs_without_camera_models_are_counted_not_matched(staged):
+    store, pairs, enhanced, detections, truth_of = staged
+    rows = store.read_table(pairs).to_pylist()
+    for row in rows:
+        row["left_model"] = row["right_model"] = None
+    with store.writer(
+        "pairs", PAIRS, stage_version=1, params={"models": "removed"}, partition_by=IMAGE_PARTITIONS
+    ) as out:
+        out.write(pa.Table.from_pylist(rows, schema=PAIRS.schema))
+    matches, rejections = match.run(match.MatchStageConfig(), out.ref, enhanced, detections, store)
+    assert matches.rows == 0
+    refused = store.read_table(rejections).to_pylist()
+    assert {r["reason"] for r in refused} == {"no_camera_model"}
+    assert sum(r["objects"] for r in refused) == len(truth_of)
+
+
+def test_unknown_methods_are_refused():
+    with pytest.raises(ValueError, match="unknown triangulation method 'magic'"):
+        triangulate.TriangulateConfig(method="magic")
