@@ -15,7 +15,6 @@ from storage import IMAGE_PARTITIONS, open_store
 from tasks import enhance, ingest, match, triangulate
 
 
-
 @pytest.fixture(scope="module")
 def staged(tmp_path_factory):
     root = tmp_path_factory.mktemp("distance-stages")
