@@ -12,7 +12,7 @@ pull:
 
 deployments:
   - name: nightly
-    description: Ingest the night's NavCam archive drop into the artifact store.
+    description: The night's NavCam archive drop to products, pairs, detections and the objects table.
     entrypoint: flows/nightly.py:nightly
     work_pool:
       name: rover-vision
@@ -25,3 +25,14 @@ deployments:
         timezone: UTC
         slug: nightly-drop
         active: true
+
+  - name: train-detector
+    description: Train the YOLO11n detector on the YOLO data set and score it (run on demand, ideally on a GPU worker).
+    entrypoint: flows/train_detector.py:train_detector
+    work_pool:
+      name: rover-vision
+    parameters:
+      data: /data/rover-vision/detector/data.yaml
+      out: /data/rover-vision/detector/run
+      eval_synth: /data/rover-vision/detector/synth
+      eval_coco: /data/rover-vision/detector/change/test

@@ -1,0 +1,116 @@
+"""The onboard chain on one thread: median milliseconds per stage and per 1024x1024 pair
+(CLAHE, detect, match, triangulate), beside the naive chain a user would write first
+(SIFT on both whole frames, matches kept inside the boxes, a per-point triangulation loop),
+in the same run on the same pairs.
+
+    python benchmarks/perceive.py [--pairs 4] [--runs 5]
+
+The pairs are a synthetic drop's (ISRO rig); the detector is the shipped model.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before numpy loads its BLAS
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from rovervision.camera import StereoRig, read_model
+from rovervision.detect import Detector, DetectorConfig
+from rovervision.enhance import clahe
+from rovervision.match import MatchConfig, geometric_inliers
+from rovervision.perceive import perceive_pair
+from rovervision.shipped import DETECTOR, shipped_model
+from rovervision.synth.generate import SynthOptions, generate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from camera import loop_triangulate
+
+
+def naive_pair(left, right, rig: StereoRig, detector: Detector) -> dict[str, float]:
+    """The same science the obvious way; milliseconds per step."""
+    times = {}
+    start = time.perf_counter()
+    enhanced = [clahe(image) for image in (left, right)]
+    boxes = detector.detect(enhanced)
+    times["enhance + detect"] = time.perf_counter()
+    sift = cv2.SIFT_create()
+    (kl, dl), (kr, dr) = (sift.detectAndCompute(image, None) for image in enhanced)
+    found = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(dl, dr)
+    pl = np.array([kl[m.queryIdx].pt for m in found])
+    pr = np.array([kr[m.trainIdx].pt for m in found])
+    inside = np.zeros(len(pl), bool)
+    for d in boxes[0]:
+        inside |= (pl[:, 0] >= d.x0) & (pl[:, 0] <= d.x1) & (pl[:, 1] >= d.y0) & (pl[:, 1] <= d.y1)
+    pl, pr = pl[inside], pr[inside]
+    good = geometric_inliers(rig, pl, pr, MatchConfig())
+    times["match"] = time.perf_counter()
+    loop_triangulate(rig.left, rig.right, pl[good], pr[good])
+    times["triangulate"] = time.perf_counter()
+    out, previous = {}, start
+    for step, stamp in times.items():
+        out[step] = (stamp - previous) * 1e3
+        previous = stamp
+    out["pair"] = (previous - start) * 1e3
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", type=int, default=4)
+    parser.add_argument("--runs", type=int, default=5)
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+    with tempfile.TemporaryDirectory() as root:
+        generate(Path(root), SynthOptions(sites=1, frames=args.pairs, seed=5))
+        calibrated = Path(root) / "nav" / "data" / "calibrated"
+        lefts = sorted(calibrated.rglob("*_ncl_*.png"))
+        rights = sorted(calibrated.rglob("*_ncr_*.png"))
+        pairs = [
+            [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in pair]
+            for pair in zip(lefts, rights, strict=True)
+        ]
+        calibration = Path(root) / "nav" / "calibration"
+        rig = StereoRig(
+            read_model(calibration / "ch3_nav_left_cahv.txt", units="mm"),
+            read_model(calibration / "ch3_nav_right_cahv.txt", units="mm"),
+        )
+    detector = Detector(shipped_model(DETECTOR), DetectorConfig(threads=1))
+    ours: dict[str, list[float]] = {}
+    naive: dict[str, list[float]] = {}
+    objects = 0
+    for _ in range(args.runs):
+        for left, right in pairs:
+            result = perceive_pair(left, right, rig, detector)
+            objects += len(result.objects)
+            for stage, ms in result.milliseconds.items():
+                ours.setdefault(stage, []).append(ms)
+            for step, ms in naive_pair(left, right, rig, detector).items():
+                naive.setdefault(step, []).append(ms)
+    table = Table(
+        title=f"one thread, {len(pairs)} pairs x {args.runs} runs, median ms "
+        f"({objects / args.runs / len(pairs):.1f} objects a pair)"
+    )
+    table.add_column("chain")
+    table.add_column("step")
+    table.add_column("median ms", justify="right")
+    for name, timings in (("rover-vision", ours), ("naive", naive)):
+        for step, values in timings.items():
+            table.add_row(name, step, f"{statistics.median(values):.1f}")
+    Console().print(table)
+
+
+if __name__ == "__main__":
+    main()

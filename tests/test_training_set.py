@@ -1,0 +1,64 @@
+"""Whole-frame keypoints labelled by CAHV, split by pair, checked against the truth."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import cv2
+import numpy as np
+import pytest
+
+from rovervision.camera import StereoRig, read_model
+from rovervision.enhance import clahe
+from rovervision.synth.generate import SynthOptions, generate
+from rovervision.training_set import label_pair, split_of, true_points
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    root = tmp_path_factory.mktemp("training-set")
+    generate(root, SynthOptions(sites=1, frames=1, seed=7))
+    rig = StereoRig(
+        read_model(root / "truth" / "rig" / "left.cahv", units="m"),
+        read_model(root / "truth" / "rig" / "right.cahv", units="m"),
+    )
+    left, right = sorted((root / "nav" / "data" / "calibrated").rglob("*.png"))
+    images = [clahe(cv2.imread(str(p), cv2.IMREAD_UNCHANGED)) for p in (left, right)]
+    truth = np.load(root / "truth" / "frames" / f"{left.stem}.npz")["range"]
+    return images, rig, truth
+
+
+def test_cahv_labels_agree_with_the_truth(pair):
+    (left, right), rig, truth = pair
+    labelled = label_pair(left, right, rig)
+    assert len(labelled.xyz) > 200
+    ranges = np.linalg.norm(labelled.xyz - rig.left.center, axis=1)
+    assert ranges.min() >= 0.5 and ranges.max() <= 20.0
+    assert np.all(np.diff(labelled.px_left[:, 1]) >= 0)  # ordered by line
+    points, spread = true_points(labelled.px_left, truth, rig)
+    true_ranges = np.linalg.norm(points - rig.left.center, axis=1)
+    smooth = np.isfinite(true_ranges) & (spread < 0.01 * true_ranges)
+    error = np.abs(ranges - true_ranges)[smooth] / true_ranges[smooth]
+    assert smooth.sum() > 100 and np.median(error) < 0.01  # the issue's 1 % of range
+
+
+def test_true_points_interpolate_along_the_keypoints_ray(pair):
+    _, rig, truth = pair
+    pixel = np.array([[500.0, 700.0]])
+    point, spread = true_points(pixel, truth, rig)
+    assert spread[0] >= 0
+    assert np.linalg.norm(point - rig.left.center) == pytest.approx(truth[700, 500], rel=1e-6)
+    np.testing.assert_allclose(rig.left.project(point), pixel, atol=1e-6)
+    halfway = true_points(np.array([[500.5, 700.0]]), truth, rig)[0]
+    expected = (truth[700, 500] + truth[700, 501]) / 2
+    assert np.linalg.norm(halfway - rig.left.center) == pytest.approx(expected, rel=1e-6)
+    sky = true_points(np.array([[500.0, 2.0]]), truth, rig)  # the top rows see black sky
+    assert np.isnan(sky[0]).all() and np.isnan(sky[1]).all()
+
+
+def test_splits_are_by_pair_stable_and_near_their_shares():
+    ids = [f"pair-{k}" for k in range(2000)]
+    splits = [split_of(i) for i in ids]
+    assert splits == [split_of(i) for i in ids]
+    shares = Counter(splits)
+    assert abs(shares["train"] / 2000 - 0.7) < 0.04 and abs(shares["test"] / 2000 - 0.15) < 0.03
