@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import camera, evaluate, nightly, perceive, store, synth, train
+from cli import camera, distances, evaluate, nightly, perceive, store, synth, train
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
@@ -19,6 +19,7 @@ app.command("train-detector")(train.train_detector)
 app.command("convert-coco")(train.convert_coco)
 app.command("eval-detector")(evaluate.eval_detector)
 app.command("perceive")(perceive.perceive)
+app.command("build-training-set")(distances.build_training_set)
 
 
 @app.command()

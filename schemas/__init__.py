@@ -8,7 +8,7 @@ from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
 from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
-from schemas.objects import MATCH_REJECTIONS, MATCHES, OBJECTS
+from schemas.objects import MATCH_REJECTIONS, MATCHES, OBJECTS, TRAINING_SET
 from schemas.products import PAIRS, PRODUCTS
 from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
 from schemas.refs import ArtifactRef
@@ -25,6 +25,7 @@ __all__ = [
     "PAIRS",
     "PRODUCTS",
     "QUARANTINE",
+    "TRAINING_SET",
     "ArtifactRef",
     "FileEntry",
     "Manifest",

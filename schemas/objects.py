@@ -82,3 +82,31 @@ OBJECTS = register(
         ),
     )
 )
+
+TRAINING_SET = register(
+    SchemaSpec(
+        "training_set",
+        1,
+        pa.schema(
+            [
+                ("pair_id", pa.string()),
+                ("split", pa.string()),  # train | val | test, by pair
+                ("rig_id", pa.string()),
+                ("x_left", pa.float64()),
+                ("y_left", pa.float64()),
+                ("x_right", pa.float64()),
+                ("y_right", pa.float64()),
+                ("x_m", pa.float64()),  # CAHV least-squares label, rig frame
+                ("y_m", pa.float64()),
+                ("z_m", pa.float64()),
+                ("range_m", pa.float64()),  # from the left camera centre
+                ("miss_m", pa.float64()),
+                ("truth_x_m", pa.float64()),  # synthetic drops only: for evaluation, never training
+                ("truth_y_m", pa.float64()),
+                ("truth_z_m", pa.float64()),
+                ("truth_spread_m", pa.float64()),  # range spread of the 4 pixels around it
+                *_PARTITIONS,
+            ]
+        ),
+    )
+)

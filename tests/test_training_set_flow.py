@@ -1,0 +1,77 @@
+"""The training-set stage and flow: a synthetic drop to labelled keypoints, split by pair."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from prefect.testing.utilities import prefect_test_harness
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.synth.generate import SynthOptions, generate
+from schemas import ArtifactRef
+from storage import open_store
+from tasks import enhance, ingest, training_set
+
+
+@pytest.fixture(scope="module")
+def drop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("training-set-drop")
+    generate(root, SynthOptions(sites=1, frames=3, seed=8))
+    return root
+
+
+def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
+    store = open_store(str(tmp_path / "store"))
+    ingested = ingest.run(ingest.IngestConfig(), str(drop), store)
+    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
+    conf = training_set.TrainingSetConfig(chunk_pairs=1)
+    ref = training_set.run(conf, ingested.pairs, enhanced, store, drop / "truth")
+    rows = store.read_table(ref).to_pylist()
+    assert len({r["pair_id"] for r in rows}) == 3
+    for pair_id in {r["pair_id"] for r in rows}:
+        assert len({r["split"] for r in rows if r["pair_id"] == pair_id}) == 1
+    cahv = np.array([[r["x_m"], r["y_m"], r["z_m"]] for r in rows])
+    true = np.array(
+        [
+            [r["truth_x_m"] or np.nan, r["truth_y_m"] or np.nan, r["truth_z_m"] or np.nan]
+            for r in rows
+        ]
+    )
+    ranges = np.array([r["range_m"] for r in rows])
+    spread = np.array(
+        [r["truth_spread_m"] if r["truth_spread_m"] is not None else np.nan for r in rows]
+    )
+    smooth = spread < 0.01 * ranges
+    error = np.linalg.norm(cahv - true, axis=1)[smooth] / ranges[smooth]
+    assert np.median(error) < 0.01
+    assert training_set.run(conf, ingested.pairs, enhanced, store, drop / "truth") == ref
+    without = training_set.run(conf, ingested.pairs, enhanced, store)  # another key: no truth
+    assert without.key != ref.key
+    assert all(r["truth_x_m"] is None for r in store.read_table(without).to_pylist())
+    with pytest.raises(FileNotFoundError, match="options.json"):
+        training_set.run(conf, ingested.pairs, enhanced, store, tmp_path)
+
+
+def test_flow_and_cli(drop, tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    with prefect_test_harness(server_startup_timeout=90):
+        result = CliRunner().invoke(
+            app,
+            [
+                "build-training-set",
+                "--drop",
+                str(drop),
+                "--store",
+                str(tmp_path / "store"),
+                "--truth",
+                str(drop / "truth"),
+            ],
+            terminal_width=120,
+        )
+    assert result.exit_code == 0, result.output
+    assert "keypoints" in result.output
+    store = open_store(str(tmp_path / "store"))
+    (manifest,) = store.catalog("training_set").to_pylist()
+    ref = store.ref("training_set", manifest["key"])
+    assert isinstance(ref, ArtifactRef) and ref.rows > 100
