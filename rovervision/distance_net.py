@@ -1,0 +1,66 @@
+"""The distance network as a triangulation method: (x1, y1, x2, y2) -> (X, Y, Z) by an ONNX
+model served by onnxruntime (trained by tasks/train_ann.py).
+
+The model's metadata names its rig and the range of distances it was trained on. Points
+it puts outside that range are returned as they are and flagged, never capped: the
+network has not learned there, and the caller decides (the objects table says so).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from rovervision.detect import file_sha256
+
+ANN_METHOD = "ann"
+
+
+@dataclass
+class DistanceNetwork:
+    """A loaded distance network; `points` follows rovervision.distances.PointMethod."""
+
+    path: Path
+    threads: int = 1
+    name: str = field(init=False)
+    model_sha256: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"distance network {self.path} does not exist")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.threads
+        options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(
+                str(self.path), options, providers=["CPUExecutionProvider"]
+            )
+        except Exception as err:  # noqa: BLE001 - onnxruntime's errors derive from Exception only
+            raise ValueError(f"{self.path}: onnxruntime cannot load it: {err}") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if meta.get("rover_vision.model") != "distance-network":
+            raise ValueError(f"{self.path}: not a rover-vision distance network")
+        self.variant = meta["variant"]
+        self.rig_id = meta["rig_id"]
+        self.range_m = (float(meta["range_min_m"]), float(meta["range_max_m"]))
+        self.name = ANN_METHOD
+        self.model_sha256 = file_sha256(self.path)
+
+    def predict(self, px_left: np.ndarray, px_right: np.ndarray) -> np.ndarray:
+        """(N, 3) points, rig frame, metres."""
+        pixels = np.hstack([px_left, px_right]).astype(np.float32).reshape(-1, 4)
+        if len(pixels) == 0:
+            return np.zeros((0, 3))
+        return self.session.run(None, {"pixels": pixels})[0].astype(np.float64)
+
+    def beyond_training(self, points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """Which points lie outside the distances the network was trained on."""
+        ranges = np.linalg.norm(points - origin, axis=1)
+        return (ranges < self.range_m[0]) | (ranges > self.range_m[1])
+
+    def points(self, px_left: np.ndarray, px_right: np.ndarray) -> tuple[np.ndarray, None]:
+        return self.predict(px_left, px_right), None

@@ -1,0 +1,253 @@
+"""Training the distance network (stage 7) on a training-set artifact, exported to ONNX.
+
+Two variants, trained and scored the same way (MAE, NAdam 1e-3, early stopping with
+patience 10 on the validation split, inputs and outputs normalised on the training split):
+
+- `paper`: the paper's network, (x1, y1, x2, y2) -> 128 -> 64 -> 16 -> (X, Y, Z), LeakyReLU.
+- `physics`: the same inputs through the rig's analytic CAHV triangulation (two rays, their
+  closest approach) as a prior, plus a small learned residual (4 -> 64 -> 16 -> 3, its last
+  layer starting at zero), so the network starts from the geometry and learns only what
+  the geometry misses. It needs a CAHV rig (the Pragyan NavCams are).
+
+The normalisation (and the prior) are inside the exported graph: the ONNX model maps raw
+pixel coordinates to metres. Its metadata carries the variant, the rig id and the range
+of distances it was trained on, so inference can flag what lies beyond it.
+Torch is needed here only (the [train] extra); inference reads the ONNX file.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from rovervision.camera import CAHV, StereoRig
+
+VARIANTS = ("paper", "physics")
+
+
+@dataclass(frozen=True)
+class AnnConfig:
+    """The network's training (the paper's settings)."""
+
+    variant: str = "paper"
+    lr: float = 1e-3
+    batch: int = 256
+    max_epochs: int = 400
+    patience: int = 10
+    seed: int = 0
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r} (known: {', '.join(VARIANTS)})")
+
+
+@dataclass(frozen=True)
+class Split:
+    """Pixels (N, 4) and CAHV labels (N, 3) of one split."""
+
+    pixels: np.ndarray
+    xyz: np.ndarray
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for k in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[k], sizes[k + 1]))
+        if k < len(sizes) - 2:
+            layers.append(nn.LeakyReLU())
+    return nn.Sequential(*layers)
+
+
+class _Normalised(nn.Module):
+    """Raw pixels in, metres out: the normalisation of the training split inside the graph."""
+
+    def __init__(self, train: Split) -> None:
+        super().__init__()
+        for name, values in (("in", train.pixels), ("out", train.xyz)):
+            self.register_buffer(
+                f"{name}_mean", torch.tensor(values.mean(axis=0), dtype=torch.float32)
+            )
+            self.register_buffer(
+                f"{name}_std", torch.tensor(values.std(axis=0) + 1e-9, dtype=torch.float32)
+            )
+
+    def scaled(self, pixels: torch.Tensor) -> torch.Tensor:
+        return (pixels - self.in_mean) / self.in_std
+
+
+class PaperNetwork(_Normalised):
+    """The paper's 4-128-64-16-3 LeakyReLU network."""
+
+    def __init__(self, train: Split) -> None:
+        super().__init__(train)
+        self.body = _mlp([4, 128, 64, 16, 3])
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.body(self.scaled(pixels)) * self.out_std + self.out_mean
+
+
+class PhysicsNetwork(_Normalised):
+    """CAHV closest-approach triangulation of the two pixel rays, plus a learned residual."""
+
+    def __init__(self, train: Split, rig: StereoRig) -> None:
+        super().__init__(train)
+        if not (isinstance(rig.left, CAHV) and isinstance(rig.right, CAHV)):
+            raise TypeError("the physics-informed network needs a CAHV rig (no distortion terms)")
+        for side, model in (("l", rig.left), ("r", rig.right)):
+            for name in ("c", "a", "h", "v"):
+                vector = getattr(model, name)
+                self.register_buffer(f"{side}_{name}", torch.tensor(vector, dtype=torch.float64))
+        self.residual = _mlp([4, 64, 16, 3])
+        nn.init.zeros_(self.residual[-1].weight)
+        nn.init.zeros_(self.residual[-1].bias)
+
+    def _ray(self, side: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        a, h, v = (getattr(self, f"{side}_{n}") for n in ("a", "h", "v"))
+        d = torch.linalg.cross(v - y[:, None] * a, h - x[:, None] * a)
+        d = d / torch.linalg.norm(d, dim=1, keepdim=True)
+        return d * torch.sign((d * a).sum(dim=1, keepdim=True))
+
+    def prior(self, pixels: torch.Tensor) -> torch.Tensor:
+        p = pixels.double()
+        u1, u2 = self._ray("l", p[:, 0], p[:, 1]), self._ray("r", p[:, 2], p[:, 3])
+        w = self.l_c - self.r_c
+        b = (u1 * u2).sum(dim=1)
+        d, e = (u1 * w).sum(dim=1), (u2 * w).sum(dim=1)
+        denom = 1.0 - b * b
+        s, t = (b * e - d) / denom, (e - b * d) / denom
+        return (0.5 * (self.l_c + s[:, None] * u1 + self.r_c + t[:, None] * u2)).float()
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.prior(pixels) + self.residual(self.scaled(pixels)) * self.out_std
+
+
+def _mae(model: nn.Module, split: Split) -> float:
+    with torch.no_grad():
+        predicted = model(torch.tensor(split.pixels, dtype=torch.float32)).numpy()
+    return float(np.mean(np.abs(predicted - split.xyz)))
+
+
+@dataclass(frozen=True)
+class AnnResult:
+    """The exported model and how training went."""
+
+    onnx: Path
+    epochs: int
+    best_epoch: int
+    val_mae_m: float
+    metadata: dict[str, str]
+
+
+def train_ann(
+    conf: AnnConfig, train: Split, val: Split, rig: StereoRig, rig_id: str, out: Path
+) -> AnnResult:
+    """Train one variant on `train`, stop early on `val`, export the best weights to `out`."""
+    for name, split in (("training", train), ("validation", val)):
+        if len(split.xyz) == 0:
+            raise ValueError(f"the {name} split is empty: label more pairs")
+    torch.manual_seed(conf.seed)
+    torch.set_num_threads(conf.threads)
+    model = PaperNetwork(train) if conf.variant == "paper" else PhysicsNetwork(train, rig)
+    optimiser = torch.optim.NAdam(model.parameters(), lr=conf.lr)
+    loss_fn = nn.L1Loss()
+    pixels = torch.tensor(train.pixels, dtype=torch.float32)
+    target = torch.tensor(train.xyz, dtype=torch.float32)
+    generator = torch.Generator().manual_seed(conf.seed)
+    best, best_epoch, best_state, epoch = float("inf"), 0, None, 0
+    for epoch in range(1, conf.max_epochs + 1):
+        model.train()
+        for index in torch.randperm(len(pixels), generator=generator).split(conf.batch):
+            optimiser.zero_grad()
+            loss = loss_fn(model(pixels[index]), target[index])
+            loss.backward()
+            optimiser.step()
+        model.eval()
+        score = _mae(model, val)
+        if score < best:
+            best, best_epoch = score, epoch
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        elif epoch - best_epoch >= conf.patience:
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    ranges = np.linalg.norm(train.xyz - rig.left.center, axis=1)
+    metadata = {
+        "rover_vision.model": "distance-network",
+        "variant": conf.variant,
+        "rig_id": rig_id,
+        "range_min_m": f"{ranges.min():.4f}",
+        "range_max_m": f"{ranges.max():.4f}",
+        "train_points": str(len(train.xyz)),
+        "config": json.dumps(asdict(conf), sort_keys=True),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _export(model, out, metadata)
+    return AnnResult(out, epoch, best_epoch, best, metadata)
+
+
+def _export(model: nn.Module, out: Path, metadata: dict[str, str]) -> None:
+    import onnx
+
+    torch.onnx.export(
+        model,
+        (torch.zeros(2, 4),),
+        str(out),
+        input_names=["pixels"],
+        output_names=["xyz"],
+        dynamic_axes={"pixels": {0: "points"}, "xyz": {0: "points"}},
+        opset_version=17,
+        dynamo=False,
+    )
+    graph = onnx.load(str(out))
+    for key, value in metadata.items():
+        entry = graph.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(graph, str(out))
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """A training-set artifact as arrays: splits, the rig, and (synthetic) true points."""
+
+    splits: dict[str, Split]
+    truth: dict[str, np.ndarray]  # split -> (N, 3) true points (NaN where unknown)
+    spread: dict[str, np.ndarray]  # split -> (N,) truth range spread (NaN where unknown)
+    rig: StereoRig
+    rig_id: str
+
+
+def load_training_data(store, ref) -> TrainingData:
+    """The splits of one training-set artifact; it must hold one rig only."""
+    from tasks.match import pair_rigs
+
+    table = store.read_table(ref).to_pylist()
+    rig_ids = {row["rig_id"] for row in table}
+    if len(rig_ids) != 1:
+        raise ValueError(
+            f"training set {ref.key} holds {len(rig_ids)} rigs; train one network per rig"
+        )
+    (rig_id,) = rig_ids
+    rigs = pair_rigs(store, store.ref("pairs", store.manifest(ref).inputs[0]))
+    rig = next(r for r in rigs.values() if r is not None)
+
+    def column(rows, names):
+        return np.array(
+            [[np.nan if r[n] is None else r[n] for n in names] for r in rows], float
+        ).reshape(-1, len(names))
+
+    splits, truth, spread = {}, {}, {}
+    for name in ("train", "val", "test"):
+        rows = [r for r in table if r["split"] == name]
+        splits[name] = Split(
+            column(rows, ["x_left", "y_left", "x_right", "y_right"]),
+            column(rows, ["x_m", "y_m", "z_m"]),
+        )
+        truth[name] = column(rows, ["truth_x_m", "truth_y_m", "truth_z_m"])
+        spread[name] = column(rows, ["truth_spread_m"])[:, 0]
+    return TrainingData(splits, truth, spread, rig, rig_id)

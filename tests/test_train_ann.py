@@ -1,0 +1,73 @@
+"""The distance network: both variants train on a CAHV-labelled training set, export to
+ONNX with their metadata, and serve through onnxruntime as a triangulation method."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rovervision.distance_net import DistanceNetwork
+from rovervision.synth.generate import SynthOptions, generate
+from storage import open_store
+from tasks import enhance, ingest, training_set
+
+torch = pytest.importorskip("torch", reason="training needs the [train] extra")
+pytest.importorskip("onnx")
+
+from tasks.train_ann import AnnConfig, Split, load_training_data, train_ann
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ann")
+    generate(root / "drop", SynthOptions(sites=1, frames=4, seed=13))
+    store = open_store(str(root / "store"))
+    ingested = ingest.run(ingest.IngestConfig(), str(root / "drop"), store)
+    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
+    ref = training_set.run(
+        training_set.TrainingSetConfig(), ingested.pairs, enhanced, store, root / "drop" / "truth"
+    )
+    loaded = load_training_data(store, ref)
+    pixels = np.concatenate([s.pixels for s in loaded.splits.values()])
+    xyz = np.concatenate([s.xyz for s in loaded.splits.values()])
+    cut = int(0.8 * len(xyz))  # four pairs may leave a split empty: cut by keypoint here
+    return loaded, Split(pixels[:cut], xyz[:cut]), Split(pixels[cut:], xyz[cut:])
+
+
+@pytest.mark.slow
+def test_paper_network_learns_distances_and_exports(data, tmp_path):
+    data, train, val = data
+    conf = AnnConfig(max_epochs=60, patience=10)
+    result = train_ann(conf, train, val, data.rig, data.rig_id, tmp_path / "paper.onnx")
+    assert result.metadata["variant"] == "paper" and result.metadata["rig_id"] == data.rig_id
+    network = DistanceNetwork(result.onnx)
+    assert network.rig_id == data.rig_id and network.name == "ann"
+    predicted, miss = network.points(train.pixels[:, :2], train.pixels[:, 2:])
+    assert miss is None and predicted.shape == train.xyz.shape
+    start = np.mean(np.abs(train.xyz - train.xyz.mean(axis=0)))  # predicting the mean
+    assert np.mean(np.abs(predicted - train.xyz)) < 0.5 * start
+    far = network.beyond_training(np.array([[100.0, 0.0, 0.0]]), data.rig.left.center)
+    assert far.tolist() == [True]  # flagged, not capped
+
+
+def test_physics_network_starts_from_the_geometry(data, tmp_path):
+    data, train, val = data
+    conf = AnnConfig(variant="physics", max_epochs=3, patience=2)
+    result = train_ann(conf, train, val, data.rig, data.rig_id, tmp_path / "physics.onnx")
+    network = DistanceNetwork(result.onnx)
+    predicted = network.predict(train.pixels[:, :2], train.pixels[:, 2:])
+    error = np.linalg.norm(predicted - train.xyz, axis=1)
+    assert np.median(error) < 0.005  # the analytic prior: half a centimetre at most
+
+
+def test_unknown_variants_and_non_networks_are_refused(tmp_path, data):
+    loaded, train, _ = data
+    with pytest.raises(ValueError, match="unknown variant 'big'"):
+        AnnConfig(variant="big")
+    empty = Split(np.zeros((0, 4)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="validation split is empty"):
+        train_ann(AnnConfig(), train, empty, loaded.rig, loaded.rig_id, tmp_path / "x.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"junk")
+    with pytest.raises(ValueError, match="junk.onnx"):
+        DistanceNetwork(junk)
