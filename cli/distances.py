@@ -39,3 +39,45 @@ def build_training_set(
         table.add_row(name, str(counts["pairs"]), str(counts["keypoints"]))
     console.print(table)
     console.print(f"store: {store}")
+
+
+def train_ann(
+    store: Annotated[str, typer.Option(help="The store holding the training set.")],
+    training_set: Annotated[
+        str | None, typer.Option(help="The training set's artifact key (default: the newest).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Where to write the ONNX models and cards.")] = Path(
+        "models"
+    ),
+    variant: Annotated[
+        list[str] | None, typer.Option(help="paper and/or physics (default: both).")
+    ] = None,
+) -> None:
+    """Train the distance network (both variants), score it, write ONNX + card, register it."""
+    from cli.nightly import prefect_defaults
+
+    prefect_defaults()
+    from flows.train_ann import train_networks
+
+    variants = tuple(variant or ("paper", "physics"))
+    try:
+        with console.status(f"training {', '.join(variants)} on {store}"):
+            result = train_networks(
+                store=store, training_set=training_set, out=str(out), variants=variants
+            )
+    except (LookupError, ValueError, TypeError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    table = Table(title="distance networks, test split, 1-10 m")
+    for column in ("variant", "vs CAHV median", "IQR", "vs truth median", "sha256"):
+        table.add_column(column, justify="left" if column == "variant" else "right")
+    for name, trained in result.items():
+        v, t = trained["scores"]["vs_cahv"], trained["scores"]["vs_truth"]
+        table.add_row(
+            name,
+            f"{v['median_cm']:.4f} cm",
+            f"{v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm",
+            f"{t['median_cm']:.4f} cm",
+            trained["sha256"][:16],
+        )
+    console.print(table)

@@ -20,6 +20,7 @@ app.command("convert-coco")(train.convert_coco)
 app.command("eval-detector")(evaluate.eval_detector)
 app.command("perceive")(perceive.perceive)
 app.command("build-training-set")(distances.build_training_set)
+app.command("train-ann")(distances.train_ann)
 
 
 @app.command()

@@ -251,3 +251,51 @@ def load_training_data(store, ref) -> TrainingData:
         truth[name] = column(rows, ["truth_x_m", "truth_y_m", "truth_z_m"])
         spread[name] = column(rows, ["truth_spread_m"])[:, 0]
     return TrainingData(splits, truth, spread, rig, rig_id)
+
+
+def score_network(network, data: TrainingData, split: str = "test") -> dict:
+    """A trained network on one split, in the 1-10 m band: against the CAHV labels and,
+    where the training set carries them, against the true points (depth edges left out)."""
+    from rovervision.distance_metrics import distance_errors, summary_cm
+
+    part = data.splits[split]
+    origin = data.rig.left.center
+    predicted = network.predict(part.pixels[:, :2], part.pixels[:, 2:])
+    truth = data.truth[split].copy()
+    true_range = np.linalg.norm(truth - origin, axis=1)
+    with np.errstate(invalid="ignore"):
+        truth[~(data.spread[split] < 0.01 * true_range)] = np.nan
+    return {
+        "vs_cahv": summary_cm(distance_errors(predicted, part.xyz, origin)),
+        "vs_truth": summary_cm(distance_errors(predicted, truth, origin)),
+        "cahv_vs_truth": summary_cm(distance_errors(part.xyz, truth, origin)),
+    }
+
+
+def card(variant: str, result: AnnResult, scores: dict, data: TrainingData, source: str) -> str:
+    """The model card of a trained distance network (markdown)."""
+    counts = {name: len(s.xyz) for name, s in data.splits.items()}
+    v, t, c = scores["vs_cahv"], scores["vs_truth"], scores["cahv_vs_truth"]
+    return "\n".join(
+        [
+            f"# distance network, {variant} variant",
+            "",
+            f"- Rig: {data.rig_id} (the Pragyan NavCam rig when trained on a default drop)",
+            (
+                f"- Training set: {source}; keypoints train {counts['train']}, val {counts['val']}, "
+                f"test {counts['test']} (split by pair)"
+            ),
+            (
+                f"- Trained distances: {result.metadata['range_min_m']}-{result.metadata['range_max_m']} m "
+                "(beyond them the network's points are flagged)"
+            ),
+            f"- Epochs: {result.epochs} (best {result.best_epoch}), validation MAE {result.val_mae_m * 100:.4f} cm",
+            "",
+            "| test split, 1-10 m | median | IQR | points |",
+            "|---|---|---|---|",
+            f"| network vs CAHV labels | {v['median_cm']:.4f} cm | {v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm | {v['n']} |",
+            f"| network vs truth | {t['median_cm']:.4f} cm | {t['iqr_cm'][0]:.4f}-{t['iqr_cm'][1]:.4f} cm | {t['n']} |",
+            f"| CAHV vs truth | {c['median_cm']:.4f} cm | {c['iqr_cm'][0]:.4f}-{c['iqr_cm'][1]:.4f} cm | {c['n']} |",
+            "",
+        ]
+    )

@@ -24,3 +24,57 @@ def test_shipped_model_is_valid_and_carded(path):
     if path.name.startswith("detector-"):
         assert ast.literal_eval(metadata["names"]) == {0: "crater", 1: "rock", 2: "artifact"}
         assert ast.literal_eval(metadata["imgsz"]) == [480, 480]
+
+
+PRAGYAN = Path(__file__).resolve().parent / "data" / "realdata"
+
+
+def _pragyan():
+    from rovervision.camera import StereoRig, read_model
+
+    return StereoRig(
+        read_model(PRAGYAN / "ch3_nav_left_cahv.txt", units="mm"),
+        read_model(PRAGYAN / "ch3_nav_right_cahv.txt", units="mm"),
+    )
+
+
+def test_physics_network_measures_any_point_the_pragyan_rig_sees():
+    """Points anywhere 1-10 m ahead, projected exactly by the real rig: within 0.5 cm."""
+    import numpy as np
+
+    from rovervision.distance_metrics import distance_errors
+    from rovervision.distance_net import DistanceNetwork
+
+    rig = _pragyan()
+    network = DistanceNetwork(MODELS / "distance-physics.onnx")
+    assert network.rig_id == rig.rig_id
+    rng = np.random.default_rng(1)
+    origins, directions = rig.left.unproject(rng.uniform(0, 1023, (5000, 2)))
+    points = origins + rng.uniform(1.0, 10.0, (5000, 1)) * directions
+    predicted = network.predict(rig.left.project(points), rig.right.project(points))
+    assert np.median(distance_errors(predicted, points, rig.left.center)) * 100 <= 0.5
+
+
+def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
+    """Keypoints of a synthetic pair of another seed, CAHV-labelled: within the paper's
+    2.26 cm. (Off the ground, e.g. at random points in the air, it does far worse: it has
+    learnt the ground as much as the stereo geometry; its card says so.)"""
+    import cv2
+    import numpy as np
+
+    from rovervision.distance_metrics import distance_errors
+    from rovervision.distance_net import DistanceNetwork
+    from rovervision.enhance import clahe
+    from rovervision.synth.generate import SynthOptions, generate
+    from rovervision.training_set import label_pair
+
+    rig = _pragyan()
+    generate(tmp_path, SynthOptions(sites=1, frames=1, seed=4242))
+    left, right = sorted((tmp_path / "nav" / "data" / "calibrated").rglob("*.png"))
+    images = [clahe(cv2.imread(str(p), cv2.IMREAD_UNCHANGED)) for p in (left, right)]
+    labelled = label_pair(*images, rig)
+    network = DistanceNetwork(MODELS / "distance-paper.onnx")
+    assert network.rig_id == rig.rig_id
+    predicted = network.predict(labelled.px_left, labelled.px_right)
+    errors = distance_errors(predicted, labelled.xyz, rig.left.center)
+    assert errors.size > 100 and np.median(errors) * 100 <= 2.26

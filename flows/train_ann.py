@@ -1,0 +1,64 @@
+"""The distance-network training flow: a training-set artifact in, both network variants
+trained, scored on its held-out pairs, written as ONNX with cards and registered per rig."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
+from storage import ModelRegistry, open_store
+
+
+@task(name="train-ann", cache_policy=NO_CACHE)
+def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
+    """Train one variant, score it on the test split, write ONNX and card, register it."""
+    from rovervision.distance_net import DistanceNetwork
+    from tasks.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
+
+    store = open_store(store_uri)
+    data = load_training_data(store, store.ref("training_set", key))
+    target = Path(out) / f"distance-{variant}.onnx"
+    result = train_ann(
+        AnnConfig(variant=variant),
+        data.splits["train"],
+        data.splits["val"],
+        data.rig,
+        data.rig_id,
+        target,
+    )
+    scores = score_network(DistanceNetwork(target), data)
+    text = card(variant, result, scores, data, f"training_set artifact {key}")
+    target.with_suffix(".md").write_text(text)
+    target.with_suffix(".eval.json").write_text(json.dumps(scores, indent=2) + "\n")
+    metrics = {
+        "test_vs_cahv_median_cm": scores["vs_cahv"]["median_cm"],
+        "val_mae_m": result.val_mae_m,
+    }
+    sha256 = ModelRegistry(store).register(
+        target.read_bytes(),
+        name=f"distance-{variant}",
+        rig_id=data.rig_id,
+        card=text,
+        metrics=metrics,
+    )
+    return {"onnx": str(target), "sha256": sha256, "scores": scores, "metadata": result.metadata}
+
+
+@flow(name="train-ann", log_prints=False)
+def train_networks(
+    store: str,
+    training_set: str | None = None,
+    out: str = "models",
+    variants: tuple[str, ...] = ("paper", "physics"),
+) -> dict:
+    """Train `variants` on the training set `training_set` (its key; default: the newest)."""
+    if training_set is None:
+        built = open_store(store).catalog("training_set").to_pylist()
+        if not built:
+            raise LookupError(f"{store}: no training set (run rover-vision build-training-set)")
+        training_set = max(built, key=lambda m: m["created"])["key"]
+    Path(out).mkdir(parents=True, exist_ok=True)
+    return {variant: train_variant(store, training_set, variant, out) for variant in variants}
