@@ -81,3 +81,75 @@ def train_ann(
             trained["sha256"][:16],
         )
     console.print(table)
+
+
+def eval_distances(
+    drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
+    truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
+    store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
+    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    plots: Annotated[
+        Path | None, typer.Option(help="Folder for the PNG plots (default: beside the JSON).")
+    ] = None,
+    ann: Annotated[
+        Path | None, typer.Option(help="The paper network (default: the shipped one).")
+    ] = None,
+    pinn: Annotated[
+        Path | None, typer.Option(help="The physics-informed one (default: the shipped one).")
+    ] = None,
+    pairs: Annotated[
+        str,
+        typer.Option(
+            help="Held-out pairs: 'test' (the drop's test split) or 'all' (a drop the networks never saw)."
+        ),
+    ] = "test",
+) -> None:
+    """Score CAHV and both networks on a synthetic drop's held-out pairs (1-10 m)."""
+    import json
+
+    from cli.nightly import prefect_defaults
+    from rovervision.shipped import shipped_model
+
+    prefect_defaults()
+    from flows.nightly import nightly
+    from flows.training_set import training_set
+    from schemas import ArtifactRef
+    from storage import open_store
+    from tasks.distance_plots import plot_error_by_distance, plot_true_vs_predicted
+    from tasks.eval_distances import evaluate
+
+    if pairs not in ("test", "all"):
+        console.print(f"[red]error:[/red] --pairs is test or all, not {pairs!r}")
+        raise typer.Exit(2)
+    try:
+        networks = {
+            "ann": ann or shipped_model("distance-paper.onnx"),
+            "pinn": pinn or shipped_model("distance-physics.onnx"),
+        }
+        with console.status(f"running the nightly and training-set flows on {drop}"):
+            night = nightly(drop=drop, store=store)
+            built = training_set(drop=drop, store=store, truth=str(truth))
+        summary, arrays = evaluate(
+            open_store(store),
+            ArtifactRef.from_dict(built["training_set"]),
+            ArtifactRef.from_dict(night["objects"]),
+            ArtifactRef.from_dict(night["matches"]),
+            truth,
+            networks,
+            ("test",) if pairs == "test" else ("train", "val", "test"),
+        )
+    except (FileNotFoundError, LookupError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(summary, indent=2) + "\n")
+    folder = plots or json_out.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    drawn = [plot_true_vs_predicted(arrays, folder), plot_error_by_distance(arrays, folder)]
+    table = Table(title=f"distances on the held-out pairs of {drop}, 1-10 m")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in summary.items():
+        table.add_row(name, str(value if not isinstance(value, float) else f"{value:.4f}"))
+    console.print(table)
+    console.print(f"scores: {json_out}; plots: {', '.join(str(p) for p in drawn)}")

@@ -50,7 +50,8 @@ def eval_detector(
         typer.Option(help="A COCO split folder (_annotations.coco.json beside its images)."),
     ] = None,
     synth: Annotated[
-        Path | None, typer.Option(help="A `rover-vision synth` output folder (its held-out sites).")
+        list[Path] | None,
+        typer.Option(help="A `rover-vision synth` output folder (its held-out sites); repeatable."),
     ] = None,
     split: Annotated[str, typer.Option(help="Which split of --synth to score.")] = "test",
     overlay: Annotated[
@@ -65,12 +66,12 @@ def eval_detector(
     from rovervision.shipped import DETECTOR, shipped_model
     from tasks.eval_detector import coco_images, evaluate_model, json_safe, synth_images
 
-    if (coco is None) == (synth is None):
+    if (coco is None) == (not synth):
         console.print("[red]error:[/red] give exactly one of --coco DIR and --synth DIR")
         raise typer.Exit(2)
     try:
         model_path = model or shipped_model(DETECTOR)
-        images = coco_images(coco) if coco else synth_images(synth, split)
+        images = coco_images(coco) if coco else [i for d in synth for i in synth_images(d, split)]
         with console.status(f"detecting in {len(images)} images"):
             scores = evaluate_model(
                 model_path,
@@ -82,8 +83,9 @@ def eval_detector(
     except (FileNotFoundError, ValueError) as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
-    scores = {**scores, "model": model_path.name, "data": str(coco or synth), "split": split}
+    data = str(coco) if coco else " + ".join(map(str, synth))
+    scores = {**scores, "model": model_path.name, "data": data, "split": split}
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(scores), indent=2, allow_nan=False) + "\n")
-    print_scores(scores, f"{model_path.name} on {coco or synth}")
+    print_scores(scores, f"{model_path.name} on {data}")
     console.print(f"scores: {json_out}" + (f"  overlays: {overlay}" if overlay else ""))

@@ -21,6 +21,7 @@ app.command("eval-detector")(evaluate.eval_detector)
 app.command("perceive")(perceive.perceive)
 app.command("build-training-set")(distances.build_training_set)
 app.command("train-ann")(distances.train_ann)
+app.command("eval-distances")(distances.eval_distances)
 
 
 @app.command()

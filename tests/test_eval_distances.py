@@ -1,0 +1,50 @@
+"""`rover-vision eval-distances` on a synthetic drop the shipped networks never saw."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from prefect.testing.utilities import prefect_test_harness
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.synth.generate import SynthOptions, generate
+
+KEYS = {
+    "ann_vs_cahv_median_cm",
+    "ann_vs_cahv_iqr_cm",
+    "pinn_vs_cahv_median_cm",
+    "cahv_vs_truth_median_cm",
+    "ann_vs_truth_median_cm",
+    "objects_vs_truth_median_pct",
+    "n_points",
+    "n_objects",
+}
+
+
+@pytest.mark.slow
+def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
+    generate(tmp_path / "drop", SynthOptions(sites=1, frames=3, seed=3100))
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    out = tmp_path / "eval" / "distances.json"
+    args = [
+        "eval-distances",
+        "--drop",
+        str(tmp_path / "drop"),
+        "--truth",
+        str(tmp_path / "drop" / "truth"),
+    ]
+    args += ["--store", str(tmp_path / "store"), "--json", str(out), "--pairs", "all"]
+    with prefect_test_harness(server_startup_timeout=90):
+        result = CliRunner().invoke(app, args, terminal_width=140)
+    assert result.exit_code == 0, result.output
+    figures = json.loads(out.read_text())
+    assert KEYS <= set(figures) and figures["held_out_pairs"] == 3
+    assert figures["n_points"] > 200 and len(figures["ann_vs_cahv_iqr_cm"]) == 2
+    assert figures["ann_vs_cahv_median_cm"] <= 2.26 and figures["pinn_vs_cahv_median_cm"] <= 0.5
+    assert figures["cahv_vs_truth_median_pct"] <= 1.0
+    for plot in ("true_vs_predicted.png", "error_by_distance.png"):
+        assert (out.parent / plot).stat().st_size > 10_000
+    bad = CliRunner().invoke(app, [*args[:-1], "some"])
+    assert bad.exit_code == 2 and "test or all" in bad.output
