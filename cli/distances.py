@@ -69,7 +69,7 @@ def train_ann(
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
     table = Table(title="distance networks, test split, 1-10 m")
-    for column in ("variant", "vs CAHV median", "IQR", "vs truth median", "sha256"):
+    for column in ("variant", "vs CAHV median", "IQR", "vs truth median", "sha256", "current"):
         table.add_column(column, justify="left" if column == "variant" else "right")
     for name, trained in result.items():
         v, t = trained["scores"]["vs_cahv"], trained["scores"]["vs_truth"]
@@ -79,6 +79,7 @@ def train_ann(
             f"{v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm",
             f"{t['median_cm']:.4f} cm",
             trained["sha256"][:16],
+            "promoted" if trained["promoted"] else "kept the current one",
         )
     console.print(table)
 

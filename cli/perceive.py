@@ -35,11 +35,16 @@ def perceive(
         Path | None, typer.Option(help="Detector ONNX model (default: the shipped one).")
     ] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
+    method: Annotated[
+        str,
+        typer.Option(help="auto (the shipped network for this rig, else CAHV), cahv or ann."),
+    ] = "auto",
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Detect the objects of one pair and measure their distances (no Prefect, no store)."""
     from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch, read_model
     from rovervision.detect import Detector, DetectorConfig
+    from rovervision.distance_net import shipped_network
     from rovervision.perceive import perceive_pair
     from rovervision.shipped import DETECTOR, shipped_model
 
@@ -56,7 +61,11 @@ def perceive(
         if problem:
             console.print(f"[red]error:[/red] {path}: {problem}")
             raise typer.Exit(2)
-    result = perceive_pair(images[0], images[1], stereo, model)
+    network = shipped_network(stereo.rig_id) if method != "cahv" else None
+    if method not in ("auto", "cahv", "ann") or (method == "ann" and network is None):
+        console.print(f"[red]error:[/red] method {method!r}: no network for this rig, or unknown")
+        raise typer.Exit(2)
+    result = perceive_pair(images[0], images[1], stereo, model, network)
     if as_json:
         rows = [
             {
@@ -78,8 +87,9 @@ def perceive(
         "X",
         "Y",
         "Z",
-        "keypoints",
+        "kp",
         "miss mm",
+        "method",
     ):
         table.add_column(column, justify="left" if column == "class" else "right")
     for k, o in enumerate(sorted(result.objects, key=lambda o: o.range_m), 1):
@@ -93,7 +103,8 @@ def perceive(
             f"{o.y_m:.2f}",
             f"{o.z_m:.2f}",
             str(o.n_keypoints),
-            f"{o.miss_m * 1e3:.1f}",
+            "-" if math.isnan(o.miss_m) else f"{o.miss_m * 1e3:.1f}",
+            o.method + (" (beyond training)" if o.beyond_training else ""),
         )
     console.print(table)
     dropped = ", ".join(f"{n} {r.replace('_', ' ')}" for r, n in result.rejected.items() if n)

@@ -1,5 +1,7 @@
 """The distance-network training flow: a training-set artifact in, both network variants
-trained, scored on its held-out pairs, written as ONNX with cards and registered per rig."""
+trained, scored on its held-out pairs, written as ONNX with cards and registered per rig;
+the promotion gate makes a new network current only if it beats the current one on the
+same held-out split."""
 
 from __future__ import annotations
 
@@ -37,14 +39,35 @@ def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
         "test_vs_cahv_median_cm": scores["vs_cahv"]["median_cm"],
         "val_mae_m": result.val_mae_m,
     }
-    sha256 = ModelRegistry(store).register(
-        target.read_bytes(),
-        name=f"distance-{variant}",
-        rig_id=data.rig_id,
-        card=text,
-        metrics=metrics,
+    name = f"distance-{variant}"
+    registry = ModelRegistry(store)
+    sha256 = registry.register(
+        target.read_bytes(), name=name, rig_id=data.rig_id, card=text, metrics=metrics
     )
-    return {"onnx": str(target), "sha256": sha256, "scores": scores, "metadata": result.metadata}
+    current = registry.current(data.rig_id, name)
+    current_value = None
+    if current is not None and current["sha256"] != sha256:  # score it on the same split
+        model = registry.get(current["sha256"], data.rig_id)
+        path = target.with_name(f"current-{model.sha256}.onnx")
+        path.write_bytes(model.onnx)
+        current_value = score_network(DistanceNetwork(path), data)["vs_cahv"]["median_cm"]
+        path.unlink()
+    promoted = registry.promote_if_better(
+        sha256,
+        data.rig_id,
+        name,
+        "test_vs_cahv_median_cm",
+        scores["vs_cahv"]["median_cm"],
+        current_value,
+    )
+    return {
+        "onnx": str(target),
+        "sha256": sha256,
+        "scores": scores,
+        "metadata": result.metadata,
+        "promoted": promoted,
+        "current_value": current_value,
+    }
 
 
 @flow(name="train-ann", log_prints=False)

@@ -64,3 +64,19 @@ class DistanceNetwork:
 
     def points(self, px_left: np.ndarray, px_right: np.ndarray) -> tuple[np.ndarray, None]:
         return self.predict(px_left, px_right), None
+
+
+NETWORK_PREFERENCE = ("distance-physics", "distance-paper")  # the more accurate first
+
+
+def shipped_network(rig_id: str | None) -> DistanceNetwork | None:
+    """The shipped distance network trained for `rig_id` (physics-informed preferred)."""
+    from rovervision.shipped import models_dir
+
+    for name in NETWORK_PREFERENCE:
+        path = models_dir() / f"{name}.onnx"
+        if rig_id is not None and path.is_file():
+            network = DistanceNetwork(path)
+            if network.rig_id == rig_id:
+                return network
+    return None

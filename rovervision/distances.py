@@ -69,6 +69,7 @@ class ObjectDistance:
     miss_m: float  # median ray miss distance (NaN for a method without rays)
     method: str
     model_sha256: str | None
+    beyond_training: bool = False  # the network was not trained at this distance
 
 
 def object_distances(
@@ -90,6 +91,8 @@ def object_distances(
         q25, median, q75 = np.percentile(ranges, [25, 50, 75])
         x, y, z = np.median(points, axis=0)
         left, right = left_boxes[match.left], right_boxes[match.right]
+        outside = getattr(method, "beyond_training", None)
+        flagged = bool(outside(np.array([[x, y, z]]), rig.left.center)[0]) if outside else False
         rows.append(
             ObjectDistance(
                 left=match.left,
@@ -108,6 +111,7 @@ def object_distances(
                 miss_m=float(np.median(miss[finite])) if miss is not None else float("nan"),
                 method=method.name,
                 model_sha256=method.model_sha256,
+                beyond_training=flagged,
             )
         )
     return rows

@@ -7,7 +7,7 @@ from schemas.detections import DETECTIONS
 from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
-from schemas.model_registry import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from schemas.model_registry import MODEL_CURRENT, MODEL_REGISTRY, ModelInfo, RegisteredModel
 from schemas.objects import MATCH_REJECTIONS, MATCHES, OBJECTS, TRAINING_SET
 from schemas.products import PAIRS, PRODUCTS
 from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
@@ -20,6 +20,7 @@ __all__ = [
     "MANIFEST",
     "MATCHES",
     "MATCH_REJECTIONS",
+    "MODEL_CURRENT",
     "MODEL_REGISTRY",
     "OBJECTS",
     "PAIRS",

@@ -54,3 +54,22 @@ class RegisteredModel(ModelInfo):
     """A registered model with its ONNX bytes, ready for onnxruntime."""
 
     onnx: bytes
+
+
+MODEL_CURRENT = register(
+    SchemaSpec(
+        "model_current",
+        1,
+        pa.schema(
+            [
+                pa.field("rig_id", pa.string(), nullable=False),
+                pa.field("name", pa.string(), nullable=False),
+                pa.field("sha256", pa.string(), nullable=False),
+                pa.field("metric", pa.string(), nullable=False),  # what the gate compared
+                pa.field("value", pa.float64(), nullable=False),  # lower is better
+                pa.field("previous", pa.string()),  # the model it replaced
+                pa.field("promoted", pa.timestamp("us", tz="UTC"), nullable=False),
+            ]
+        ),
+    )
+)

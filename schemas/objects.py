@@ -75,6 +75,7 @@ OBJECTS = register(
                 ("miss_m", pa.float64()),  # median ray miss distance (null for the network)
                 ("method", pa.string()),  # cahv | ann
                 ("model_sha256", pa.string()),  # the distance network's (null for cahv)
+                ("beyond_training", pa.bool_()),  # the network never saw this distance
                 ("detector_sha256", pa.string()),
                 ("rig_id", pa.string()),
                 *_PARTITIONS,

@@ -5,6 +5,7 @@ artifacts/<stage>/<key>/_manifest.parquet        commits the artifact (written l
 artifacts/<stage>/<key>/data/[<col>=<value>/...]part-<sha16>.parquet
 quarantine/part-<sha16>.parquet
 models/<rig_id>/<sha256>.parquet
+current/<rig_id>/<model name>.parquet            which registered model serves the rig
 ```
 Every name that comes from a caller is checked to be one plain path segment, so a
 stage, key or rig id read from a JSON ref can never point outside the store.
@@ -21,6 +22,7 @@ from urllib.parse import quote
 ARTIFACTS = "artifacts"
 QUARANTINE = "quarantine"
 MODELS = "models"
+CURRENT = "current"
 MANIFEST_NAME = "_manifest.parquet"
 IMAGE_PARTITIONS = ("mission", "instrument", "acquisition_date")
 """How image-derived tables are partitioned; the columns stay inside the files too."""

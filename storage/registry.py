@@ -17,7 +17,7 @@ from typing import Any
 import pyarrow as pa
 
 from rovervision import __version__
-from schemas import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from schemas import MODEL_CURRENT, MODEL_REGISTRY, ModelInfo, RegisteredModel
 from storage import layout
 from storage.errors import IntegrityError
 from storage.store import ArtifactStore
@@ -130,3 +130,51 @@ class ModelRegistry:
         """Every registered model (of one rig, if given), oldest first, without the bytes."""
         infos = [self._read_info(path) for path in self._paths(rig_id)]
         return sorted(infos, key=lambda info: (info.created, info.rig_id, info.sha256))
+
+    def _current_path(self, rig_id: str, name: str) -> str:
+        rig = layout.check_segment(rig_id, "rig id")
+        return f"{layout.CURRENT}/{rig}/{layout.check_segment(name, 'model name')}.parquet"
+
+    def current(self, rig_id: str, name: str) -> dict[str, Any] | None:
+        """The promotion record of the model named `name` serving `rig_id`, or None."""
+        path = self._current_path(rig_id, name)
+        if not self.store.file_exists(path):
+            return None
+        return self.store.read_file(path, MODEL_CURRENT.name).to_pylist()[0]
+
+    def promote_if_better(
+        self,
+        sha256: str,
+        rig_id: str,
+        name: str,
+        metric: str,
+        value: float,
+        current_value: float | None,
+    ) -> bool:
+        """The promotion gate: make `sha256` the current `name` for `rig_id` if there is none,
+        or if `value` beats the current model's `current_value` (both scored by the caller
+        on the same held-out split; lower is better). Returns whether it was promoted."""
+        self.get(sha256, rig_id)  # only a registered, intact model can serve
+        known = self.current(rig_id, name)
+        if known is not None:
+            if known["sha256"] == sha256:
+                return False
+            if current_value is None:
+                raise ValueError(f"score the current {name} ({known['sha256']}) on the same split")
+            if not value < current_value:
+                return False
+        row = {
+            "rig_id": rig_id,
+            "name": name,
+            "sha256": sha256,
+            "metric": metric,
+            "value": float(value),
+            "previous": known["sha256"] if known else None,
+            "promoted": datetime.now(timezone.utc),
+        }
+        self.store.put_file(
+            self._current_path(rig_id, name),
+            pa.Table.from_pylist([row], schema=MODEL_CURRENT.schema),
+            MODEL_CURRENT,
+        )
+        return True

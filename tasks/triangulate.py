@@ -1,8 +1,10 @@
 """Stage 5, triangulate: the matched keypoints of every object to 3D, and per object its
 distance, as the `objects` table (the paper's figure 2, with method and model ids).
 
-The method here is CAHV least squares on the pair's own camera models; the distance
-network joins through the same `rovervision.distances.PointMethod` interface.
+Methods: `cahv` (least squares on the pair's own camera models), `ann` (the distance
+network serving the pair's rig: tasks.networks) and `auto`, the default: the network where
+one serves the rig, CAHV otherwise. The networks chosen (their sha256 per rig) are part of
+the key, so promoting a new network gives a new objects table.
 """
 
 from __future__ import annotations
@@ -14,29 +16,52 @@ import numpy as np
 import pyarrow as pa
 from prefect import task
 
+from rovervision.distance_net import DistanceNetwork
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.match import MatchedObject
 from schemas import OBJECTS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from tasks.caching import committed_cache_key
 from tasks.match import PARTITIONS, detections_by_image, pair_rigs
+from tasks.networks import network_for_rig
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
 STAGE = "triangulate"
 STAGE_VERSION = 1
+METHODS = ("auto", "cahv", "ann")
 
 
 @dataclass(frozen=True)
 class TriangulateConfig:
     """The method (part of the key) and pairs per chunk."""
 
-    method: str = "cahv"
+    method: str = "auto"
     chunk_pairs: int = 64
 
     def __post_init__(self) -> None:
-        if self.method != "cahv":
-            raise ValueError(f"unknown triangulation method {self.method!r} (known: cahv)")
+        if self.method not in METHODS:
+            raise ValueError(
+                f"unknown triangulation method {self.method!r} (known: {', '.join(METHODS)})"
+            )
+
+
+def networks_by_rig(
+    conf: TriangulateConfig, store: ArtifactStore, rig_ids: set[str | None]
+) -> dict[str | None, DistanceNetwork | None]:
+    """The network each rig is triangulated with (None: CAHV)."""
+    if conf.method == "cahv":
+        return dict.fromkeys(rig_ids)
+    chosen = {rig: network_for_rig(store, rig) for rig in rig_ids}
+    missing = sorted(str(rig) for rig, net in chosen.items() if net is None)
+    if conf.method == "ann" and missing:
+        raise LookupError(f"no distance network serves rig(s) {', '.join(missing)}")
+    return chosen
+
+
+def _params(conf: TriangulateConfig, networks: dict) -> dict:
+    shas = {str(rig): (net.model_sha256 if net else None) for rig, net in networks.items()}
+    return {**asdict(conf), "networks": shas}
 
 
 def _matched(rows: list[dict]) -> list[MatchedObject]:
@@ -54,8 +79,16 @@ def _matched(rows: list[dict]) -> list[MatchedObject]:
     ]
 
 
-def triangulate_key(conf: TriangulateConfig, inputs: list[ArtifactRef]) -> str:
-    return artifact_key(STAGE, STAGE_VERSION, asdict(conf), [ref.key for ref in inputs])
+def _rig_ids(store: ArtifactStore, pairs: ArtifactRef) -> dict[str, str | None]:
+    columns = ["pair_id", "rig_id"]
+    return {r["pair_id"]: r["rig_id"] for r in store.read_table(pairs, columns=columns).to_pylist()}
+
+
+def triangulate_key(
+    conf: TriangulateConfig, inputs: list[ArtifactRef], store: ArtifactStore
+) -> str:
+    networks = networks_by_rig(conf, store, set(_rig_ids(store, inputs[0]).values()))
+    return artifact_key(STAGE, STAGE_VERSION, _params(conf, networks), [r.key for r in inputs])
 
 
 def run(
@@ -68,14 +101,13 @@ def run(
 ) -> ArtifactRef:
     """The objects table of the matched objects; returns at once if this was done before."""
     inputs = [pairs, detections, matches]
-    key = triangulate_key(conf, inputs)
+    rig_ids = _rig_ids(store, pairs)
+    networks = networks_by_rig(conf, store, set(rig_ids.values()))
+    params = _params(conf, networks)
+    key = artifact_key(STAGE, STAGE_VERSION, params, [r.key for r in inputs])
     if store.exists(STAGE, key):
         return store.ref(STAGE, key)
     rigs = pair_rigs(store, pairs)
-    rig_ids = {
-        r["pair_id"]: r["rig_id"]
-        for r in store.read_table(pairs, columns=["pair_id", "rig_id"]).to_pylist()
-    }
     boxes = detections_by_image(store, detections)
     detector = {
         r["pair_id"]: r["model_sha256"]
@@ -88,7 +120,7 @@ def run(
         STAGE,
         OBJECTS,
         stage_version=STAGE_VERSION,
-        params=asdict(conf),
+        params=params,
         inputs=inputs,
         partition_by=IMAGE_PARTITIONS,
     ) as out:
@@ -99,7 +131,8 @@ def run(
                 rig, matched = rigs[pair_id], by_pair[pair_id]
                 left, right = boxes[(pair_id, "left")], boxes[(pair_id, "right")]
                 where = {name: matched[0][name] for name in PARTITIONS}
-                found = object_distances(_matched(matched), left, right, rig, CahvLeastSquares(rig))
+                method = networks.get(rig_ids.get(pair_id)) or CahvLeastSquares(rig)
+                found = object_distances(_matched(matched), left, right, rig, method)
                 for index, o in enumerate(found):
                     rows.append(
                         {
@@ -131,6 +164,7 @@ def run(
                             "miss_m": None if np.isnan(o.miss_m) else o.miss_m,
                             "method": o.method,
                             "model_sha256": o.model_sha256,
+                            "beyond_training": o.beyond_training,
                             "detector_sha256": detector.get(pair_id),
                             "rig_id": rig_ids.get(pair_id),
                             **where,
@@ -147,7 +181,8 @@ def run(
 def _cache_key(context, parameters: dict) -> str:
     """The objects artifact key (tasks.caching)."""
     inputs = [ArtifactRef.from_dict(parameters[k]) for k in ("pairs", "detections", "matches")]
-    key = triangulate_key(TriangulateConfig(**parameters["conf"]), inputs)
+    store = open_store(parameters["store_uri"])
+    key = triangulate_key(TriangulateConfig(**parameters["conf"]), inputs, store)
     return committed_cache_key(context, STAGE, key, parameters["store_uri"])
 
 

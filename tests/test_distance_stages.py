@@ -8,7 +8,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from rovervision.distance_net import DistanceNetwork
 from rovervision.match import REASONS
+from rovervision.shipped import shipped_model
 from rovervision.synth.generate import SynthOptions, generate
 from schemas import DETECTIONS, PAIRS
 from storage import IMAGE_PARTITIONS, open_store
@@ -71,9 +73,8 @@ def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
     store, pairs, enhanced, detections, truth_of = staged
     conf = match.MatchStageConfig(chunk_pairs=1)
     matches, rejections = match.run(conf, pairs, enhanced, detections, store)
-    objects_ref = triangulate.run(
-        triangulate.TriangulateConfig(), pairs, detections, matches, store
-    )
+    cahv = triangulate.TriangulateConfig(method="cahv")
+    objects_ref = triangulate.run(cahv, pairs, detections, matches, store)
     objects = store.read_table(objects_ref).to_pylist()
     refused = store.read_table(rejections).to_pylist()
     assert {r["reason"] for r in refused} <= set(REASONS)
@@ -88,6 +89,7 @@ def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
         ]
         assert o["n_keypoints"] == len(keypoints) >= 4
         assert o["method"] == "cahv" and o["model_sha256"] is None and o["rig_id"]
+        assert o["beyond_training"] is False
         assert o["detector_sha256"] == "truth" and o["miss_m"] < 0.01
         true = truth_of[(o["pair_id"], keypoints[0]["left_detection"])]["left_median_range_m"]
         if 1.0 <= true <= 10.0:
@@ -95,10 +97,28 @@ def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
     assert len(errors) >= 10 and np.median(errors) < 0.02
     again = match.run(conf, pairs, enhanced, detections, store)
     assert again == (matches, rejections)  # done before: nothing recomputed
-    assert (
-        triangulate.run(triangulate.TriangulateConfig(), pairs, detections, matches, store)
-        == objects_ref
+    assert triangulate.run(cahv, pairs, detections, matches, store) == objects_ref
+
+
+def test_auto_uses_the_network_serving_the_rig(staged):
+    store, pairs, enhanced, detections, _ = staged
+    matches, _ = match.run(
+        match.MatchStageConfig(chunk_pairs=1), pairs, enhanced, detections, store
     )
+    cahv = triangulate.TriangulateConfig(method="cahv")
+    by_cahv = store.read_table(triangulate.run(cahv, pairs, detections, matches, store)).to_pylist()
+    auto = triangulate.run(triangulate.TriangulateConfig(), pairs, detections, matches, store)
+    by_network = store.read_table(auto).to_pylist()
+    physics = DistanceNetwork(shipped_model("distance-physics.onnx"))
+    assert {o["method"] for o in by_network} == {"ann"}  # the shipped network for this rig
+    assert {o["model_sha256"] for o in by_network} == {physics.model_sha256}
+    assert all(o["miss_m"] is None for o in by_network)
+    assert not any(o["beyond_training"] for o in by_network if 1 <= o["range_m"] <= 19)
+    for a, b in zip(by_cahv, by_network, strict=True):
+        assert b["range_m"] == pytest.approx(a["range_m"], abs=1e-3)
+    ann = triangulate.TriangulateConfig(method="ann")
+    explicit = triangulate.run(ann, pairs, detections, matches, store)
+    assert explicit.key != auto.key  # the method is part of the key, the network too
 
 
 def test_pairs_without_camera_models_are_counted_not_matched(staged):

@@ -51,6 +51,9 @@ def test_cli_prints_json_and_names_bad_input(drop, tmp_path):
     assert result.exit_code == 0, result.output
     out = json.loads(result.output)
     assert set(out) == {"objects", "rejected", "milliseconds"}
+    assert {o["method"] for o in out["objects"]} <= {"ann"}  # the shipped network for Pragyan
+    cahv = CliRunner().invoke(app, [*args, "--units", "mm", "--json", "--method", "cahv"])
+    assert {o["method"] for o in json.loads(cahv.output)["objects"]} <= {"cahv"}
     table = CliRunner().invoke(app, [*args, "--units", "mm"], terminal_width=150)
     assert (
         table.exit_code == 0

@@ -141,3 +141,23 @@ def test_register_refuses_malformed_input(
     arguments = {"name": "m", "rig_id": RIG, "card": "", "metrics": {}, **options}
     with pytest.raises(error):
         ModelRegistry(store).register(onnx, **arguments)  # type: ignore[arg-type]
+
+
+def test_the_promotion_gate_keeps_the_better_model(store: ArtifactStore) -> None:
+    registry = ModelRegistry(store)
+    first = register(registry)
+    other = register(registry, onnx=ONNX + b"2")
+    third = register(registry, onnx=ONNX + b"3")
+    assert registry.current(RIG, "distance-ann") is None
+    assert registry.promote_if_better(first, RIG, "distance-ann", "median_cm", 0.30, None)
+    with pytest.raises(ValueError, match="score the current"):
+        registry.promote_if_better(other, RIG, "distance-ann", "median_cm", 0.2, None)
+    assert not registry.promote_if_better(other, RIG, "distance-ann", "median_cm", 0.31, 0.30)
+    assert registry.current(RIG, "distance-ann")["sha256"] == first  # the worse one waits
+    assert registry.promote_if_better(third, RIG, "distance-ann", "median_cm", 0.25, 0.30)
+    current = registry.current(RIG, "distance-ann")
+    assert (current["sha256"], current["previous"], current["value"]) == (third, first, 0.25)
+    assert not registry.promote_if_better(third, RIG, "distance-ann", "median_cm", 0.1, 0.25)
+    assert len(registry.list_models(RIG)) == 3  # pointers are not models
+    with pytest.raises(LookupError):
+        registry.promote_if_better("0" * 64, RIG, "distance-ann", "median_cm", 0.0, 0.25)

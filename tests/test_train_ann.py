@@ -17,6 +17,13 @@ pytest.importorskip("onnx")
 from tasks.train_ann import AnnConfig, Split, load_training_data, train_ann
 
 
+class _Handle:
+    """Where the fixture's training set lives, for the flow test."""
+
+    store = None
+    ref = None
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("ann")
@@ -31,6 +38,7 @@ def data(tmp_path_factory):
     pixels = np.concatenate([s.pixels for s in loaded.splits.values()])
     xyz = np.concatenate([s.xyz for s in loaded.splits.values()])
     cut = int(0.8 * len(xyz))  # four pairs may leave a split empty: cut by keypoint here
+    _Handle.store, _Handle.ref = store, ref
     return loaded, Split(pixels[:cut], xyz[:cut]), Split(pixels[cut:], xyz[cut:])
 
 
@@ -71,3 +79,40 @@ def test_unknown_variants_and_non_networks_are_refused(tmp_path, data):
     junk.write_bytes(b"junk")
     with pytest.raises(ValueError, match="junk.onnx"):
         DistanceNetwork(junk)
+
+
+def test_flow_registers_promotes_once_and_writes_cards(data, tmp_path, monkeypatch):
+    import pyarrow as pa
+    from prefect.testing.utilities import prefect_test_harness
+
+    from flows.train_ann import train_networks
+    from schemas import TRAINING_SET
+    from storage import IMAGE_PARTITIONS, ModelRegistry
+
+    loaded, _, _ = data
+    store = _Handle.store
+    rows = store.read_table(_Handle.ref).to_pylist()
+    order = sorted({r["pair_id"] for r in rows})  # four pairs: two train, one val, one test
+    splits = dict(zip(order, ["train", "train", "val", "test"], strict=True))
+    for row in rows:
+        row["split"] = splits[row["pair_id"]]
+    with store.writer(
+        "training_set",
+        TRAINING_SET,
+        stage_version=1,
+        params={"splits": "by sorted pair id"},
+        inputs=store.manifest(_Handle.ref).inputs,
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        out.write(pa.Table.from_pylist(rows, schema=TRAINING_SET.schema))
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    run = {"store": store.uri, "training_set": out.ref.key, "out": str(tmp_path)}
+    with prefect_test_harness(server_startup_timeout=90):
+        first = train_networks(**run, variants=("physics",))
+        second = train_networks(**run, variants=("physics",))
+    trained = first["physics"]
+    assert trained["promoted"] and not second["physics"]["promoted"]  # same bytes: no change
+    current = ModelRegistry(_Handle.store).current(loaded.rig_id, "distance-physics")
+    assert current["sha256"] == trained["sha256"]
+    assert (tmp_path / "distance-physics.md").read_text().startswith("# distance network")
+    assert (tmp_path / "distance-physics.eval.json").is_file()
