@@ -29,6 +29,9 @@ class DetectorTrainConfig:
     epochs: int = 100
     batch: int = 16
     lr0: float = 0.001
+    # named, so that lr0 holds: Ultralytics' "auto" ignores lr0 and picks SGD at 0.01 for
+    # runs of over 10,000 iterations
+    optimizer: str = "AdamW"
     patience: int = 15
     nbs: int = 16  # nominal batch: 16 = one optimiser step per batch (64 gives 4x fewer)
     seed: int = 0

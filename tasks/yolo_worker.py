@@ -73,6 +73,7 @@ def main(request_path: str) -> None:
         imgsz=conf["imgsz"],
         batch=conf["batch"],
         lr0=conf["lr0"],
+        optimizer=conf["optimizer"],
         patience=conf["patience"],
         nbs=conf["nbs"],
         seed=conf["seed"],

@@ -51,6 +51,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result["metrics"])
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
+    assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
     frame = cv2.imread(str(next((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))), 0)
     assert len(Detector(result["onnx"]).detect([frame, frame])) == 2  # a batch of two
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["synthetic_test_sites"]
