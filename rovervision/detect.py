@@ -10,7 +10,6 @@ trained on other classes or at another size needs no code change.
 from __future__ import annotations
 
 import ast
-import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import onnxruntime as ort
+
+from rovervision.onnx_session import file_sha256, open_session
 
 PAD_GREY = 114  # Ultralytics' letterbox fill; the model was trained on it
 
@@ -127,15 +128,6 @@ def decode(
     return boxes, scores[kept], class_ids[kept]
 
 
-def file_sha256(path: Path) -> str:
-    """The sha256 of a file: a model's identity in every table it produces."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _model_metadata(session: ort.InferenceSession, path: Path) -> tuple[tuple[str, ...], int]:
     """Class names (in id order) and the square input size, from the model's metadata."""
     meta = session.get_modelmeta().custom_metadata_map
@@ -160,18 +152,8 @@ class Detector:
 
     def __init__(self, model_path: str | Path, conf: DetectorConfig | None = None) -> None:
         self.path = Path(model_path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"detector model {self.path} does not exist")
         self.conf = conf or DetectorConfig()
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.conf.threads
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(
-                str(self.path), options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as err:  # noqa: BLE001 - onnxruntime's errors derive from Exception only
-            raise ValueError(f"{self.path}: onnxruntime cannot load it: {err}") from None
+        self.session = open_session(self.path, self.conf.threads, "detector model")
         self.classes, self.input_size = _model_metadata(self.session, self.path)
         model_input = self.session.get_inputs()[0]
         self._input_name = model_input.name

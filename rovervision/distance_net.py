@@ -12,9 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
-from rovervision.detect import file_sha256
+from rovervision.onnx_session import file_sha256, open_session
 
 ANN_METHOD = "ann"
 
@@ -30,17 +29,7 @@ class DistanceNetwork:
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"distance network {self.path} does not exist")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.threads
-        options.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(
-                str(self.path), options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as err:  # noqa: BLE001 - onnxruntime's errors derive from Exception only
-            raise ValueError(f"{self.path}: onnxruntime cannot load it: {err}") from None
+        self.session = open_session(self.path, self.threads, "distance network")
         meta = self.session.get_modelmeta().custom_metadata_map
         if meta.get("rover_vision.model") != "distance-network":
             raise ValueError(f"{self.path}: not a rover-vision distance network")

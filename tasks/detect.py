@@ -15,7 +15,8 @@ from pathlib import Path
 import pyarrow as pa
 from prefect import task
 
-from rovervision.detect import Detector, DetectorConfig, file_sha256
+from rovervision.detect import Detector, DetectorConfig
+from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store

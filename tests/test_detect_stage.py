@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from rovervision.detect import Detector, DetectorConfig, file_sha256
+from rovervision.detect import Detector, DetectorConfig
+from rovervision.onnx_session import file_sha256
 from rovervision.synth.generate import SynthOptions, generate
 from tasks import detect, enhance, ingest
 
