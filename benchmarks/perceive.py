@@ -1,7 +1,8 @@
 """The onboard chain on one thread: median milliseconds per stage and per 1024x1024 pair
 (CLAHE, detect, match, triangulate), beside the naive chain a user would write first
 (SIFT on both whole frames, matches kept inside the boxes, a per-point triangulation loop),
-in the same run on the same pairs.
+in the same run on the same pairs; then triangulation throughput in points per second:
+CAHV vectorized, the distance networks through onnxruntime, the per-point loop, OpenCV.
 
     python benchmarks/perceive.py [--pairs 4] [--runs 5]
 
@@ -27,8 +28,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from rovervision.camera import StereoRig, read_model
+from rovervision.camera import StereoRig, read_model, triangulate
 from rovervision.detect import Detector, DetectorConfig
+from rovervision.distance_net import DistanceNetwork
 from rovervision.enhance import clahe
 from rovervision.match import MatchConfig, geometric_inliers
 from rovervision.perceive import perceive_pair
@@ -110,6 +112,37 @@ def main() -> None:
         for step, values in timings.items():
             table.add_row(name, step, f"{statistics.median(values):.1f}")
     Console().print(table)
+    Console().print(throughput(rig))
+
+
+def throughput(rig: StereoRig, n: int = 200_000, loop_n: int = 10_000) -> Table:
+    """Points per second of each way to triangulate, on points 1-10 m ahead of the rig."""
+    rng = np.random.default_rng(0)
+    origins, directions = rig.left.unproject(rng.uniform(0, 1023, (n, 2)))
+    points = origins + rng.uniform(1.0, 10.0, (n, 1)) * directions
+    pl, pr = rig.left.project(points), rig.right.project(points)
+    ways = {
+        "CAHV least squares, vectorized": (lambda: triangulate(rig.left, rig.right, pl, pr), n),
+        "per-point Python loop": (
+            lambda: loop_triangulate(rig.left, rig.right, pl[:loop_n], pr[:loop_n]),
+            loop_n,
+        ),
+    }
+    pml, pmr = rig.left.projection_matrix(), rig.right.projection_matrix()
+    xl, xr = np.ascontiguousarray(pl.T), np.ascontiguousarray(pr.T)
+    ways["cv2.triangulatePoints (3x4)"] = (lambda: cv2.triangulatePoints(pml, pmr, xl, xr), n)
+    for name in ("distance-paper.onnx", "distance-physics.onnx"):
+        network = DistanceNetwork(shipped_model(name), threads=1)
+        ways[f"{name} (onnxruntime)"] = (lambda network=network: network.predict(pl, pr), n)
+    table = Table(title=f"triangulation, one thread, points 1-10 m ahead (N = {n:,})")
+    table.add_column("method")
+    table.add_column("points/s", justify="right")
+    for name, (fn, count) in ways.items():
+        fn()
+        start = time.perf_counter()
+        fn()
+        table.add_row(name, f"{count / (time.perf_counter() - start):,.0f}")
+    return table
 
 
 if __name__ == "__main__":
