@@ -78,3 +78,17 @@ def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
     predicted = network.predict(labelled.px_left, labelled.px_right)
     errors = distance_errors(predicted, labelled.xyz, rig.left.center)
     assert errors.size > 100 and np.median(errors) * 100 <= 2.26
+
+
+@pytest.mark.parametrize(
+    "path", sorted(MODELS.glob("detector-*.eval-*.json")), ids=lambda p: p.name
+)
+def test_detector_scores_are_shipped_and_quoted_by_the_card(path):
+    import json
+
+    scores = json.loads(path.read_text())
+    assert {"map50", "map50_95", "precision", "recall", "per_class"} <= set(scores)
+    assert set(scores["per_class"]) == {"crater", "rock", "artifact"}
+    card = (MODELS / "detector-yolo11n-480.md").read_text()
+    assert f"{scores['map50']:.3f}" in card and scores["model_sha256"] in card
+    assert "/tmp" not in path.read_text() and "/work" not in path.read_text()
