@@ -30,6 +30,7 @@ def train_detector(
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
+    device: Annotated[str, typer.Option(help='"cpu", or a GPU index such as "0".')] = "cpu",
     eval_coco: Annotated[
         Path | None, typer.Option(help="Score the export on this COCO split folder.")
     ] = None,
@@ -49,6 +50,7 @@ def train_detector(
         patience=patience,
         resume_from=str(resume) if resume else None,
         init_weights=str(init_weights) if init_weights else None,
+        device=device,
     )
     prefect_defaults()
     from flows.train_detector import train_detector as flow

@@ -36,6 +36,7 @@ class DetectorTrainConfig:
     nbs: int = 16  # nominal batch: 16 = one optimiser step per batch (64 gives 4x fewer)
     seed: int = 0
     threads: int = 2
+    device: str = "cpu"  # "0" for the first GPU, where one is lent
     # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
     mosaic: float = 1.0
     degrees: float = 10.0

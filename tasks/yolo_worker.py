@@ -78,7 +78,7 @@ def main(request_path: str) -> None:
         nbs=conf["nbs"],
         seed=conf["seed"],
         deterministic=True,
-        device="cpu",
+        device=conf["device"],
         workers=0,
         amp=False,
         plots=False,
