@@ -55,6 +55,35 @@ def _neutral_description(onnx_path: Path) -> None:
     onnx.save(model, str(onnx_path))
 
 
+def _names_only(value):
+    """`value` with every absolute path in it cut to its last component."""
+    if isinstance(value, dict):
+        return {k: _names_only(v) for k, v in value.items()}
+    if isinstance(value, str) and os.path.isabs(value):
+        return os.path.basename(value.rstrip("/"))
+    return value
+
+
+def portable_checkpoint(weights: Path) -> None:
+    """Ultralytics keeps the run's folders (data, project, save_dir, the starting weights,
+    the git root) in its checkpoint: cut them to names, so a shipped .pt names no folder of
+    the machine that trained it. The weights and everything else stay as they are."""
+    import torch
+
+    checkpoint = torch.load(weights, map_location="cpu", weights_only=False)
+    for key in ("train_args", "git"):
+        if isinstance(checkpoint.get(key), dict):
+            checkpoint[key] = _names_only(checkpoint[key])
+    for model in (checkpoint.get("model"), checkpoint.get("ema")):
+        if model is None:
+            continue
+        if isinstance(getattr(model, "args", None), dict):
+            model.args = _names_only(model.args)
+        if isinstance(getattr(model, "pt_path", None), str):
+            model.pt_path = _names_only(model.pt_path)
+    torch.save(checkpoint, weights)
+
+
 def main(request_path: str) -> None:
     request = json.loads(Path(request_path).read_text())
     conf, out = request["conf"], Path(request["out"])
@@ -96,6 +125,7 @@ def main(request_path: str) -> None:
         verbose=False,
     )
     weights = out / "run" / "weights" / "best.pt"
+    portable_checkpoint(weights)
     best = YOLO(str(weights))
     onnx = Path(best.export(format="onnx", imgsz=conf["imgsz"], simplify=True, dynamic=True))
     _neutral_description(onnx)

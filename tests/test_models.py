@@ -92,3 +92,9 @@ def test_detector_scores_are_shipped_and_quoted_by_the_card(path):
     card = (MODELS / "detector-yolo11n-480.md").read_text()
     assert f"{scores['map50']:.3f}" in card and scores["model_sha256"] in card
     assert "/tmp" not in path.read_text() and "/work" not in path.read_text()
+
+
+@pytest.mark.parametrize("path", sorted(MODELS.glob("*.pt")), ids=lambda p: p.name)
+def test_shipped_weights_name_no_folder_of_the_training_machine(path):
+    data = path.read_bytes()
+    assert b"/tmp/" not in data and b"/work/" not in data and b"/root/" not in data

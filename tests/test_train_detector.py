@@ -48,6 +48,10 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     assert ast.literal_eval(metadata["names"]) == {0: "crater", 1: "rock", 2: "artifact"}
     assert ast.literal_eval(metadata["imgsz"]) == [64, 64]
     assert str(tmp_path) not in metadata["description"]  # names no folder of this machine
+    assert (
+        str(tmp_path).encode()
+        not in (tmp_path / "run" / "run" / "weights" / "best.pt").read_bytes()
+    )
     assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result["metrics"])
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
