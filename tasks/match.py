@@ -63,10 +63,10 @@ def pair_rigs(store: ArtifactStore, pairs: ArtifactRef) -> dict[str, StereoRig |
     return rigs
 
 
-def detections_by_image(store: ArtifactStore, detections: ArtifactRef) -> dict:
-    """(pair_id, side) -> its detections in `detection` order."""
+def detections_by_image(rows: list[dict]) -> dict:
+    """(pair_id, side) -> its detections in `detection` order, from a detections table."""
     grouped: dict[tuple[str, str], list[dict]] = {}
-    for row in store.read_table(detections).to_pylist():
+    for row in rows:
         grouped.setdefault((row["pair_id"], row["side"]), []).append(row)
     return {
         key: [
@@ -96,7 +96,7 @@ def run(
     if store.exists(STAGE, key) and store.exists(REJECTIONS, rejections_key):
         return store.ref(STAGE, key), store.ref(REJECTIONS, rejections_key)
     rigs = pair_rigs(store, pairs)
-    found = detections_by_image(store, detections)
+    found = detections_by_image(store.read_table(detections).to_pylist())
     core = conf.core()
     total = store.manifest(enhanced).rows // 2
     writer_args = {

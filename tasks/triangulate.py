@@ -108,11 +108,9 @@ def run(
     if store.exists(STAGE, key):
         return store.ref(STAGE, key)
     rigs = pair_rigs(store, pairs)
-    boxes = detections_by_image(store, detections)
-    detector = {
-        r["pair_id"]: r["model_sha256"]
-        for r in store.read_table(detections, columns=["pair_id", "model_sha256"]).to_pylist()
-    }
+    detected = store.read_table(detections).to_pylist()
+    boxes = detections_by_image(detected)
+    detector = {r["pair_id"]: r["model_sha256"] for r in detected}
     by_pair: dict[str, list[dict]] = {}
     for row in store.read_table(matches).to_pylist():
         by_pair.setdefault(row["pair_id"], []).append(row)
