@@ -6,7 +6,9 @@ CAHV vectorized, the distance networks through onnxruntime, the per-point loop, 
 
     python benchmarks/perceive.py [--pairs 4] [--runs 5]
 
-The pairs are a synthetic drop's (ISRO rig); the detector is the shipped model.
+The pairs are a synthetic drop's (ISRO rig); our chain runs with each shipped detector build
+(the int8 flight build and the float model), each warm, pair after pair as onboard; the
+naive chain runs once a pair, with the float model.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from rovervision.distance_net import DistanceNetwork
 from rovervision.enhance import clahe
 from rovervision.match import MatchConfig, geometric_inliers
 from rovervision.perceive import perceive_pair
-from rovervision.shipped import DETECTOR, shipped_model
+from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
 from rovervision.synth.generate import SynthOptions, generate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -89,28 +91,38 @@ def main() -> None:
             read_model(calibration / "ch3_nav_left_cahv.txt", units="mm"),
             read_model(calibration / "ch3_nav_right_cahv.txt", units="mm"),
         )
-    detector = Detector(shipped_model(DETECTOR), DetectorConfig(threads=1))
-    ours: dict[str, list[float]] = {}
-    naive: dict[str, list[float]] = {}
-    objects = 0
-    for _ in range(args.runs):
-        for left, right in pairs:
-            result = perceive_pair(left, right, rig, detector)
-            objects += len(result.objects)
-            for stage, ms in result.milliseconds.items():
-                ours.setdefault(stage, []).append(ms)
-            for step, ms in naive_pair(left, right, rig, detector).items():
-                naive.setdefault(step, []).append(ms)
-    table = Table(
-        title=f"one thread, {len(pairs)} pairs x {args.runs} runs, median ms "
-        f"({objects / args.runs / len(pairs):.1f} objects a pair)"
-    )
+    chains = {
+        "rover-vision, int8 detector": Detector(
+            shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=1)
+        ),
+        "rover-vision, float detector": Detector(
+            shipped_model(DETECTOR), DetectorConfig(threads=1)
+        ),
+    }
+    timings: dict[str, dict[str, list[float]]] = {}
+    objects: dict[str, int] = {}
+    for name, detector in chains.items():  # each chain warm, pair after pair, as onboard
+        perceive_pair(*pairs[0], rig, detector)
+        for _ in range(args.runs):
+            for left, right in pairs:
+                result = perceive_pair(left, right, rig, detector)
+                objects[name] = objects.get(name, 0) + len(result.objects)
+                for stage, ms in result.milliseconds.items():
+                    timings.setdefault(name, {}).setdefault(stage, []).append(ms)
+    float_detector = chains["rover-vision, float detector"]
+    for left, right in pairs:  # the naive chain once a pair: it takes seconds
+        for step, ms in naive_pair(left, right, rig, float_detector).items():
+            timings.setdefault("naive, float detector", {}).setdefault(step, []).append(ms)
+    table = Table(title=f"one thread, {len(pairs)} pairs, median ms ({args.runs} runs of ours)")
     table.add_column("chain")
     table.add_column("step")
     table.add_column("median ms", justify="right")
-    for name, timings in (("rover-vision", ours), ("naive", naive)):
-        for step, values in timings.items():
+    for name, steps in timings.items():
+        for step, values in steps.items():
             table.add_row(name, step, f"{statistics.median(values):.1f}")
+        if name in objects:
+            per_pair = objects[name] / args.runs / len(pairs)
+            table.add_row(name, "objects a pair", f"{per_pair:.1f}")
     Console().print(table)
     Console().print(throughput(rig))
 

@@ -32,7 +32,8 @@ def perceive(
     ],
     units: Annotated[str, typer.Option(help="Length unit of the model files: m or mm.")] = "m",
     detector: Annotated[
-        Path | None, typer.Option(help="Detector ONNX model (default: the shipped one).")
+        Path | None,
+        typer.Option(help="Detector ONNX model (default: the shipped int8 flight build)."),
     ] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 1,
     method: Annotated[
@@ -46,12 +47,14 @@ def perceive(
     from rovervision.detect import Detector, DetectorConfig
     from rovervision.distance_net import shipped_network
     from rovervision.perceive import perceive_pair
-    from rovervision.shipped import DETECTOR, shipped_model
+    from rovervision.shipped import DETECTOR_FLIGHT, shipped_model
 
     try:
         models = [read_model(path, units=units) for path in rig]  # type: ignore[arg-type]
         stereo = StereoRig(*models)
-        model = Detector(detector or shipped_model(DETECTOR), DetectorConfig(threads=threads))
+        model = Detector(
+            detector or shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=threads)
+        )
     except (CameraModelError, ValueError, FileNotFoundError) as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None

@@ -96,3 +96,30 @@ def convert_coco(
         console.print(f"{split}: {count} images; {boxes}")
     console.print(f"dropped: {report.dropped} ({', '.join(DROPPED)} are areas, not objects)")
     console.print(f"data: {out / 'data.yaml'}")
+
+
+def quantize_detector(
+    model: Annotated[Path, typer.Option(help="The float detector ONNX model.")],
+    images: Annotated[
+        list[Path],
+        typer.Option(
+            help="A folder of training images (CLAHE-enhanced) to calibrate on; repeatable."
+        ),
+    ],
+    out: Annotated[Path, typer.Option(help="Where to write the int8 model.")],
+    count: Annotated[int, typer.Option(help="Calibration images drawn from the folders.")] = 96,
+    seed: Annotated[int, typer.Option(help="Seed of the draw.")] = 0,
+) -> None:
+    """Build a detector's int8 flight build (onnxruntime static quantization)."""
+    from tasks.quantize_detector import quantize_detector as quantize
+
+    try:
+        report = quantize(model, images, out, count=count, seed=seed)
+    except (FileNotFoundError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
+    console.print(
+        f"{out}: {report.size_bytes / 1e6:.1f} MB, sha256 {report.out_sha256[:12]}, from "
+        f"{report.source_sha256[:12]}, calibrated on {report.calibration_images} images, "
+        f"{report.float_nodes} head nodes kept float"
+    )

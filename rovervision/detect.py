@@ -171,14 +171,20 @@ class Detector:
         ]
         return np.concatenate(parts)
 
+    def preprocess(self, greys: Sequence[np.ndarray]) -> tuple[np.ndarray, list[Letterbox]]:
+        """The model's input batch for grey uint8 images (letterboxed, 0..1, grey on three
+        channels) and how each was fitted: what calibration of a quantized build feeds too."""
+        boxes_in, fits = zip(*(letterbox(grey, self.input_size) for grey in greys), strict=True)
+        batch = np.empty((len(greys), 3, self.input_size, self.input_size), np.float32)
+        np.divide(np.stack(boxes_in)[:, None], np.float32(255), out=batch)
+        return batch, list(fits)
+
     def detect(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
         """Detections for each image, all images in one batch (both of a stereo pair)."""
         if not images:
             return []
         greys = [to_grey8(image) for image in images]
-        boxes_in, fits = zip(*(letterbox(grey, self.input_size) for grey in greys), strict=True)
-        batch = np.stack(boxes_in).astype(np.float32)[:, None] / 255.0
-        batch = np.ascontiguousarray(np.repeat(batch, 3, axis=1))
+        batch, fits = self.preprocess(greys)
         outputs = self._run(batch)
         results = []
         for grey, fit, output in zip(greys, fits, outputs, strict=True):

@@ -79,20 +79,35 @@ def object_distances(
     rig: StereoRig,
     method: PointMethod,
 ) -> list[ObjectDistance]:
-    """Per matched object, the robust (median) distance of its keypoints by `method`."""
-    rows = []
-    for match in matches:
-        points, miss = method.points(match.px_left, match.px_right)
+    """Per matched object, the robust (median) distance of its keypoints by `method`.
+
+    All objects' keypoints go through the method in one call: a network pays its
+    onnxruntime call once per pair, not once per object."""
+    if not matches:
+        return []
+    bounds = np.cumsum([len(m.px_left) for m in matches])[:-1]
+    points_all, miss_all = method.points(
+        np.concatenate([m.px_left for m in matches]),
+        np.concatenate([m.px_right for m in matches]),
+    )
+    per_object_miss = np.split(miss_all, bounds) if miss_all is not None else [None] * len(matches)
+    found = []  # (match, its finite points, their miss distances)
+    for match, points, miss in zip(
+        matches, np.split(points_all, bounds), per_object_miss, strict=True
+    ):
         finite = np.all(np.isfinite(points), axis=1)
-        points = points[finite]
-        if len(points) == 0:
-            continue
+        if finite.any():
+            found.append((match, points[finite], miss[finite] if miss is not None else None))
+    if not found:
+        return []
+    centres = np.array([np.median(points, axis=0) for _, points, _ in found])
+    outside = getattr(method, "beyond_training", None)
+    flagged = outside(centres, rig.left.center) if outside else np.zeros(len(found), bool)
+    rows = []
+    for (match, points, miss), (x, y, z), beyond in zip(found, centres, flagged, strict=True):
         ranges = np.linalg.norm(points - rig.left.center, axis=1)
         q25, median, q75 = np.percentile(ranges, [25, 50, 75])
-        x, y, z = np.median(points, axis=0)
         left, right = left_boxes[match.left], right_boxes[match.right]
-        outside = getattr(method, "beyond_training", None)
-        flagged = bool(outside(np.array([[x, y, z]]), rig.left.center)[0]) if outside else False
         rows.append(
             ObjectDistance(
                 left=match.left,
@@ -108,10 +123,10 @@ def object_distances(
                 x_m=float(x),
                 y_m=float(y),
                 z_m=float(z),
-                miss_m=float(np.median(miss[finite])) if miss is not None else float("nan"),
+                miss_m=float(np.median(miss)) if miss is not None else float("nan"),
                 method=method.name,
                 model_sha256=method.model_sha256,
-                beyond_training=flagged,
+                beyond_training=bool(beyond),
             )
         )
     return rows

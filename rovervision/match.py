@@ -39,7 +39,7 @@ class MatchConfig:
     min_range_m: float = 0.3
     max_range_m: float = 200.0
     min_matches: int = 4
-    max_keypoints: int = 400  # per box: a big crater need not yield thousands
+    max_keypoints: int = 32  # per box, the strongest: descriptors are most of SIFT's time
 
 
 @dataclass(frozen=True)
@@ -86,29 +86,43 @@ def box_keypoints(
     if descriptors is None or not keypoints:
         return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
     xy = np.array([k.pt for k in keypoints], np.float64) + (x0, y0)
-    if len(xy) > conf.max_keypoints:
-        strongest = np.argsort([-k.response for k in keypoints], kind="stable")
-        keep = strongest[: conf.max_keypoints]
-        xy, descriptors = xy[keep], descriptors[keep]
     return _Keypoints(xy, descriptors)
 
 
-def _reach(left: CameraModel, right: CameraModel, box, conf: MatchConfig) -> np.ndarray | None:
-    """The right-image rectangle (x0, y0, x1, y1) where the left box can appear, or None."""
-    x0, y0, x1, y1 = box
-    corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1], [(x0 + x1) / 2, (y0 + y1) / 2]])
+def _reaches(
+    left: CameraModel, right: CameraModel, boxes: Sequence[Detection], conf: MatchConfig
+) -> list[np.ndarray | None]:
+    """Per left box, the right-image rectangle (x0, y0, x1, y1) where it can appear (its
+    corners and centre seen between the range bracket's ends), or None: one projection
+    for all boxes."""
+    if not boxes:
+        return []
+    x0, y0, x1, y1 = np.array([d.box for d in boxes]).T
+    corners = np.stack(
+        [
+            np.stack([x0, y0], 1),
+            np.stack([x1, y0], 1),
+            np.stack([x0, y1], 1),
+            np.stack([x1, y1], 1),
+            np.stack([(x0 + x1) / 2, (y0 + y1) / 2], 1),
+        ],
+        axis=1,
+    ).reshape(-1, 2)
     origins, directions = left.unproject(corners)
     ranges = np.array([conf.min_range_m, conf.max_range_m])
-    points = (origins[:, None, :] + ranges[None, :, None] * directions[:, None, :]).reshape(-1, 3)
-    projected = right.project(points)
-    projected = projected[np.all(np.isfinite(projected), axis=1)]
-    if projected.size == 0:
-        return None
-    lo, hi = projected.min(axis=0), projected.max(axis=0)
+    points = origins[:, None, :] + ranges[None, :, None] * directions[:, None, :]
+    projected = right.project(points.reshape(-1, 3)).reshape(len(boxes), -1, 2)
     width, height = right.image_size
-    if hi[0] < -0.5 or hi[1] < -0.5 or lo[0] > width - 0.5 or lo[1] > height - 0.5:
-        return None
-    return np.array([lo[0], lo[1], hi[0], hi[1]])
+    regions: list[np.ndarray | None] = []
+    for seen in projected:
+        seen = seen[np.all(np.isfinite(seen), axis=1)]
+        if seen.size == 0:
+            regions.append(None)
+            continue
+        lo, hi = seen.min(axis=0), seen.max(axis=0)
+        outside = hi[0] < -0.5 or hi[1] < -0.5 or lo[0] > width - 0.5 or lo[1] > height - 0.5
+        regions.append(None if outside else np.array([lo[0], lo[1], hi[0], hi[1]]))
+    return regions
 
 
 def _overlaps(region: np.ndarray, box: tuple[float, ...], slack: float) -> bool:
@@ -148,6 +162,32 @@ def geometric_inliers(
         )
 
 
+@dataclass(frozen=True)
+class _BoxMatches:
+    """A left box's keypoints, the pooled keypoints of the right boxes it may be, which
+    right box owns each, and the mutual-best pairs (indices into both)."""
+
+    left: int
+    mine: _Keypoints
+    pool: _Keypoints
+    owner: np.ndarray
+    li: np.ndarray
+    ri: np.ndarray
+
+
+def _accepted_by_geometry(
+    rig: StereoRig, boxes: list[_BoxMatches], conf: MatchConfig
+) -> list[np.ndarray]:
+    """Per left box, which of its mutual matches the camera models accept: one
+    triangulation for all boxes of the pair."""
+    if not boxes:
+        return []
+    px_left = np.concatenate([b.mine.xy[b.li] for b in boxes])
+    px_right = np.concatenate([b.pool.xy[b.ri] for b in boxes])
+    good = geometric_inliers(rig, px_left, px_right, conf)
+    return np.split(good, np.cumsum([len(b.li) for b in boxes])[:-1])
+
+
 def match_objects(
     left_image: np.ndarray,
     right_image: np.ndarray,
@@ -158,42 +198,51 @@ def match_objects(
 ) -> PairMatches:
     """The detected objects of a pair matched left to right, with their keypoint matches."""
     conf = conf or MatchConfig()
-    sift = cv2.SIFT_create()
-    right_points = [box_keypoints(sift, right_image, d.box, conf) for d in right_boxes]
+    sift = cv2.SIFT_create(nfeatures=conf.max_keypoints)  # the strongest, before descriptors
+    right_points: dict[int, _Keypoints] = {}  # SIFT of a right box, once it is a candidate
+
+    def keypoints_of_right(j: int) -> _Keypoints:
+        if j not in right_points:
+            right_points[j] = box_keypoints(sift, right_image, right_boxes[j].box, conf)
+        return right_points[j]
+
     rejected: Counter[str] = Counter()
-    candidates = []  # (support, left index, right index, px_left, px_right)
-    for i, detection in enumerate(left_boxes):
-        region = _reach(rig.left, rig.right, detection.box, conf)
+    mutual: list[_BoxMatches] = []
+    for i, region in enumerate(_reaches(rig.left, rig.right, left_boxes, conf)):
         if region is None:
             rejected[OUTSIDE_OVERLAP] += 1
-            continue
-        mine = box_keypoints(sift, left_image, detection.box, conf)
-        if len(mine.xy) < conf.min_matches:
-            rejected[NO_KEYPOINTS] += 1
             continue
         near = [
             j
             for j, d in enumerate(right_boxes)
-            if len(right_points[j].xy) and _overlaps(region, d.box, conf.margin_px)
+            if _overlaps(region, d.box, conf.margin_px) and len(keypoints_of_right(j).xy)
         ]
         if not near:
             rejected[NO_RIGHT_BOX] += 1
+            continue
+        mine = box_keypoints(sift, left_image, left_boxes[i].box, conf)
+        if len(mine.xy) < conf.min_matches:
+            rejected[NO_KEYPOINTS] += 1
             continue
         pool = _Keypoints(
             np.concatenate([right_points[j].xy for j in near]),
             np.concatenate([right_points[j].descriptors for j in near]),
         )
         owner = np.concatenate([np.full(len(right_points[j].xy), j) for j in near])
-        li, ri = _mutual(mine, pool)
-        good = geometric_inliers(rig, mine.xy[li], pool.xy[ri], conf)
-        li, ri = li[good], ri[good]
+        mutual.append(_BoxMatches(i, mine, pool, owner, *_mutual(mine, pool)))
+    accepted = _accepted_by_geometry(rig, mutual, conf)
+    candidates = []  # (support, left index, right index, px_left, px_right)
+    for box, good in zip(mutual, accepted, strict=True):
+        li, ri = box.li[good], box.ri[good]
         if len(li) < conf.min_matches:
             rejected[FEW_MATCHES] += 1
             continue
-        votes = Counter(owner[ri].tolist())
+        votes = Counter(box.owner[ri].tolist())
         for j, support in votes.most_common():
-            chosen = owner[ri] == j
-            candidates.append((support, i, j, mine.xy[li[chosen]], pool.xy[ri[chosen]]))
+            chosen = box.owner[ri] == j
+            candidates.append(
+                (support, box.left, j, box.mine.xy[li[chosen]], box.pool.xy[ri[chosen]])
+            )
     objects, used_left, used_right = [], set(), set()
     for support, i, j, px_left, px_right in sorted(candidates, key=lambda c: (-c[0], c[1], c[2])):
         if i in used_left or j in used_right:

@@ -10,7 +10,8 @@ import os
 from pathlib import Path
 
 MODELS_ENV = "ROVER_VISION_MODELS"
-DETECTOR = "detector-yolo11n-480.onnx"
+DETECTOR = "detector-yolo11n-480.onnx"  # the float model: the nightly flow's
+DETECTOR_FLIGHT = "detector-yolo11n-480-int8.onnx"  # its int8 build: the onboard default
 
 
 def models_dir() -> Path:

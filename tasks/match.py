@@ -40,7 +40,7 @@ class MatchStageConfig:
     min_range_m: float = 0.3
     max_range_m: float = 200.0
     min_matches: int = 4
-    max_keypoints: int = 400
+    max_keypoints: int = 32
     chunk_pairs: int = 16
 
     def core(self) -> MatchConfig:

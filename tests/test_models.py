@@ -89,7 +89,7 @@ def test_detector_scores_are_shipped_and_quoted_by_the_card(path):
     scores = json.loads(path.read_text())
     assert {"map50", "map50_95", "precision", "recall", "per_class"} <= set(scores)
     assert set(scores["per_class"]) == {"crater", "rock", "artifact"}
-    card = (MODELS / "detector-yolo11n-480.md").read_text()
+    card = (MODELS / (path.name.split(".eval-")[0] + ".md")).read_text()
     assert f"{scores['map50']:.3f}" in card and scores["model_sha256"] in card
     assert "/tmp" not in path.read_text() and "/work" not in path.read_text()
 

@@ -232,7 +232,7 @@ def generate(
                 boxes = tuple(
                     (truth.class_of(index, inst), seen.box)
                     for inst, seen in sorted(visible[side].items())
-                    if keep_for_training(seen, options.size)
+                    if keep_for_training(seen, options.size, truth.class_of(index, inst))
                 )
                 examples.append(
                     YoloExample(ids[side], frame_obs[side].png, site.split, boxes, options.size)

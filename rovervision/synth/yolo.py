@@ -22,7 +22,10 @@ from rovervision.synth.truth import VisibleObject
 # under 7.5 px across (the square root of its area; 16 px of a 1024 px frame) is about the
 # smallest thing a stride-8 head can learn, and about what a person labelling the frame still
 # marks (the Chang'e labels go as small). Rocks seen at a grazing angle are flat, so the short
-# side may be half that. Smaller objects stay in the truth tables, not in the detection set.
+# side may be half that. A crater is a dent, seen only by its shadowed wall: foreshortened to a
+# few px tall it is invisible in the frame (session 2's model scored 0.05 on such labels), so
+# its short side must be the full 7.5 px. Smaller objects stay in the truth tables, not in the
+# detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
@@ -40,12 +43,13 @@ class YoloExample:
     size: tuple[int, int]
 
 
-def keep_for_training(seen: VisibleObject, image_size: tuple[int, int]) -> bool:
+def keep_for_training(seen: VisibleObject, image_size: tuple[int, int], cls: str) -> bool:
     """Objects a detector should be asked to find: big enough at its input, not mostly hidden."""
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
     width, height = x1 - x0 + 1, y1 - y0 + 1
-    big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_box / 2
+    min_side = min_box if cls == "crater" else min_box / 2
+    big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_side
     big = big and seen.visible_px >= MIN_VISIBLE_PX
     return big and seen.occlusion <= MAX_OCCLUSION
 
