@@ -118,3 +118,15 @@ def test_a_box_the_right_camera_cannot_see_is_counted_outside_the_overlap(pair):
     edge = Detection("rock", 0.9, 0.0, 500.0, 20.0, 520.0)
     result = match_objects(left, right, [edge], right_boxes, rig, conf)
     assert result.rejected["outside_overlap"] == 1 and not result.objects
+
+
+def test_each_box_keeps_its_strongest_keypoints(pair):
+    (left, right), rig, boxes, right_boxes, _ = pair
+    box = max(boxes, key=lambda d: (d.x1 - d.x0) * (d.y1 - d.y0))
+    every = box_keypoints(cv2.SIFT_create(), left, box.box, MatchConfig())
+    capped = box_keypoints(cv2.SIFT_create(nfeatures=8), left, box.box, MatchConfig())
+    assert len(every.xy) > 8 and 0 < len(capped.xy) <= 9  # a tie at the cut may add one
+    nearest = np.min(np.linalg.norm(capped.xy[:, None] - every.xy[None], axis=2), axis=1)
+    assert np.all(nearest < 1e-3)  # a subset of the same keypoints, not others
+    found = match_objects(left, right, boxes, right_boxes, rig, MatchConfig(max_keypoints=8))
+    assert found.objects and all(len(o.px_left) <= 9 for o in found.objects)

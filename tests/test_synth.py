@@ -304,3 +304,18 @@ def test_cli_synth(tmp_path):
     assert len(list((out / "nav" / "data" / "calibrated").glob("*/*.png"))) == 2
     bad = CliRunner().invoke(app, ["synth", "--out", str(out), "--rig", "fisheye9"])
     assert bad.exit_code == 2 and "unknown rig" in bad.output
+
+
+def test_labels_ask_for_what_a_detector_can_see():
+    from rovervision.synth.truth import VisibleObject
+    from rovervision.synth.yolo import keep_for_training
+
+    def seen(width: int, height: int, occlusion: float = 0.0) -> VisibleObject:
+        return VisibleObject((100, 100, 99 + width, 99 + height), width * height, 5.0, occlusion, 0)
+
+    frame = (1024, 1024)  # 16 px of the frame = 7.5 px at the 480 px input
+    assert keep_for_training(seen(100, 10), frame, "rock")  # a flat rock: half the side will do
+    assert not keep_for_training(seen(100, 10), frame, "crater")  # a crater that thin is unseen
+    assert keep_for_training(seen(100, 16), frame, "crater")
+    assert not keep_for_training(seen(12, 12), frame, "rock")  # too small at the input
+    assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact")
