@@ -2,6 +2,8 @@
 
 SIFT runs on a crop of each box (with a margin), not on a masked whole frame: a mask gives
 the same keypoints but still builds the whole image pyramid (159 ms against 35 ms here).
+Each box keeps its strongest keypoints (`max_keypoints`), chosen before descriptors are
+computed: a descriptor costs about 18 us here, more than the pyramid of a small crop.
 Descriptors are brute-force matched both ways (a match stands only if each keypoint is the
 other's best), then checked against the camera models: the two rays must nearly meet
 (their miss distance, seen from the left camera, under `max_epipolar_px`) in front of both
