@@ -12,6 +12,7 @@ sees them, fed through the Detector's own preprocessing.
 from __future__ import annotations
 
 import random
+import re
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -51,9 +52,9 @@ def head_float_nodes(model: onnx.ModelProto, source: Path) -> list[str]:
     block except the convolution branches (`cv2`, `cv3`), whose last convolutions (raw box
     distributions and class logits, read by nodes outside the branches) are kept float too."""
     blocks = {
-        int(node.name.split("/")[1].split(".")[1])
+        int(found.group(1))
         for node in model.graph.node
-        if node.name.startswith("/model.") and node.name.split("/")[1].split(".")[1].isdigit()
+        if (found := re.match(r"/model\.(\d+)/", node.name))
     }
     if not blocks:
         raise ValueError(f"{source}: not an Ultralytics YOLO export (no /model.N/ node names)")
@@ -142,9 +143,7 @@ def quantize_detector(
     entries["quantization"] = (
         f"int8 QDQ, per-channel weights, MinMax on {len(files)} training images, head decode float"
     )
-    del built.metadata_props[:]
-    for key, value in entries.items():
-        built.metadata_props.add(key=key, value=value)
+    onnx.helper.set_model_props(built, entries)
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(built, str(out))
     return QuantizeReport(
