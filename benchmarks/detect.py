@@ -20,7 +20,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from rovervision.detect import Detector, DetectorConfig, letterbox
+from rovervision.detect import Detector, DetectorConfig
 from rovervision.enhance import clahe
 from rovervision.shipped import DETECTOR, shipped_model
 from rovervision.synth.generate import SynthOptions, generate
@@ -46,9 +46,8 @@ def frames() -> list[np.ndarray]:
 
 def row(detector: Detector, pair: list[np.ndarray], runs: int) -> list[str]:
     """Median (p90) of the network alone, one image through detect, and a pair in one batch."""
-    canvas, _ = letterbox(pair[0], detector.input_size)
-    tensor = np.repeat(canvas[None, None].astype(np.float32) / 255.0, 3, axis=1)
-    feeds = {detector.session.get_inputs()[0].name: np.ascontiguousarray(tensor)}
+    batch, _ = detector.preprocess(pair[:1])
+    feeds = {detector.session.get_inputs()[0].name: batch}
     cells = []
     for fn in (
         lambda: detector.session.run(None, feeds),

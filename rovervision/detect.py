@@ -157,8 +157,11 @@ class Detector:
         self.classes, self.input_size = _model_metadata(self.session, self.path)
         model_input = self.session.get_inputs()[0]
         self._input_name = model_input.name
-        batch = model_input.shape[0]
+        batch, channels = model_input.shape[:2]
         self.max_batch = batch if isinstance(batch, int) and batch > 0 else None
+        if channels not in (1, 3):
+            raise ValueError(f"{self.path}: input has {channels} channels, not 1 (grey) or 3")
+        self.channels = channels  # Ultralytics exports 3; a grey-folded build takes 1
         self.sha256 = file_sha256(self.path)
 
     def _run(self, batch: np.ndarray) -> np.ndarray:
@@ -172,10 +175,12 @@ class Detector:
         return np.concatenate(parts)
 
     def preprocess(self, greys: Sequence[np.ndarray]) -> tuple[np.ndarray, list[Letterbox]]:
-        """The model's input batch for grey uint8 images (letterboxed, 0..1, grey on three
-        channels) and how each was fitted: what calibration of a quantized build feeds too."""
+        """The model's input batch for grey uint8 images (letterboxed, 0..1, grey on each of
+        the model's channels) and how each was fitted: what calibration of a quantized build
+        feeds too."""
         boxes_in, fits = zip(*(letterbox(grey, self.input_size) for grey in greys), strict=True)
-        batch = np.empty((len(greys), 3, self.input_size, self.input_size), np.float32)
+        size = self.input_size
+        batch = np.empty((len(greys), self.channels, size, size), np.float32)
         np.divide(np.stack(boxes_in)[:, None], np.float32(255), out=batch)
         return batch, list(fits)
 

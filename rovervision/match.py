@@ -3,7 +3,11 @@
 SIFT runs on a crop of each box (with a margin), not on a masked whole frame: a mask gives
 the same keypoints but still builds the whole image pyramid (159 ms against 35 ms here).
 Each box keeps its strongest keypoints (`max_keypoints`), chosen before descriptors are
-computed: a descriptor costs about 18 us here, more than the pyramid of a small crop.
+computed: a descriptor costs about 18 us here, more than the pyramid of a small crop. A crop
+longer than `max_crop_px` is shrunk to that first: the pyramid grows with the crop's area
+(SIFT doubles it first), and a large box is mostly a near object, whose range error per
+pixel of disparity is small (on 20 unseen pairs: match 66 -> 41 ms, per-object error from
+truth 0.53 % -> 0.59 %, the same objects).
 Descriptors are brute-force matched both ways (a match stands only if each keypoint is the
 other's best), then checked against the camera models: the two rays must nearly meet
 (their miss distance, seen from the left camera, under `max_epipolar_px`) in front of both
@@ -42,6 +46,7 @@ class MatchConfig:
     max_range_m: float = 200.0
     min_matches: int = 4
     max_keypoints: int = 32  # per box, the strongest: descriptors are most of SIFT's time
+    max_crop_px: int = 96  # a longer crop is shrunk to this before SIFT
 
 
 @dataclass(frozen=True)
@@ -84,11 +89,18 @@ def box_keypoints(
     x0, y0, crop = _crop(image, box, conf.margin_px)
     if crop.shape[0] < 8 or crop.shape[1] < 8:
         return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+    height, width = crop.shape[:2]
+    scale = min(1.0, conf.max_crop_px / max(height, width))
+    if scale < 1.0:
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
     keypoints, descriptors = sift.detectAndCompute(crop, None)
     if descriptors is None or not keypoints:
         return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-    xy = np.array([k.pt for k in keypoints], np.float64) + (x0, y0)
-    return _Keypoints(xy, descriptors)
+    xy = np.array([k.pt for k in keypoints], np.float64)
+    if scale < 1.0:  # pixel centres: x = (x' + 0.5) * width / width' - 0.5
+        xy = (xy + 0.5) * (width / crop.shape[1], height / crop.shape[0]) - 0.5
+    return _Keypoints(xy + (x0, y0), descriptors)
 
 
 def _reaches(
@@ -200,7 +212,9 @@ def match_objects(
 ) -> PairMatches:
     """The detected objects of a pair matched left to right, with their keypoint matches."""
     conf = conf or MatchConfig()
-    sift = cv2.SIFT_create(nfeatures=conf.max_keypoints)  # the strongest, before descriptors
+    # the strongest keypoints, before descriptors; the precise upscale maps pixel x to 2x
+    # (the default is off by a quarter pixel, which a shrunk crop would magnify)
+    sift = cv2.SIFT_create(nfeatures=conf.max_keypoints, enable_precise_upscale=True)
     right_points: dict[int, _Keypoints] = {}  # SIFT of a right box, once it is a candidate
 
     def keypoints_of_right(j: int) -> _Keypoints:

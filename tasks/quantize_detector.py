@@ -31,6 +31,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from rovervision.detect import Detector, to_grey8
 from rovervision.onnx_session import file_sha256
+from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 QUANTIZED_OPS = ("Conv", "Mul", "Sigmoid", "Add", "Concat", "MaxPool", "Resize", "Split")
@@ -121,8 +122,13 @@ def quantize_detector(
     detector = Detector(model)
     files = calibration_files(image_folders, count, seed)
     with tempfile.TemporaryDirectory() as work:
+        source = onnx.load(str(model))
+        fold_grey_input(source)  # an export made before these rewrites existed
+        rewrite_dfl_softmax(source)
+        rewritten = Path(work) / "source.onnx"
+        onnx.save(source, str(rewritten))
         prepared = Path(work) / "prepared.onnx"
-        quant_pre_process(str(model), str(prepared), skip_symbolic_shape=True)
+        quant_pre_process(str(rewritten), str(prepared), skip_symbolic_shape=True)
         float_nodes = head_float_nodes(onnx.load(str(prepared)), model)
         quantized = Path(work) / "int8.onnx"
         quantize_static(

@@ -43,15 +43,21 @@ def _place_font(config_dir: Path) -> None:
         shutil.copyfile(font, target)
 
 
-def _neutral_description(onnx_path: Path) -> None:
+def _finish_export(onnx_path: Path) -> None:
     """Ultralytics writes the data.yaml path into the model's description: drop it, so a
-    shipped model names no folder of the machine that trained it."""
+    shipped model names no folder of the machine that trained it. Then the graph is
+    rewritten to the form onnxruntime runs fast (same outputs): grey input, box decoding
+    on the last axis."""
     import onnx
+
+    from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
     model = onnx.load(str(onnx_path))
     for prop in model.metadata_props:
         if prop.key == "description":
             prop.value = "YOLO detector trained by rover-vision (tasks.train_detector)"
+    fold_grey_input(model)
+    rewrite_dfl_softmax(model)
     onnx.save(model, str(onnx_path))
 
 
@@ -128,7 +134,7 @@ def main(request_path: str) -> None:
     portable_checkpoint(weights)
     best = YOLO(str(weights))
     onnx = Path(best.export(format="onnx", imgsz=conf["imgsz"], simplify=True, dynamic=True))
-    _neutral_description(onnx)
+    _finish_export(onnx)
     metrics = {
         k: float(v)
         for k, v in best.val(

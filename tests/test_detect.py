@@ -115,18 +115,23 @@ def test_thread_count_is_the_sessions(model):
     importlib.util.find_spec("ultralytics") is None, reason="needs the [train] extra"
 )
 def test_same_boxes_as_ultralytics_own_predictor(model, frames):
+    """Our ONNX path (rewritten graph, letterbox, decoding, NMS) against Ultralytics running
+    the PyTorch weights the ONNX file was exported from."""
     os.environ.setdefault("YOLO_OFFLINE", "1")
     from ultralytics import YOLO
 
     ours = Detector(model, DetectorConfig(score_threshold=0.1)).detect(frames[:1])[0]
-    theirs = YOLO(str(model), task="detect").predict(
-        cv2.cvtColor(frames[0], cv2.COLOR_GRAY2BGR), imgsz=480, conf=0.1, iou=0.45, verbose=False
+    theirs = YOLO(str(model.with_suffix(".pt")), task="detect").predict(
+        cv2.cvtColor(frames[0], cv2.COLOR_GRAY2BGR),
+        imgsz=480,
+        conf=0.1,
+        iou=0.45,
+        device="cpu",
+        verbose=False,
     )[0]
     assert len(ours) == len(theirs.boxes) > 0
-    np.testing.assert_allclose(
-        [d.box for d in ours], theirs.boxes.xyxy.numpy(), atol=0.05
-    )  # the same letterbox, decoding and NMS
-    np.testing.assert_allclose([d.score for d in ours], theirs.boxes.conf.numpy(), atol=1e-5)
+    np.testing.assert_allclose([d.box for d in ours], theirs.boxes.xyxy.numpy(), atol=0.05)
+    np.testing.assert_allclose([d.score for d in ours], theirs.boxes.conf.numpy(), atol=1e-4)
 
 
 def test_bad_model_files_are_named(tmp_path):
@@ -153,6 +158,25 @@ def test_a_model_without_yolo_metadata_is_refused(tmp_path):
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), plain)
     with pytest.raises(ValueError, match="plain.onnx: not a YOLO detector export"):
         Detector(plain)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")
+def test_a_model_that_takes_neither_grey_nor_three_channels_is_refused(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["images"], ["output0"])],
+        "two",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 2, 8, 8])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 2, 8, 8])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.helper.set_model_props(model, {"names": "{0: 'rock'}", "imgsz": "[8, 8]"})
+    two = tmp_path / "two.onnx"
+    onnx.save(model, two)
+    with pytest.raises(ValueError, match="two.onnx: input has 2 channels"):
+        Detector(two)
 
 
 def test_models_folder_can_be_moved(tmp_path, monkeypatch):

@@ -107,4 +107,4 @@ def test_bad_input_is_named(drop, tmp_path):
     bad = runner.invoke(
         app, ["eval-detector", "--synth", str(broken), "--json", "x"], terminal_width=200
     )
-    assert bad.exit_code == 2 and f"{label.name}:1" in bad.output
+    assert bad.exit_code == 2 and f"{label.name}:1" in bad.output.replace("\n", "")

@@ -55,7 +55,7 @@ def pair(tmp_path_factory):
 def test_keypoints_come_from_the_box_in_full_image_pixels(pair):
     (left, _), _, boxes, _, _ = pair
     sift = cv2.SIFT_create()
-    conf = MatchConfig(margin_px=8)
+    conf = MatchConfig(margin_px=8, max_crop_px=4096)  # full resolution, as the frame's SIFT
     box = max(boxes, key=lambda d: (d.x1 - d.x0) * (d.y1 - d.y0))
     found = box_keypoints(sift, left, box.box, conf)
     assert len(found.xy) > 4 and found.descriptors.shape == (len(found.xy), 128)
@@ -71,6 +71,28 @@ def test_keypoints_come_from_the_box_in_full_image_pixels(pair):
     ]
     nearest = np.min(np.linalg.norm(inner[:, None] - whole_xy[None], axis=2), axis=1)
     assert np.median(nearest) < 0.5
+
+
+def test_a_long_crop_is_shrunk_and_its_keypoints_mapped_back():
+    """Blobs at known sub-pixel centres in a 340 px box: SIFT on the crop shrunk to 96 px
+    finds them where they are in the full image, as SIFT at full resolution does, without
+    the quarter-pixel shift of OpenCV's default upscale (which shrinking would magnify)."""
+    yy, xx = np.mgrid[0:420, 0:420].astype(np.float64)
+    centres = np.array([[70.3 + 90 * i, 65.8 + 95 * j] for i in range(4) for j in range(4)])
+    image = np.full((420, 420), 30.0)
+    for cx, cy in centres:
+        image += 180 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 9.0**2))
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    box = (40.0, 40.0, 380.0, 380.0)
+    sift = cv2.SIFT_create(enable_precise_upscale=True)
+    for longest in (96, 4096):
+        found = box_keypoints(sift, image, box, MatchConfig(max_crop_px=longest))
+        nearest = np.linalg.norm(found.xy[:, None] - centres[None], axis=2).argmin(axis=1)
+        offsets = found.xy - centres[nearest]
+        on_blob = np.linalg.norm(offsets, axis=1) < 3.0  # a few large-scale ones lie between
+        assert on_blob.mean() > 0.8 and len(set(nearest[on_blob].tolist())) == len(centres)
+        assert np.all(np.abs(np.median(offsets[on_blob], axis=0)) < 0.05)  # shifted: >= 0.25
+        assert np.max(np.linalg.norm(offsets[on_blob], axis=1)) < 0.5
 
 
 def test_objects_pair_with_their_own_right_box_and_truthful_distances(pair):
