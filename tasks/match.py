@@ -41,7 +41,7 @@ class MatchStageConfig:
     max_range_m: float = 200.0
     min_matches: int = 4
     max_keypoints: int = 32
-    max_crop_px: int = 96
+    max_crop_px: int = 64
     chunk_pairs: int = 16
 
     def core(self) -> MatchConfig:

@@ -74,9 +74,9 @@ def test_keypoints_come_from_the_box_in_full_image_pixels(pair):
 
 
 def test_a_long_crop_is_shrunk_and_its_keypoints_mapped_back():
-    """Blobs at known sub-pixel centres in a 340 px box: SIFT on the crop shrunk to 96 px
-    finds them where they are in the full image, as SIFT at full resolution does, without
-    the quarter-pixel shift of OpenCV's default upscale (which shrinking would magnify)."""
+    """Blobs at known sub-pixel centres in a 340 px box: SIFT on the crop shrunk to 64 px
+    finds them (fewer) where they are in the full image, as SIFT at full resolution does,
+    without the quarter-pixel shift of OpenCV's default upscale (which shrinking magnifies)."""
     yy, xx = np.mgrid[0:420, 0:420].astype(np.float64)
     centres = np.array([[70.3 + 90 * i, 65.8 + 95 * j] for i in range(4) for j in range(4)])
     image = np.full((420, 420), 30.0)
@@ -85,13 +85,16 @@ def test_a_long_crop_is_shrunk_and_its_keypoints_mapped_back():
     image = np.clip(image, 0, 255).astype(np.uint8)
     box = (40.0, 40.0, 380.0, 380.0)
     sift = cv2.SIFT_create(enable_precise_upscale=True)
-    for longest in (96, 4096):
+    shrunk = MatchConfig().max_crop_px
+    assert shrunk < 340  # the default shrinks this box, about 5.6 times
+    # a shifted mapping would be off by >= 0.25 px at full resolution, 1.4 px shrunk
+    for longest, blobs, bias in ((shrunk, 4, 0.15), (4096, len(centres), 0.05)):
         found = box_keypoints(sift, image, box, MatchConfig(max_crop_px=longest))
         nearest = np.linalg.norm(found.xy[:, None] - centres[None], axis=2).argmin(axis=1)
         offsets = found.xy - centres[nearest]
         on_blob = np.linalg.norm(offsets, axis=1) < 3.0  # a few large-scale ones lie between
-        assert on_blob.mean() > 0.8 and len(set(nearest[on_blob].tolist())) == len(centres)
-        assert np.all(np.abs(np.median(offsets[on_blob], axis=0)) < 0.05)  # shifted: >= 0.25
+        assert on_blob.mean() > 0.8 and len(set(nearest[on_blob].tolist())) >= blobs
+        assert np.all(np.abs(np.median(offsets[on_blob], axis=0)) < bias)
         assert np.max(np.linalg.norm(offsets[on_blob], axis=1)) < 0.5
 
 
