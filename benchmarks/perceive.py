@@ -4,11 +4,11 @@
 in the same run on the same pairs; then triangulation throughput in points per second:
 CAHV vectorized, the distance networks through onnxruntime, the per-point loop, OpenCV.
 
-    python benchmarks/perceive.py [--pairs 4] [--runs 5]
+    python benchmarks/perceive.py [--pairs 4] [--runs 5] [--seed 5]
 
-The pairs are a synthetic drop's (ISRO rig); our chain runs with each shipped detector build
-(the int8 flight build and the float model), each warm, pair after pair as onboard; the
-naive chain runs once a pair, with the float model.
+The pairs are a synthetic drop's (ISRO rig; `--seed` draws another site); our chain runs
+with each shipped detector build (the int8 flight build and the float model), each warm, pair
+after pair as onboard; the naive chain runs once a pair, with the float model.
 """
 
 from __future__ import annotations
@@ -75,10 +75,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=int, default=4)
     parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=5, help="the synthetic drop's seed")
     args = parser.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as root:
-        generate(Path(root), SynthOptions(sites=1, frames=args.pairs, seed=5))
+        generate(Path(root), SynthOptions(sites=1, frames=args.pairs, seed=args.seed))
         calibrated = Path(root) / "nav" / "data" / "calibrated"
         lefts = sorted(calibrated.rglob("*_ncl_*.png"))
         rights = sorted(calibrated.rglob("*_ncr_*.png"))
@@ -113,7 +114,10 @@ def main() -> None:
     for left, right in pairs:  # the naive chain once a pair: it takes seconds
         for step, ms in naive_pair(left, right, rig, float_detector).items():
             timings.setdefault("naive, float detector", {}).setdefault(step, []).append(ms)
-    table = Table(title=f"one thread, {len(pairs)} pairs, median ms ({args.runs} runs of ours)")
+    title = (
+        f"one thread, {len(pairs)} pairs (seed {args.seed}), median ms ({args.runs} runs of ours)"
+    )
+    table = Table(title=title)
     table.add_column("chain")
     table.add_column("step")
     table.add_column("median ms", justify="right")
