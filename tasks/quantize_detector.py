@@ -119,7 +119,7 @@ def quantize_detector(
 
     Its metadata keeps the source's (class names, input size), so the Detector and every
     stage take it unchanged; the source's sha256 is added as `quantized_from`."""
-    detector = Detector(model)
+    detector = Detector(model)  # refuses what is not a detector, naming the file
     files = calibration_files(image_folders, count, seed)
     with tempfile.TemporaryDirectory() as work:
         source = onnx.load(str(model))
@@ -127,6 +127,7 @@ def quantize_detector(
         rewrite_dfl_softmax(source)
         rewritten = Path(work) / "source.onnx"
         onnx.save(source, str(rewritten))
+        calibrating = Detector(rewritten)  # fed as the rewritten graph takes it (grey)
         prepared = Path(work) / "prepared.onnx"
         quant_pre_process(str(rewritten), str(prepared), skip_symbolic_shape=True)
         float_nodes = head_float_nodes(onnx.load(str(prepared)), model)
@@ -134,7 +135,7 @@ def quantize_detector(
         quantize_static(
             str(prepared),
             str(quantized),
-            _Calibration(detector, files),
+            _Calibration(calibrating, files),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
             activation_type=QuantType.QUInt8,

@@ -131,7 +131,7 @@ def test_same_boxes_as_ultralytics_own_predictor(model, frames):
     )[0]
     assert len(ours) == len(theirs.boxes) > 0
     np.testing.assert_allclose([d.box for d in ours], theirs.boxes.xyxy.numpy(), atol=0.05)
-    np.testing.assert_allclose([d.score for d in ours], theirs.boxes.conf.numpy(), atol=1e-4)
+    np.testing.assert_allclose([d.score for d in ours], theirs.boxes.conf.numpy(), atol=1e-5)
 
 
 def test_bad_model_files_are_named(tmp_path):
@@ -143,38 +143,34 @@ def test_bad_model_files_are_named(tmp_path):
         Detector(junk)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")
-def test_a_model_without_yolo_metadata_is_refused(tmp_path):
+def _identity_model(path, channels: int, metadata: dict[str, str]):
+    """An ONNX file that is no detector: its input passed through, with the given metadata."""
     import onnx
     from onnx import TensorProto, helper
 
+    shape = [1, channels, 8, 8]
     graph = helper.make_graph(
         [helper.make_node("Identity", ["images"], ["output0"])],
-        "plain",
-        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, 8, 8])],
-        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 3, 8, 8])],
+        path.stem,
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, shape)],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, shape)],
     )
-    plain = tmp_path / "plain.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), plain)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    helper.set_model_props(model, metadata)
+    onnx.save(model, path)
+    return path
+
+
+@pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")
+def test_a_model_without_yolo_metadata_is_refused(tmp_path):
+    plain = _identity_model(tmp_path / "plain.onnx", 3, {})
     with pytest.raises(ValueError, match="plain.onnx: not a YOLO detector export"):
         Detector(plain)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")
 def test_a_model_that_takes_neither_grey_nor_three_channels_is_refused(tmp_path):
-    import onnx
-    from onnx import TensorProto, helper
-
-    graph = helper.make_graph(
-        [helper.make_node("Identity", ["images"], ["output0"])],
-        "two",
-        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 2, 8, 8])],
-        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 2, 8, 8])],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    onnx.helper.set_model_props(model, {"names": "{0: 'rock'}", "imgsz": "[8, 8]"})
-    two = tmp_path / "two.onnx"
-    onnx.save(model, two)
+    two = _identity_model(tmp_path / "two.onnx", 2, {"names": "{0: 'rock'}", "imgsz": "[8, 8]"})
     with pytest.raises(ValueError, match="two.onnx: input has 2 channels"):
         Detector(two)
 

@@ -7,9 +7,11 @@ import cv2
 import numpy as np
 import onnx
 import pytest
+from onnx import numpy_helper
 
 from rovervision.detect import Detector
 from rovervision.enhance import clahe
+from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
 from rovervision.synth.generate import SynthOptions, generate
 from tasks.quantize_detector import calibration_files, head_float_nodes, quantize_detector
@@ -97,3 +99,23 @@ def test_calibration_needs_images_and_draws_the_same_ones(tmp_path, drop):
     first, again = calibration_files(folder, 3, 0), calibration_files(folder, 3, 0)
     assert first == again and len(set(first)) == 3
     assert all(np.asarray(cv2.imread(str(p), 0)).ndim == 2 for p in first)
+
+
+def test_an_export_on_three_grey_channels_is_rewritten_before_quantizing(drop, tmp_path):
+    """An export from before the graph rewrites (three input channels) is folded to grey
+    first, and calibrated on what the folded graph takes."""
+    model = onnx.load(str(shipped_model(DETECTOR)))
+    graph = model.graph
+    first = next(n for n in graph.node if graph.input[0].name in n.input)
+    weights = next(i for i in graph.initializer if i.name == first.input[1])
+    spread = np.repeat(numpy_helper.to_array(weights) / 3, 3, axis=1)  # three equal planes
+    weights.CopyFrom(numpy_helper.from_array(spread.astype(np.float32), weights.name))
+    graph.input[0].type.tensor_type.shape.dim[1].dim_value = 3
+    three = tmp_path / "three-channels.onnx"
+    onnx.save(model, three)
+    assert Detector(three).channels == 3
+    out = tmp_path / "int8.onnx"
+    report = quantize_detector(three, [drop / "yolo" / "images"], out, count=2)
+    built = Detector(out)
+    assert built.channels == 1 and report.source_sha256 == file_sha256(three)
+    assert built.session.get_modelmeta().custom_metadata_map["quantized_from"] == file_sha256(three)
