@@ -198,6 +198,7 @@ def test_objects_table_matches_the_maps(drop):
                     0.0 <= row[f"{side}_occlusion"] <= 1.0
                     and 0.0 <= row[f"{side}_truncation"] <= 1.0
                 )
+                assert row[f"{side}_shadowed"] == pytest.approx(maps["shadow"][mask].mean())
             rotation = np.array(pose["site_from_rover"]).reshape(3, 3)
             position = np.array([pose["x"], pose["y"], pose["z"]])
             row = rows[0]
@@ -310,12 +311,17 @@ def test_labels_ask_for_what_a_detector_can_see():
     from rovervision.synth.truth import VisibleObject
     from rovervision.synth.yolo import keep_for_training
 
-    def seen(width: int, height: int, occlusion: float = 0.0) -> VisibleObject:
-        return VisibleObject((100, 100, 99 + width, 99 + height), width * height, 5.0, occlusion, 0)
+    def seen(
+        width: int, height: int, occlusion: float = 0.0, shadowed: float = 0.3
+    ) -> VisibleObject:
+        box = (100, 100, 99 + width, 99 + height)
+        return VisibleObject(box, width * height, 5.0, occlusion, 0, shadowed)
 
     frame = (1024, 1024)  # 16 px of the frame = 7.5 px at the 480 px input
     assert keep_for_training(seen(100, 10), frame, "rock")  # a flat rock: half the side will do
     assert not keep_for_training(seen(100, 10), frame, "crater")  # a crater that thin is unseen
     assert keep_for_training(seen(100, 16), frame, "crater")
+    assert not keep_for_training(seen(100, 16, shadowed=0.1), frame, "crater")  # no dark pool
+    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock")  # a rock needs none
     assert not keep_for_training(seen(12, 12), frame, "rock")  # too small at the input
     assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact")

@@ -151,20 +151,32 @@ def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
     return Hits(np.where(hit, t_hit, np.inf), instance, material, albedo, normal, point)
 
 
-def shade(scene: SiteScene, hits: Hits, directions: np.ndarray, sun: np.ndarray) -> np.ndarray:
+def sunlit(scene: SiteScene, hits: Hits, sun: np.ndarray) -> np.ndarray:
+    """Which hits the sun reaches: facing it and not in another surface's cast shadow."""
+    lit = np.isfinite(hits.range) & (hits.normal @ sun > 0)
+    candidates = np.flatnonzero(lit)
+    if candidates.size:
+        start = hits.point[candidates] + 2e-3 * hits.normal[candidates]
+        occluded = scene.raycaster.test_occlusions(
+            _rays(start, np.broadcast_to(sun, start.shape))
+        ).numpy()
+        lit[candidates[occluded]] = False
+    return lit
+
+
+def shade(
+    scene: SiteScene,
+    hits: Hits,
+    directions: np.ndarray,
+    sun: np.ndarray,
+    lit: np.ndarray | None = None,
+) -> np.ndarray:
     """Radiance (relative units) of each hit, with cast shadows; 0 for sky."""
     hit = np.isfinite(hits.range)
     n = hits.normal
     mu0 = n @ sun
     mu = np.clip(-np.einsum("ij,ij->i", n, directions), 1e-3, None)
-    lit = hit & (mu0 > 0)
-    candidates = np.flatnonzero(lit)
-    if candidates.size:
-        start = hits.point[candidates] + 2e-3 * n[candidates]
-        occluded = scene.raycaster.test_occlusions(
-            _rays(start, np.broadcast_to(sun, start.shape))
-        ).numpy()
-        lit[candidates[occluded]] = False
+    lit = sunlit(scene, hits, sun) if lit is None else lit
     mu0 = np.clip(mu0, 0.0, None)
     phase = np.arccos(np.clip(-(directions @ sun), -1.0, 1.0))
     phase_curve = np.exp(-0.75 * phase) * (1.0 + 0.35 * np.exp(-phase / 0.08))
@@ -186,11 +198,13 @@ def shade(scene: SiteScene, hits: Hits, directions: np.ndarray, sun: np.ndarray)
 
 @dataclass(frozen=True)
 class ViewTruth:
-    """Per-pixel truth of one image: range along each pixel's ray (NaN: sky), instance, normal."""
+    """Per-pixel truth of one image: range along each pixel's ray (NaN: sky), instance, normal,
+    and shadow (a crater is seen by the shadow in its bowl: the labels need it)."""
 
     range: np.ndarray  # (H, W) float32, metres from the ray origin
     instance: np.ndarray  # (H, W) uint32, 0 where no object
     normal: np.ndarray  # (H, W, 3) float32, site frame
+    shadow: np.ndarray  # (H, W) bool, a surface the sun does not reach (sky: False)
 
 
 def pixel_grid(width: int, height: int, offset: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
@@ -208,6 +222,7 @@ def render_view(
     width, height = camera.image_size
     origins, directions = camera.unproject(pixel_grid(width, height))
     hits = cast(scene, origins, directions)
+    lit = sunlit(scene, hits, sun)
     if supersample:  # four rays a pixel for the picture; the truth stays at pixel centres
         radiance = np.zeros(width * height)
         for offset in SUPERSAMPLE_OFFSETS:
@@ -215,13 +230,14 @@ def render_view(
             radiance += shade(scene, cast(scene, o, d), d, sun)
         radiance /= len(SUPERSAMPLE_OFFSETS)
     else:
-        radiance = shade(scene, hits, directions, sun)
+        radiance = shade(scene, hits, directions, sun, lit)
     truth = ViewTruth(
         range=np.where(np.isfinite(hits.range), hits.range, np.nan)
         .astype(np.float32)
         .reshape(height, width),
         instance=hits.instance.reshape(height, width),
         normal=hits.normal.astype(np.float32).reshape(height, width, 3),
+        shadow=(np.isfinite(hits.range) & ~lit).reshape(height, width),
     )
     return radiance.reshape(height, width), truth
 
@@ -235,4 +251,5 @@ __all__ = [
     "cast",
     "render_view",
     "shade",
+    "sunlit",
 ]

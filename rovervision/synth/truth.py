@@ -1,4 +1,5 @@
-"""Per-object truth of a stereo pair: visible boxes, pixel counts, occlusion, truncation, range.
+"""Per-object truth of a stereo pair: visible boxes, pixel counts, occlusion, truncation, range,
+and the share of the visible pixels in shadow.
 
 Occlusion and truncation compare what is visible with the object's whole silhouette: for
 rocks and hardware the silhouette is ray-cast against the object alone (exact); for
@@ -33,10 +34,13 @@ class VisibleObject:
     median_range_m: float
     occlusion: float
     truncation: float
+    shadowed: float  # share of the visible pixels the sun does not reach
 
 
-def visible_stats(view: ViewTruth) -> dict[int, tuple[tuple[int, int, int, int], int, float]]:
-    """instance -> (box, visible pixel count, median range) for every instance in a view."""
+def visible_stats(
+    view: ViewTruth,
+) -> dict[int, tuple[tuple[int, int, int, int], int, float, float]]:
+    """instance -> (box, visible pixel count, median range, share in shadow) for every instance."""
     labels = view.instance.ravel()
     pixels = np.flatnonzero(labels)
     if pixels.size == 0:
@@ -45,6 +49,7 @@ def visible_stats(view: ViewTruth) -> dict[int, tuple[tuple[int, int, int, int],
     ids = labels[pixels]
     order = np.lexsort((ranges, ids))
     ids, pixels, ranges = ids[order], pixels[order], ranges[order]
+    shadowed = view.shadow.ravel()[pixels].astype(np.int64)
     starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
     counts = np.diff(np.r_[starts, len(ids)])
     width = view.instance.shape[1]
@@ -52,9 +57,10 @@ def visible_stats(view: ViewTruth) -> dict[int, tuple[tuple[int, int, int, int],
     x0, x1 = np.minimum.reduceat(xs, starts), np.maximum.reduceat(xs, starts)
     y0, y1 = np.minimum.reduceat(ys, starts), np.maximum.reduceat(ys, starts)
     medians = [float(np.median(ranges[s : s + c])) for s, c in zip(starts, counts)]
+    shadow_shares = np.add.reduceat(shadowed, starts) / counts
     return {
-        int(ids[s]): ((int(a), int(b), int(c), int(d)), int(n), m)
-        for s, a, b, c, d, n, m in zip(starts, x0, y0, x1, y1, counts, medians)
+        int(ids[s]): ((int(a), int(b), int(c), int(d)), int(n), m, float(f))
+        for s, a, b, c, d, n, m, f in zip(starts, x0, y0, x1, y1, counts, medians, shadow_shares)
     }
 
 
@@ -167,7 +173,7 @@ def view_objects(
     """Every object visible in one view, with its box, counts, fractions and median range."""
     by_id = {o.instance_id: o for o in caster.scene.site_objects}
     result = {}
-    for instance, (box, count, median) in visible_stats(view).items():
+    for instance, (box, count, median, shadowed) in visible_stats(view).items():
         inside, outside = caster.silhouette(camera, by_id[instance])
         inside = max(inside, float(count))  # the lattice or the disc can undercount a sliver
         whole = inside + outside
@@ -177,6 +183,7 @@ def view_objects(
             median_range_m=median,
             occlusion=float(np.clip(1.0 - count / inside, 0.0, 1.0)),
             truncation=float(outside / whole) if whole > 0 else 0.0,
+            shadowed=shadowed,
         )
     return result
 

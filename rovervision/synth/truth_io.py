@@ -65,6 +65,7 @@ def _side_fields(side: str) -> list[tuple[str, pa.DataType]]:
         (f"{side}_visible_px", pa.int64()),
         (f"{side}_occlusion", pa.float64()),
         (f"{side}_truncation", pa.float64()),
+        (f"{side}_shadowed", pa.float64()),
         (f"{side}_median_range_m", pa.float64()),
     ]
 
@@ -190,10 +191,11 @@ class TruthWriter:
         path = self.root / "frames" / f"{product}.npz"
         save_arrays(
             path,
-            ("instance",),
+            ("instance", "shadow"),
             range=view.range,
             instance=view.instance,
             normal=view.normal.astype(np.float16),
+            shadow=view.shadow,
         )
         self.files.append(self._relative(path))
 
@@ -253,6 +255,7 @@ class TruthWriter:
                     f"{side}_visible_px": seen.visible_px if seen else 0,
                     f"{side}_occlusion": seen.occlusion if seen else None,
                     f"{side}_truncation": seen.truncation if seen else None,
+                    f"{side}_shadowed": seen.shadowed if seen else None,
                     f"{side}_median_range_m": seen.median_range_m if seen else None,
                 }
             self._objects.append(row)

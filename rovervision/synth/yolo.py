@@ -24,12 +24,17 @@ from rovervision.synth.truth import VisibleObject
 # marks (the Chang'e labels go as small). Rocks seen at a grazing angle are flat, so the short
 # side may be half that. A crater is a dent, seen only by its shadowed wall: foreshortened to a
 # few px tall it is invisible in the frame (session 2's model scored 0.05 on such labels), so
-# its short side must be the full 7.5 px. Smaller objects stay in the truth tables, not in the
-# detection set.
+# its short side must be the full 7.5 px. Nor is a crater seen at all without the shadow in its
+# bowl: most are shallow, degraded dents that, under a sun higher than their walls are steep, are
+# no different from the plain around them in the frame (session 4's model found 7 % of such
+# labels). Looked at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool
+# one sees; under 10 % it is mostly nothing. Smaller or unseen objects stay in the truth tables,
+# not in the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
 MAX_OCCLUSION = 0.85
+MIN_CRATER_SHADOW = 0.15
 
 
 @dataclass(frozen=True)
@@ -51,7 +56,8 @@ def keep_for_training(seen: VisibleObject, image_size: tuple[int, int], cls: str
     min_side = min_box if cls == "crater" else min_box / 2
     big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_side
     big = big and seen.visible_px >= MIN_VISIBLE_PX
-    return big and seen.occlusion <= MAX_OCCLUSION
+    seen_as_crater = cls != "crater" or seen.shadowed >= MIN_CRATER_SHADOW
+    return big and seen_as_crater and seen.occlusion <= MAX_OCCLUSION
 
 
 def label_lines(example: YoloExample) -> str:
