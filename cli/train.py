@@ -27,6 +27,12 @@ def train_detector(
         Path | None,
         typer.Option(help="A .pt of our own to start from (e.g. synthetic pre-training)."),
     ] = None,
+    warmup_epochs: Annotated[
+        float, typer.Option(help="Epochs of learning-rate warm-up (less when going on).")
+    ] = 3.0,
+    warmup_bias_lr: Annotated[
+        float, typer.Option(help="Bias learning rate the warm-up starts from.")
+    ] = 0.1,
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
@@ -50,6 +56,8 @@ def train_detector(
         patience=patience,
         resume_from=str(resume) if resume else None,
         init_weights=str(init_weights) if init_weights else None,
+        warmup_epochs=warmup_epochs,
+        warmup_bias_lr=warmup_bias_lr,
         device=device,
     )
     prefect_defaults()

@@ -108,6 +108,8 @@ def main(request_path: str) -> None:
         imgsz=conf["imgsz"],
         batch=conf["batch"],
         lr0=conf["lr0"],
+        warmup_epochs=conf["warmup_epochs"],
+        warmup_bias_lr=conf["warmup_bias_lr"],
         optimizer=conf["optimizer"],
         patience=conf["patience"],
         nbs=conf["nbs"],

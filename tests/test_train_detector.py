@@ -32,7 +32,9 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
         ),
     )
     data = tmp_path / "drop" / "yolo" / "data.yaml"
-    conf = DetectorTrainConfig(imgsz=64, epochs=1, batch=2, threads=2)
+    conf = DetectorTrainConfig(
+        imgsz=64, epochs=1, batch=2, threads=2, warmup_epochs=1.0, warmup_bias_lr=0.001
+    )
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     with prefect_test_harness(server_startup_timeout=90):
         result = train_detector(
@@ -56,6 +58,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
     assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
+    assert "warmup_epochs: 1.0" in args and "warmup_bias_lr: 0.001" in args
     frame = cv2.imread(str(next((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))), 0)
     assert len(Detector(result["onnx"]).detect([frame, frame])) == 2  # a batch of two
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["synthetic_test_sites"]
