@@ -47,7 +47,7 @@ class DetectorTrainConfig:
     hours: float | None = None  # stop after this much training time (Ultralytics' time=)
     # Ultralytics' warm-up: lr from 0 and bias lr from 0.1 down to lr0 over 3 epochs, made for
     # random weights; from our own weights the bias spike undoes the first epochs (C and D
-    # each lost about 0.1 mAP50 in theirs), so a stage that goes on from one uses less
+    # each lost about 0.1 mAP50 in theirs), so a stage that goes on from one uses less.
     warmup_epochs: float = 3.0
     warmup_bias_lr: float = 0.1
     resume_from: str | None = None  # a last.pt to go on from, schedule and all

@@ -91,3 +91,20 @@ def test_convert_coco_reports_what_it_did(tmp_path):
         app, ["convert-coco", "--coco", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]
     )
     assert missing.exit_code == 2
+
+
+def test_train_detector_passes_the_warm_up_to_the_flow(tmp_path, monkeypatch):
+    import flows.train_detector
+
+    seen = {}
+
+    def flow(data, out, conf, eval_synth, eval_coco):
+        seen.update(conf)
+        return {"weights": "w.pt", "onnx": "w.onnx", "metrics": {}, "scores": {}}
+
+    monkeypatch.setattr(flows.train_detector, "train_detector", flow)
+    (tmp_path / "data.yaml").write_text("nc: 3\n")
+    args = ["train-detector", "--data", str(tmp_path / "data.yaml"), "--out", str(tmp_path)]
+    result = runner.invoke(app, [*args, "--warmup-epochs", "1", "--warmup-bias-lr", "0.001"])
+    assert result.exit_code == 0, result.output
+    assert (seen["warmup_epochs"], seen["warmup_bias_lr"]) == (1.0, 0.001)

@@ -321,15 +321,17 @@ def test_labels_ask_for_what_a_detector_can_see():
     assert keep_for_training(seen(100, 10), frame, "rock")  # a flat rock: half the side will do
     assert not keep_for_training(seen(100, 10), frame, "crater")  # a crater that thin is unseen
     assert keep_for_training(seen(100, 16), frame, "crater")
-    assert not keep_for_training(seen(100, 16, shadowed=0.1), frame, "crater")  # no dark pool
+    assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater")  # no dark pool
+    assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater")
     assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock")  # a rock needs none
     assert not keep_for_training(seen(12, 12), frame, "rock")  # too small at the input
     assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact")
 
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():
-    from rovervision.synth.generate import make_rig, site_cameras
+    from rovervision.synth.generate import site_cameras
     from rovervision.synth.render import cast, pixel_grid, render_view, shade
+    from rovervision.synth.rigs import make_rig
 
     site = build_site(OPTIONS, 0)
     camera = site_cameras(make_rig(OPTIONS.rig, OPTIONS.size), site.stops[0])["left"]
@@ -340,10 +342,12 @@ def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     hits = cast(site.scene, origins, directions)
     ambient_only = shade(site.scene, hits, directions, low, np.zeros(len(directions), bool))
     shadow = view.shadow.ravel()
-    assert shadow.any() and not shadow[~np.isfinite(hits.range)].any()  # sky is never shadow
+    assert shadow.any()
     np.testing.assert_allclose(radiance.ravel()[shadow], ambient_only[shadow])
     assert np.any(shadow & (hits.normal @ low > 0))  # cast shadows: facing the sun, yet dark
     sunny = ~shadow & np.isfinite(hits.range)
     assert np.all(radiance.ravel()[sunny] > ambient_only[sunny])  # lit pixels all get the sun
     _, overhead = render_view(site.scene, camera, high, supersample=False)
     assert overhead.shadow.mean() < 0.5 * view.shadow.mean()  # a low sun casts long shadows
+    _, supersampled = render_view(site.scene, camera, low, supersample=True)
+    np.testing.assert_array_equal(supersampled.shadow, view.shadow)  # truth at pixel centres

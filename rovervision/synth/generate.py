@@ -1,7 +1,7 @@
 """Render a synthetic archive drop: sites, traverses, stereo pairs, and the truth beside them.
 
     DIR/nav/      the drop, laid out as ISRO's NavCam bundle (what ingest reads)
-    DIR/truth/    what ingest never reads: per-image range, instance and normal maps,
+    DIR/truth/    what ingest never reads: per-image range, instance, normal and shadow maps,
                   objects, poses, sites (sun geometry), site objects, the rig, the options
     DIR/yolo/     the truth as a YOLO detection dataset, split by site
 

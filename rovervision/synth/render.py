@@ -171,7 +171,10 @@ def shade(
     sun: np.ndarray,
     lit: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Radiance (relative units) of each hit, with cast shadows; 0 for sky."""
+    """Radiance (relative units) of each hit, with cast shadows; 0 for sky.
+
+    `lit`: sunlit() of these hits, where it is already known.
+    """
     hit = np.isfinite(hits.range)
     n = hits.normal
     mu0 = n @ sun
@@ -198,8 +201,7 @@ def shade(
 
 @dataclass(frozen=True)
 class ViewTruth:
-    """Per-pixel truth of one image: range along each pixel's ray (NaN: sky), instance, normal,
-    and shadow (a crater is seen by the shadow in its bowl: the labels need it)."""
+    """Per-pixel truth of one image: range along each ray (NaN: sky), instance, normal, shadow."""
 
     range: np.ndarray  # (H, W) float32, metres from the ray origin
     instance: np.ndarray  # (H, W) uint32, 0 where no object

@@ -49,7 +49,8 @@ class YoloExample:
 
 
 def keep_for_training(seen: VisibleObject, image_size: tuple[int, int], cls: str) -> bool:
-    """Objects a detector should be asked to find: big enough at its input, not mostly hidden."""
+    """Objects a detector should be asked to find: big enough at its input, not mostly hidden,
+    and a crater only with a shadowed bowl."""
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
     width, height = x1 - x0 + 1, y1 - y0 + 1
