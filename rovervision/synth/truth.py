@@ -49,7 +49,7 @@ def visible_stats(
     ids = labels[pixels]
     order = np.lexsort((ranges, ids))
     ids, pixels, ranges = ids[order], pixels[order], ranges[order]
-    shadowed = view.shadow.ravel()[pixels].astype(np.int64)
+    in_shadow = view.shadow.ravel()[pixels].astype(np.int64)
     starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
     counts = np.diff(np.r_[starts, len(ids)])
     width = view.instance.shape[1]
@@ -57,7 +57,7 @@ def visible_stats(
     x0, x1 = np.minimum.reduceat(xs, starts), np.maximum.reduceat(xs, starts)
     y0, y1 = np.minimum.reduceat(ys, starts), np.maximum.reduceat(ys, starts)
     medians = [float(np.median(ranges[s : s + c])) for s, c in zip(starts, counts)]
-    shadow_shares = np.add.reduceat(shadowed, starts) / counts
+    shadow_shares = np.add.reduceat(in_shadow, starts) / counts
     return {
         int(ids[s]): ((int(a), int(b), int(c), int(d)), int(n), m, float(f))
         for s, a, b, c, d, n, m, f in zip(starts, x0, y0, x1, y1, counts, medians, shadow_shares)
