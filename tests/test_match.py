@@ -115,7 +115,8 @@ def test_objects_pair_with_their_own_right_box_and_truthful_distances(pair):
     assert len(errors) >= 5 and np.median(errors) < 0.02
     for d in found:
         assert d.range_q25_m <= d.range_m <= d.range_q75_m and d.method == "cahv"
-        assert d.miss_m < 0.01 and d.n_keypoints >= 4
+        # the rays meet to under a pixel as the left camera sees it (the check allows 1.5)
+        assert d.miss_m / d.range_m * rig.left.hs < 1.0 and d.n_keypoints >= 4
         assert np.hypot(np.hypot(d.x_m, d.y_m), d.z_m) == pytest.approx(d.range_m, rel=0.2)
 
 

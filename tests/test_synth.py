@@ -318,20 +318,54 @@ def test_labels_ask_for_what_a_detector_can_see():
         return VisibleObject(box, width * height, 5.0, occlusion, 0, shadowed)
 
     frame = (1024, 1024)  # 16 px of the frame = 7.5 px at the 480 px input
-    assert keep_for_training(seen(100, 10), frame, "rock")  # a flat rock: half the side will do
-    assert not keep_for_training(seen(100, 10), frame, "crater")  # a crater that thin is unseen
-    assert keep_for_training(seen(100, 16), frame, "crater")
-    assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater")  # no dark pool
-    assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater")
-    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock")  # a rock needs none
-    assert not keep_for_training(seen(12, 12), frame, "rock")  # too small at the input
-    assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact")
+    assert keep_for_training(
+        seen(100, 10), frame, "rock", 0.0
+    )  # a flat rock: half the side will do
+    assert not keep_for_training(
+        seen(100, 10), frame, "crater", 0.0
+    )  # a crater that thin is unseen
+    assert keep_for_training(seen(100, 16), frame, "crater", 0.0)
+    assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater", 0.0)  # no dark pool
+    assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater", 0.0)
+    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.0)  # a rock needs none
+    assert not keep_for_training(seen(12, 12), frame, "rock", 0.0)  # too small at the input
+    assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact", 0.0)
+    # under a sun so low that the grain shadows 20 % of the plain, a bowl 25 % dark is the plain
+    assert not keep_for_training(seen(100, 16, shadowed=0.25), frame, "crater", 0.2)
+    assert not keep_for_training(seen(100, 16, shadowed=0.31), frame, "crater", 0.2)  # 0.1375
+    assert keep_for_training(seen(100, 16, shadowed=0.33), frame, "crater", 0.2)  # 0.1625
+    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.9)  # only craters
+
+
+def test_a_craters_shadow_counts_beyond_the_plains():
+    from rovervision.synth.render import ViewTruth
+    from rovervision.synth.truth import plain_shadow_share
+    from rovervision.synth.yolo import crater_shadow_excess
+
+    assert crater_shadow_excess(0.3, 0.0) == pytest.approx(0.3)
+    assert crater_shadow_excess(0.2, 0.2) == pytest.approx(0.0)
+    assert crater_shadow_excess(0.6, 0.2) == pytest.approx(0.5)  # half of what the plain leaves lit
+    assert crater_shadow_excess(1.0, 1.0) == 0.0
+    # the plain is the ground without objects, sky left out
+    rng = np.random.default_rng(1)
+    instance = np.zeros((40, 40), np.uint32)
+    instance[:10] = 3  # an object, all in shadow
+    shadow = np.zeros((40, 40), bool)
+    shadow[:10] = True
+    shadow[10:20, :10] = True  # 100 of the plain's 800 pixels
+    distance = rng.uniform(2, 9, (40, 40)).astype(np.float32)
+    distance[30:] = np.nan  # sky: never in shadow, never plain
+    view = ViewTruth(distance, instance, np.zeros((40, 40, 3), np.float32), shadow)
+    assert plain_shadow_share(view) == pytest.approx(100 / 800)  # rows 10-29 are the plain
+    empty = ViewTruth(distance, np.ones((40, 40), np.uint32), view.normal, shadow)
+    assert plain_shadow_share(empty) == 0.0  # no plain in sight: nothing to discount
 
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     from rovervision.synth.generate import site_cameras
     from rovervision.synth.render import cast, pixel_grid, render_view, shade
     from rovervision.synth.rigs import make_rig
+    from rovervision.synth.truth import plain_shadow_share
 
     site = build_site(OPTIONS, 0)
     camera = site_cameras(make_rig(OPTIONS.rig, OPTIONS.size), site.stops[0])["left"]
@@ -349,5 +383,7 @@ def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     assert np.all(radiance.ravel()[sunny] > ambient_only[sunny])  # lit pixels all get the sun
     _, overhead = render_view(site.scene, camera, high, supersample=False)
     assert overhead.shadow.mean() < 0.5 * view.shadow.mean()  # a low sun casts long shadows
+    # the grain alone shadows some of the bare plain under a 6 deg sun, next to none at 70 deg
+    assert plain_shadow_share(view) > 0.02 > plain_shadow_share(overhead)
     _, supersampled = render_view(site.scene, camera, low, supersample=True)
     np.testing.assert_array_equal(supersampled.shadow, view.shadow)  # truth at pixel centres

@@ -28,7 +28,7 @@ from rovervision.synth.rigs import SynthRig, make_rig
 from rovervision.synth.sensor import Detector, expose, exposure_for
 from rovervision.synth.terrain import make_terrain
 from rovervision.synth.traverse import Stop, plan_path, plan_track, stops
-from rovervision.synth.truth import SilhouetteCaster, view_objects
+from rovervision.synth.truth import SilhouetteCaster, plain_shadow_share, view_objects
 from rovervision.synth.truth_io import TruthWriter
 from rovervision.synth.yolo import YoloExample, keep_for_training, write_yolo
 
@@ -229,10 +229,11 @@ def generate(
             ids = {side: product_id(o) for side, o in frame_obs.items()}
             truth.add_pair(index, stop, ids, cameras, visible)
             for side in ("left", "right"):
+                plain = plain_shadow_share(rendered[side][1])
                 boxes = tuple(
                     (truth.class_of(index, inst), seen.box)
                     for inst, seen in sorted(visible[side].items())
-                    if keep_for_training(seen, options.size, truth.class_of(index, inst))
+                    if keep_for_training(seen, options.size, truth.class_of(index, inst), plain)
                 )
                 examples.append(
                     YoloExample(ids[side], frame_obs[side].png, site.split, boxes, options.size)

@@ -109,7 +109,8 @@ def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
     t_hit = result["t_hit"].numpy().astype(np.float64)
     geometry = result["geometry_ids"].numpy()
     primitive = result["primitive_ids"].numpy()
-    normal = result["primitive_normals"].numpy().astype(np.float64)
+    facet = result["primitive_normals"].numpy().astype(np.float64)
+    normal = facet.copy()
     hit = np.isfinite(t_hit)
     point = origins + np.where(hit, t_hit, 0.0)[:, None] * directions
     on_terrain = hit & (geometry == scene.terrain_geometry)
@@ -145,8 +146,10 @@ def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
                 objects.vertex_normals, objects.triangles[prim[smooth]], uv[rows]
             )
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-    facing = np.einsum("ij,ij->i", normal, directions) > 0
-    normal[facing] *= -1.0  # always the side the ray sees
+    # The side the ray sees is the facet's: a smoothed or bump-mapped normal can lean away from a
+    # grazing ray (a far slope, a rock's rim) and must not be turned over with it.
+    facing = np.einsum("ij,ij->i", facet, directions) > 0
+    normal[facing] *= -1.0
     normal[~hit] = 0.0
     return Hits(np.where(hit, t_hit, np.inf), instance, material, albedo, normal, point)
 

@@ -64,6 +64,13 @@ def visible_stats(
     }
 
 
+def plain_shadow_share(view: ViewTruth) -> float:
+    """Share of the bare plain (ground, no object) in shadow: what the grain alone casts under
+    this sun, the floor against which a crater's shadow counts."""
+    plain = (view.instance == 0) & np.isfinite(view.range)
+    return float(view.shadow[plain].mean()) if plain.any() else 0.0
+
+
 @dataclass
 class SilhouetteCaster:
     """Whole silhouettes of objects, each cast against a small scene of that object alone."""
@@ -188,4 +195,10 @@ def view_objects(
     return result
 
 
-__all__ = ["SilhouetteCaster", "VisibleObject", "view_objects", "visible_stats"]
+__all__ = [
+    "SilhouetteCaster",
+    "VisibleObject",
+    "plain_shadow_share",
+    "view_objects",
+    "visible_stats",
+]

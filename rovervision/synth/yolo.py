@@ -28,8 +28,11 @@ from rovervision.synth.truth import VisibleObject
 # bowl: most are shallow, degraded dents that, under a sun higher than their walls are steep, are
 # no different from the plain around them in the frame (session 4's model found 7 % of such
 # labels). Looked at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool
-# one sees; under 10 % it is mostly nothing. Smaller or unseen objects stay in the truth tables,
-# not in the detection set.
+# one sees; under 10 % it is mostly nothing. Under the lowest suns the grain alone shadows part
+# of the flat plain too (17 % at 5 deg), and a bowl darkened only that much is the plain again:
+# so the 15 % counts the bowl's shadow beyond the plain's own share in the same frame, as a share
+# of what the plain leaves lit. Smaller or unseen objects stay in the truth tables, not in the
+# detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
@@ -48,16 +51,29 @@ class YoloExample:
     size: tuple[int, int]
 
 
-def keep_for_training(seen: VisibleObject, image_size: tuple[int, int], cls: str) -> bool:
+def crater_shadow_excess(shadowed: float, plain_shadowed: float) -> float:
+    """The share of a bowl in shadow that the plain's own shadow does not explain: 0 when the bowl
+    is no darker than the plain around it, the bowl's whole share when the plain casts none."""
+    if plain_shadowed >= 1.0:
+        return 0.0
+    return (shadowed - plain_shadowed) / (1.0 - plain_shadowed)
+
+
+def keep_for_training(
+    seen: VisibleObject, image_size: tuple[int, int], cls: str, plain_shadowed: float
+) -> bool:
     """Objects a detector should be asked to find: big enough at its input, not mostly hidden,
-    and a crater only with a shadowed bowl."""
+    and a crater only with a bowl more shadowed than the plain of its frame (plain_shadowed:
+    the frame's `plain_shadow_share`)."""
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
     width, height = x1 - x0 + 1, y1 - y0 + 1
     min_side = min_box if cls == "crater" else min_box / 2
     big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_side
     big = big and seen.visible_px >= MIN_VISIBLE_PX
-    seen_as_crater = cls != "crater" or seen.shadowed >= MIN_CRATER_SHADOW
+    seen_as_crater = (
+        cls != "crater" or crater_shadow_excess(seen.shadowed, plain_shadowed) >= MIN_CRATER_SHADOW
+    )
     return big and seen_as_crater and seen.occlusion <= MAX_OCCLUSION
 
 
