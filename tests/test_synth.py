@@ -377,6 +377,8 @@ def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     ambient_only = shade(site.scene, hits, directions, low, np.zeros(len(directions), bool))
     shadow = view.shadow.ravel()
     assert shadow.any()
+    plain = (hits.instance == 0) & np.isfinite(hits.range)
+    assert np.all(hits.normal[plain, 2] > 0)  # the ground is seen from above, even at grazing rays
     np.testing.assert_allclose(radiance.ravel()[shadow], ambient_only[shadow])
     assert np.any(shadow & (hits.normal @ low > 0))  # cast shadows: facing the sun, yet dark
     sunny = ~shadow & np.isfinite(hits.range)
