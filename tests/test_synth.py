@@ -318,12 +318,10 @@ def test_labels_ask_for_what_a_detector_can_see():
         return VisibleObject(box, width * height, 5.0, occlusion, 0, shadowed)
 
     frame = (1024, 1024)  # 16 px of the frame = 7.5 px at the 480 px input
-    assert keep_for_training(
-        seen(100, 10), frame, "rock", 0.0
-    )  # a flat rock: half the side will do
-    assert not keep_for_training(
-        seen(100, 10), frame, "crater", 0.0
-    )  # a crater that thin is unseen
+    # a flat rock: half the side will do
+    assert keep_for_training(seen(100, 10), frame, "rock", 0.0)
+    assert keep_for_training(seen(100, 10), frame, "crater", 0.0)  # a dark streak is seen
+    assert not keep_for_training(seen(100, 7), frame, "crater", 0.0)  # under 3.75 px at the input
     assert keep_for_training(seen(100, 16), frame, "crater", 0.0)
     assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater", 0.0)  # no dark pool
     assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater", 0.0)

@@ -21,18 +21,16 @@ from rovervision.synth.truth import VisibleObject
 # The labelling policy. The detector sees a frame shrunk to its 480 px input, where a box
 # under 7.5 px across (the square root of its area; 16 px of a 1024 px frame) is about the
 # smallest thing a stride-8 head can learn, and about what a person labelling the frame still
-# marks (the Chang'e labels go as small). Rocks seen at a grazing angle are flat, so the short
-# side may be half that. A crater is a dent, seen only by its shadowed wall: foreshortened to a
-# few px tall it is invisible in the frame (session 2's model scored 0.05 on such labels), so
-# its short side must be the full 7.5 px. Nor is a crater seen at all without the shadow in its
-# bowl: most are shallow, degraded dents that, under a sun higher than their walls are steep, are
-# no different from the plain around them in the frame (session 4's model found 7 % of such
-# labels). Looked at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool
-# one sees; under 10 % it is mostly nothing. Under the lowest suns the grain alone shadows part
-# of the flat plain too (17 % at 5 deg), and a bowl darkened only that much is the plain again:
-# so the 15 % counts the bowl's shadow beyond the plain's own share in the same frame, as a share
-# of what the plain leaves lit. Smaller or unseen objects stay in the truth tables, not in the
-# detection set.
+# marks (the Chang'e labels go as small). Things seen at a grazing angle are flat, so the short
+# side may be half that. A crater is a dent, seen only by the shadow in its bowl: most are
+# shallow, degraded dents that, under a sun higher than their walls are steep, are no different
+# from the plain around them in the frame (session 4's model found 7 % of such labels). Looked
+# at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool one sees, even
+# foreshortened to a streak a few px tall; under 10 % it is mostly nothing. Under the lowest
+# suns the grain alone shadows part of the flat plain too (about 20 % at 6 deg), and a bowl
+# darkened only that much is the plain again: so the 15 % counts the bowl's shadow beyond the
+# plain's own share in the same frame, as a share of what the plain leaves lit. Smaller or
+# unseen objects stay in the truth tables, not in the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
@@ -68,8 +66,7 @@ def keep_for_training(
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
     width, height = x1 - x0 + 1, y1 - y0 + 1
-    min_side = min_box if cls == "crater" else min_box / 2
-    big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_side
+    big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_box / 2
     big = big and seen.visible_px >= MIN_VISIBLE_PX
     seen_as_crater = (
         cls != "crater" or crater_shadow_excess(seen.shadowed, plain_shadowed) >= MIN_CRATER_SHADOW
