@@ -211,6 +211,44 @@ def test_objects_table_matches_the_maps(drop):
             np.testing.assert_allclose(rotation @ rig_xyz + position, site_xyz, atol=1e-9)
 
 
+def test_the_detection_labels_follow_from_the_truth_tables(drop):
+    """Each label file is the policy applied to the objects table and the frame's own plain."""
+    from rovervision.synth.truth import VisibleObject
+    from rovervision.synth.yolo import YoloExample, keep_for_training, label_lines
+
+    objects = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
+    splits = {
+        r["site"]: r["split"] for r in pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
+    }
+    plains = []
+    for pose in pq.read_table(drop / "truth" / "poses.parquet").to_pylist():
+        for side in ("left", "right"):
+            product = pose[f"{side}_product"]
+            maps = np.load(drop / "truth" / "frames" / f"{product}.npz")
+            plain = (maps["instance"] == 0) & np.isfinite(maps["range"])
+            plains.append(float(maps["shadow"][plain].mean()))
+            boxes = []
+            for row in sorted(objects, key=lambda r: r["instance_id"]):
+                if row[f"{side}_product"] != product or not row[f"{side}_visible_px"]:
+                    continue
+                box = tuple(row[f"{side}_{k}"] for k in ("x0", "y0", "x1", "y1"))
+                seen = VisibleObject(
+                    box,
+                    row[f"{side}_visible_px"],
+                    row[f"{side}_median_range_m"],
+                    row[f"{side}_occlusion"],
+                    row[f"{side}_truncation"],
+                    row[f"{side}_shadowed"],
+                )
+                if keep_for_training(seen, OPTIONS.size, row["class"], plains[-1]):
+                    boxes.append((row["class"], box))
+            split = splits[pose["site"]]
+            expected = label_lines(YoloExample(product, b"", split, tuple(boxes), OPTIONS.size))
+            path = drop / "yolo" / "labels" / split / f"{product}.txt"
+            assert path.read_text() == expected, path.name
+    assert max(plains) > 0  # the frames' plains hold shadow: the rule had something to discount
+
+
 def test_objects_cut_by_the_frame_edge_are_truncated(drop):
     objects = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     at_edge = [

@@ -65,8 +65,9 @@ def visible_stats(
 
 
 def plain_shadow_share(view: ViewTruth) -> float:
-    """Share of the bare plain (ground, no object) in shadow: what the grain alone casts under
-    this sun, the floor against which a crater's shadow counts."""
+    """Share of the bare plain (ground outside every object, sky left out) in shadow: the grain's
+    and the relief's own shadow under this sun, with what rocks and the lander cast on it; the
+    floor against which a crater's shadow counts. 0 for a frame with no plain in sight."""
     plain = (view.instance == 0) & np.isfinite(view.range)
     return float(view.shadow[plain].mean()) if plain.any() else 0.0
 

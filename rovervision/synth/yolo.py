@@ -26,10 +26,11 @@ from rovervision.synth.truth import VisibleObject
 # shallow, degraded dents that, under a sun higher than their walls are steep, are no different
 # from the plain around them in the frame (session 4's model found 7 % of such labels). Looked
 # at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool one sees, even
-# foreshortened to a streak a few px tall; under 10 % it is mostly nothing. Under the lowest
-# suns the grain alone shadows part of the flat plain too (about 20 % at 6 deg), and a bowl
-# darkened only that much is the plain again: so the 15 % counts the bowl's shadow beyond the
-# plain's own share in the same frame, as a share of what the plain leaves lit. Smaller or
+# foreshortened to a streak a few px tall (session 2 left out every crater under 7.5 px tall,
+# before a crater had to hold a shadow); under 10 % it is mostly nothing. Under the lowest suns
+# the grain alone shadows part of the flat plain too (14-22 % at 6 deg on a test site), and a
+# bowl darkened only that much is the plain again: so the 15 % counts the bowl's shadow beyond
+# the plain's own share in the same frame, as a share of what the plain leaves lit. Smaller or
 # unseen objects stay in the truth tables, not in the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
@@ -50,8 +51,9 @@ class YoloExample:
 
 
 def crater_shadow_excess(shadowed: float, plain_shadowed: float) -> float:
-    """The share of a bowl in shadow that the plain's own shadow does not explain: 0 when the bowl
-    is no darker than the plain around it, the bowl's whole share when the plain casts none."""
+    """The share of a bowl in shadow that the plain's own shadow does not explain: 0 or less when
+    the bowl is no darker than the plain of its frame, the bowl's whole share when the plain
+    casts none."""
     if plain_shadowed >= 1.0:
         return 0.0
     return (shadowed - plain_shadowed) / (1.0 - plain_shadowed)
