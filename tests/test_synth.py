@@ -213,10 +213,14 @@ def test_objects_table_matches_the_maps(drop):
 
 def test_the_detection_labels_follow_from_the_truth_tables(drop):
     """Each label file is the policy applied to the objects table and the frame's own plain."""
-    from rovervision.synth.truth import VisibleObject
+    from rovervision.synth.render import ViewTruth
+    from rovervision.synth.truth import VisibleObject, plain_shadow_share
     from rovervision.synth.yolo import YoloExample, keep_for_training, label_lines
 
-    objects = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
+    objects = sorted(
+        pq.read_table(drop / "truth" / "objects.parquet").to_pylist(),
+        key=lambda r: r["instance_id"],
+    )
     splits = {
         r["site"]: r["split"] for r in pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
     }
@@ -225,10 +229,10 @@ def test_the_detection_labels_follow_from_the_truth_tables(drop):
         for side in ("left", "right"):
             product = pose[f"{side}_product"]
             maps = np.load(drop / "truth" / "frames" / f"{product}.npz")
-            plain = (maps["instance"] == 0) & np.isfinite(maps["range"])
-            plains.append(float(maps["shadow"][plain].mean()))
+            view = ViewTruth(maps["range"], maps["instance"], maps["normal"], maps["shadow"])
+            plains.append(plain_shadow_share(view))
             boxes = []
-            for row in sorted(objects, key=lambda r: r["instance_id"]):
+            for row in objects:
                 if row[f"{side}_product"] != product or not row[f"{side}_visible_px"]:
                     continue
                 box = tuple(row[f"{side}_{k}"] for k in ("x0", "y0", "x1", "y1"))
