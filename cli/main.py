@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import signal
+import sys
+from types import FrameType
+
 import typer
 
 from cli import camera, distances, evaluate, nightly, perceive, store, synth, train
@@ -33,5 +37,23 @@ def version() -> None:
     typer.echo(__version__)
 
 
+def _exit_on_signal(signum: int, frame: FrameType | None) -> None:
+    raise SystemExit(128 + signum)
+
+
+def main() -> None:
+    """Run the CLI; SIGTERM and SIGHUP end it as an exception would, so that Prefect's temporary
+    server and a training worker are stopped and the flow run is marked crashed, not left
+    running (the default handlers end the process before any clean-up)."""
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(signum, _exit_on_signal)
+    try:
+        app()
+    except SystemExit as stop:
+        if isinstance(stop.code, int) and stop.code - 128 in (signal.SIGTERM, signal.SIGHUP):
+            sys.stderr.write(f"rover-vision: stopped by {signal.Signals(stop.code - 128).name}\n")
+        raise
+
+
 if __name__ == "__main__":
-    app()
+    main()

@@ -1,0 +1,80 @@
+"""A `rover-vision` command stopped by SIGTERM (a scheduler's stop, `kill`) leaves nothing behind:
+its training worker and Prefect's temporary server go with it, and it says why it stopped.
+With Python's default SIGTERM handling both were left running."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from rovervision.synth.generate import SynthOptions, generate
+
+pytest.importorskip("ultralytics", reason="training needs the [train] extra")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _command_line(process: psutil.Process) -> str:
+    try:
+        return " ".join(process.cmdline())
+    except psutil.Error:  # ended meanwhile
+        return ""
+
+
+def _wait_for_children(parent: psutil.Process, names: tuple[str, ...], timeout: float) -> list:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        children = parent.children(recursive=True)
+        lines = [_command_line(child) for child in children]
+        if all(any(name in line for line in lines) for name in names):
+            return children
+        time.sleep(0.5)
+    raise AssertionError(f"{names} did not all start within {timeout} s")
+
+
+@pytest.mark.slow
+def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
+    generate(
+        tmp_path / "drop",
+        SynthOptions(
+            sites=3, frames=1, seed=3, size=(128, 128), val_fraction=0.34, test_fraction=0.34
+        ),
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    env["PREFECT_HOME"] = str(tmp_path / "prefect")
+    env["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "90"
+    command = [sys.executable, "-m", "cli.main", "train-detector"]
+    command += ["--data", str(tmp_path / "drop" / "yolo" / "data.yaml")]
+    command += ["--out", str(tmp_path / "run"), "--epochs", "200", "--imgsz", "64", "--batch", "2"]
+    process = subprocess.Popen(
+        command,
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # so that a failing test can still end the whole group
+    )
+    try:
+        children = _wait_for_children(
+            psutil.Process(process.pid), ("tasks.yolo_worker", "uvicorn"), timeout=180
+        )
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=90)
+        assert process.returncode == 128 + signal.SIGTERM
+        assert "stopped by SIGTERM" in stderr
+        _, alive = psutil.wait_procs(children, timeout=30)
+        assert [_command_line(child) for child in alive] == []
+    finally:
+        try:  # whatever of the group is left, when the test failed
+            os.killpg(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        process.wait()
