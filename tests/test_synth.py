@@ -212,9 +212,10 @@ def test_objects_table_matches_the_maps(drop):
 
 
 def test_the_detection_labels_follow_from_the_truth_tables(drop):
-    """Each label file is the policy applied to the objects table and the frame's own plain."""
+    """Each label file is the policy applied to the objects table, the frame's own plain and
+    the image the camera took."""
     from rovervision.synth.render import ViewTruth
-    from rovervision.synth.truth import VisibleObject, plain_shadow_share
+    from rovervision.synth.truth import VisibleObject, bowl_contrast, plain_shadow_share
     from rovervision.synth.yolo import YoloExample, keep_for_training, label_lines
 
     objects = sorted(
@@ -224,12 +225,14 @@ def test_the_detection_labels_follow_from_the_truth_tables(drop):
     splits = {
         r["site"]: r["split"] for r in pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
     }
-    plains = []
+    images = {p.stem: p for p in (drop / "nav" / "data").rglob("*.png")}
+    plains, contrasts = [], []
     for pose in pq.read_table(drop / "truth" / "poses.parquet").to_pylist():
         for side in ("left", "right"):
             product = pose[f"{side}_product"]
             maps = np.load(drop / "truth" / "frames" / f"{product}.npz")
             view = ViewTruth(maps["range"], maps["instance"], maps["normal"], maps["shadow"])
+            image = cv2.imread(str(images[product]), cv2.IMREAD_UNCHANGED)
             plains.append(plain_shadow_share(view))
             boxes = []
             for row in objects:
@@ -244,13 +247,18 @@ def test_the_detection_labels_follow_from_the_truth_tables(drop):
                     row[f"{side}_truncation"],
                     row[f"{side}_shadowed"],
                 )
-                if keep_for_training(seen, OPTIONS.size, row["class"], plains[-1]):
+                contrast = 0.0
+                if row["class"] == "crater":
+                    contrast = bowl_contrast(image, view, row["instance_id"], box)
+                    contrasts.append(contrast)
+                if keep_for_training(seen, OPTIONS.size, row["class"], plains[-1], contrast):
                     boxes.append((row["class"], box))
             split = splits[pose["site"]]
             expected = label_lines(YoloExample(product, b"", split, tuple(boxes), OPTIONS.size))
             path = drop / "yolo" / "labels" / split / f"{product}.txt"
             assert path.read_text() == expected, path.name
     assert max(plains) > 0  # the frames' plains hold shadow: the rule had something to discount
+    assert max(contrasts) >= 0.4 > min(contrasts)  # the contrast rule took some craters, not all
 
 
 def test_objects_cut_by_the_frame_edge_are_truncated(drop):
@@ -361,20 +369,30 @@ def test_labels_ask_for_what_a_detector_can_see():
 
     frame = (1024, 1024)  # 16 px of the frame = 7.5 px at the 480 px input
     # a flat rock: half the side will do
-    assert keep_for_training(seen(100, 10), frame, "rock", 0.0)
-    assert keep_for_training(seen(100, 10), frame, "crater", 0.0)  # a dark streak is seen
-    assert not keep_for_training(seen(100, 7), frame, "crater", 0.0)  # under 3.75 px at the input
-    assert keep_for_training(seen(100, 16), frame, "crater", 0.0)
-    assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater", 0.0)  # no dark pool
-    assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater", 0.0)
-    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.0)  # a rock needs none
-    assert not keep_for_training(seen(12, 12), frame, "rock", 0.0)  # too small at the input
-    assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact", 0.0)
+    assert keep_for_training(seen(100, 10), frame, "rock", 0.0, 0.0)
+    assert keep_for_training(seen(100, 10), frame, "crater", 0.0, 0.0)  # a dark streak is seen
+    assert not keep_for_training(
+        seen(100, 7), frame, "crater", 0.0, 0.0
+    )  # under 3.75 px at the input
+    assert keep_for_training(seen(100, 16), frame, "crater", 0.0, 0.0)
+    assert not keep_for_training(
+        seen(100, 16, shadowed=0.14), frame, "crater", 0.0, 0.0
+    )  # no dark pool
+    assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater", 0.0, 0.0)
+    assert keep_for_training(
+        seen(100, 10, shadowed=0.0), frame, "rock", 0.0, 0.0
+    )  # a rock needs none
+    assert not keep_for_training(seen(12, 12), frame, "rock", 0.0, 0.0)  # too small at the input
+    assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact", 0.0, 0.0)
     # under a sun so low that the grain shadows 20 % of the plain, a bowl 25 % dark is the plain
-    assert not keep_for_training(seen(100, 16, shadowed=0.25), frame, "crater", 0.2)
-    assert not keep_for_training(seen(100, 16, shadowed=0.31), frame, "crater", 0.2)  # 0.1375
-    assert keep_for_training(seen(100, 16, shadowed=0.33), frame, "crater", 0.2)  # 0.1625
-    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.9)  # only craters
+    assert not keep_for_training(seen(100, 16, shadowed=0.25), frame, "crater", 0.2, 0.0)
+    assert not keep_for_training(seen(100, 16, shadowed=0.31), frame, "crater", 0.2, 0.0)  # 0.1375
+    assert keep_for_training(seen(100, 16, shadowed=0.33), frame, "crater", 0.2, 0.0)  # 0.1625
+    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.9, 0.0)  # only craters
+    # a bowl with no shadow is seen when its walls are lit or shaded unlike the plain
+    assert keep_for_training(seen(100, 16, shadowed=0.0), frame, "crater", 0.0, 0.4)
+    assert not keep_for_training(seen(100, 16, shadowed=0.0), frame, "crater", 0.0, 0.39)
+    assert not keep_for_training(seen(100, 7, shadowed=0.0), frame, "crater", 0.0, 0.9)  # small
 
 
 def test_a_craters_shadow_counts_beyond_the_plains():
@@ -399,6 +417,40 @@ def test_a_craters_shadow_counts_beyond_the_plains():
     assert plain_shadow_share(view) == pytest.approx(100 / 800)  # rows 10-29 are the plain
     empty = ViewTruth(distance, np.ones((40, 40), np.uint32), view.normal, shadow)
     assert plain_shadow_share(empty) == 0.0  # no plain in sight: nothing to discount
+
+
+def test_a_bowl_is_seen_by_its_difference_from_the_plain_around_it():
+    from rovervision.synth.render import ViewTruth
+    from rovervision.synth.truth import bowl_contrast
+
+    rng = np.random.default_rng(4)
+    size = (120, 160)
+    image = rng.integers(90, 111, size).astype(np.uint8)  # plain: grain between 90 and 110
+    instance = np.zeros(size, np.uint32)
+    instance[50:70, 40:100] = 7  # the bowl: 60 x 20 px
+    box = (40, 50, 99, 69)
+    distance = np.full(size, 5.0, np.float32)
+    view = ViewTruth(distance, instance, np.zeros((*size, 3), np.float32), np.zeros(size, bool))
+    assert abs(bowl_contrast(image, view, 7, box)) < 0.1  # a dent that looks like the plain
+    walls = image.copy()
+    walls[50:70, 40:70] = 60  # the wall away from the sun, shaded
+    assert bowl_contrast(walls, view, 7, box) == pytest.approx(0.5, abs=0.05)
+    walls[50:70, 70:100] = 150  # and the sunlit one
+    assert bowl_contrast(walls, view, 7, box) == pytest.approx(1.0)
+    # only the bare plain is the reference: a dark rock beside the bowl or black sky below it
+    # (not in this frame, but either way) changes nothing
+    rock, dark = instance.copy(), walls.copy()
+    rock[40:50, 30:110] = 9
+    dark[40:50, 30:110] = 0
+    sky = distance.copy()
+    sky[70:80] = np.nan
+    dark[70:80] = 0
+    other = ViewTruth(sky, rock, view.normal, view.shadow)
+    assert bowl_contrast(dark, other, 7, box) == pytest.approx(1.0)
+    assert bowl_contrast(dark, view, 7, box) < 0.9  # counted as plain, they would change it
+    # too little plain in sight to compare with: not seen
+    crowded = np.where(instance == 7, 7, 9).astype(np.uint32)
+    assert bowl_contrast(walls, ViewTruth(distance, crowded, view.normal, view.shadow), 7, box) == 0
 
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():

@@ -21,14 +21,19 @@ import numpy as np
 from rovervision import __version__
 from rovervision.camera import CameraModel
 from rovervision.synth.archive import Observation, product_id, write_drop
-from rovervision.synth.objects import place_objects
+from rovervision.synth.objects import CRATER, place_objects
 from rovervision.synth.preview import write_preview
 from rovervision.synth.render import SiteScene, build_scene, render_view
 from rovervision.synth.rigs import SynthRig, make_rig
 from rovervision.synth.sensor import Detector, expose, exposure_for
 from rovervision.synth.terrain import make_terrain
 from rovervision.synth.traverse import Stop, plan_path, plan_track, stops
-from rovervision.synth.truth import SilhouetteCaster, plain_shadow_share, view_objects
+from rovervision.synth.truth import (
+    SilhouetteCaster,
+    bowl_contrast,
+    plain_shadow_share,
+    view_objects,
+)
 from rovervision.synth.truth_io import TruthWriter
 from rovervision.synth.yolo import YoloExample, keep_for_training, write_yolo
 
@@ -199,9 +204,10 @@ def generate(
             }
             electrons_per_unit = exposure_for(rendered["left"][0])
             integration_ms = 7.0 * electrons_per_unit / NOMINAL_ELECTRONS_PER_UNIT
-            frame_obs = {}
+            frame_obs, images = {}, {}
             for side, (radiance, view) in rendered.items():
                 image = expose(radiance, detectors[side], electrons_per_unit, rng)
+                images[side] = image
                 start = stop.left_time if side == "left" else stop.right_time
                 obs = Observation(
                     camera=side,
@@ -229,14 +235,20 @@ def generate(
             ids = {side: product_id(o) for side, o in frame_obs.items()}
             truth.add_pair(index, stop, ids, cameras, visible)
             for side in ("left", "right"):
-                plain = plain_shadow_share(rendered[side][1])
-                boxes = tuple(
-                    (truth.class_of(index, inst), seen.box)
-                    for inst, seen in sorted(visible[side].items())
-                    if keep_for_training(seen, options.size, truth.class_of(index, inst), plain)
-                )
+                view = rendered[side][1]
+                plain = plain_shadow_share(view)
+                boxes = []
+                for inst, seen in sorted(visible[side].items()):
+                    cls = truth.class_of(index, inst)
+                    contrast = (
+                        bowl_contrast(images[side], view, inst, seen.box) if cls == CRATER else 0.0
+                    )
+                    if keep_for_training(seen, options.size, cls, plain, contrast):
+                        boxes.append((cls, seen.box))
                 examples.append(
-                    YoloExample(ids[side], frame_obs[side].png, site.split, boxes, options.size)
+                    YoloExample(
+                        ids[side], frame_obs[side].png, site.split, tuple(boxes), options.size
+                    )
                 )
             result.pairs += 1
             result.objects += len(set(visible["left"]) | set(visible["right"]))

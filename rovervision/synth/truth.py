@@ -72,6 +72,42 @@ def plain_shadow_share(view: ViewTruth) -> float:
     return float(view.shadow[plain].mean()) if plain.any() else 0.0
 
 
+# A patch of plain holds PLAIN_TAIL_SHARE of its pixels outside its own 10-90 % brightness range.
+PLAIN_TAIL_SHARE = 0.2
+MIN_CONTRAST_PX = 20  # fewer bowl or plain pixels than this tell nothing
+
+
+def bowl_contrast(
+    image: np.ndarray, view: ViewTruth, instance_id: int, box: tuple[int, int, int, int]
+) -> float:
+    """How much a crater's visible bowl (its pixels in `view`, inside `box`, its
+    `VisibleObject.box`) differs from the bare plain around it in the image: the share of its
+    pixels outside the plain's 10-90 % brightness range, beyond the 20 % a patch of plain
+    itself has, as a share of the other 80 %. A sunlit or shaded wall counts as much as a cast
+    shadow; a dent no different from the plain scores about 0 (it can go below). The plain is
+    a ring half the bowl's short side wide (4 px at least); 0 when the image holds too little
+    of either."""
+    x0, y0, x1, y1 = box
+    pad = int(max(4, 0.5 * min(x1 - x0 + 1, y1 - y0 + 1)))
+    height, width = view.instance.shape
+    window = np.s_[
+        max(0, y0 - pad) : min(height, y1 + pad + 1), max(0, x0 - pad) : min(width, x1 + pad + 1)
+    ]
+    instance = view.instance[window]
+    bowl = instance == instance_id
+    if bowl.sum() < MIN_CONTRAST_PX:
+        return 0.0
+    near = cv2.dilate(bowl.astype(np.uint8), np.ones((2 * pad + 1, 2 * pad + 1), np.uint8)) > 0
+    plain = near & (instance == 0) & np.isfinite(view.range[window])
+    if plain.sum() < MIN_CONTRAST_PX:
+        return 0.0
+    patch = image[window]
+    low, high = np.percentile(patch[plain], [10, 90])
+    inside = patch[bowl]
+    tails = float(np.mean((inside < low) | (inside > high)))
+    return (tails - PLAIN_TAIL_SHARE) / (1.0 - PLAIN_TAIL_SHARE)
+
+
 @dataclass
 class SilhouetteCaster:
     """Whole silhouettes of objects, each cast against a small scene of that object alone."""
@@ -199,6 +235,7 @@ def view_objects(
 __all__ = [
     "SilhouetteCaster",
     "VisibleObject",
+    "bowl_contrast",
     "plain_shadow_share",
     "view_objects",
     "visible_stats",

@@ -30,13 +30,19 @@ from rovervision.synth.truth import VisibleObject
 # before a crater had to hold a shadow); under 10 % it is mostly nothing. Under the lowest suns
 # the grain alone shadows part of the flat plain too (14-22 % at 6 deg on a test site), and a
 # bowl darkened only that much is the plain again: so the 15 % counts the bowl's shadow beyond
-# the plain's own share in the same frame, as a share of what the plain leaves lit. Smaller or
-# unseen objects stay in the truth tables, not in the detection set.
+# the plain's own share in the same frame, as a share of what the plain leaves lit. A bowl
+# without that much shadow is still seen when its walls are lit or shaded unlike the plain
+# around it: session 6's model put 71 of its 136 crater boxes scoring 0.1 or more on held-out
+# sites on such unlabelled craters (against 29 on labelled ones), and looked at crater by
+# crater, a `bowl_contrast` of 0.4 or more is a dent one sees, under 0.2 mostly nothing. So a
+# crater is labelled by either sign. Smaller or unseen objects stay in the truth tables, not in
+# the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30
 MAX_OCCLUSION = 0.85
 MIN_CRATER_SHADOW = 0.15
+MIN_CRATER_CONTRAST = 0.4
 
 
 @dataclass(frozen=True)
@@ -60,18 +66,25 @@ def crater_shadow_excess(shadowed: float, plain_shadowed: float) -> float:
 
 
 def keep_for_training(
-    seen: VisibleObject, image_size: tuple[int, int], cls: str, plain_shadowed: float
+    seen: VisibleObject,
+    image_size: tuple[int, int],
+    cls: str,
+    plain_shadowed: float,
+    contrast: float,
 ) -> bool:
     """Objects a detector should be asked to find: big enough at its input, not mostly hidden,
     and a crater only with a bowl more shadowed than the plain of its frame (plain_shadowed:
-    the frame's `plain_shadow_share`)."""
+    the frame's `plain_shadow_share`) or unlike the plain around it (contrast: its
+    `bowl_contrast`; other classes ignore it)."""
     x0, y0, x1, y1 = seen.box
     min_box = MIN_BOX_INPUT_PX * max(image_size) / DETECTOR_INPUT_PX
     width, height = x1 - x0 + 1, y1 - y0 + 1
     big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_box / 2
     big = big and seen.visible_px >= MIN_VISIBLE_PX
     seen_as_crater = (
-        cls != "crater" or crater_shadow_excess(seen.shadowed, plain_shadowed) >= MIN_CRATER_SHADOW
+        cls != "crater"
+        or crater_shadow_excess(seen.shadowed, plain_shadowed) >= MIN_CRATER_SHADOW
+        or contrast >= MIN_CRATER_CONTRAST
     )
     return big and seen_as_crater and seen.occlusion <= MAX_OCCLUSION
 
