@@ -63,7 +63,7 @@ def train_detector(
     prefect_defaults()
     from flows.train_detector import train_detector as flow
 
-    with console.status(f"training YOLO11n on {data} (see {out}/run)"):
+    with console.status(f"training YOLO11n on {data} (follow {out}/worker.log)"):
         try:
             result = flow(
                 data=str(data),

@@ -94,17 +94,21 @@ def train(
         )
     )
     env = worker_environment(out_dir / "ultralytics-config", conf.threads, deny_network)
-    completed = subprocess.run(
-        [sys.executable, "-m", "tasks.yolo_worker", str(request)],
-        env=env,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
+    log = out_dir / "worker.log"  # Ultralytics' own output, to follow while it trains
+    with log.open("w") as sink:
+        completed = subprocess.run(
+            [sys.executable, "-m", "tasks.yolo_worker", str(request)],
+            env=env,
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            check=False,
+        )
     result_file = out_dir / "result.json"
     if completed.returncode != 0 or not result_file.exists():
-        tail = (completed.stdout + completed.stderr)[-3000:]
-        raise RuntimeError(f"detector training failed (exit {completed.returncode}):\n{tail}")
+        tail = log.read_text(errors="replace")[-3000:]
+        raise RuntimeError(
+            f"detector training failed (exit {completed.returncode}; whole log: {log}):\n{tail}"
+        )
     result = json.loads(result_file.read_text())
     return TrainResult(
         weights=Path(result["weights"]),

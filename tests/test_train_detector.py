@@ -44,6 +44,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
             eval_synth=str(tmp_path / "drop"),
         )
     assert result["network_attempts"] == []
+    assert "export success" in (tmp_path / "run" / "worker.log").read_text()  # one can follow it
     assert result["torch_threads"] == 2  # Ultralytics alone would have used one
     model = onnx.load(result["onnx"])
     metadata = {p.key: p.value for p in model.metadata_props}
@@ -64,3 +65,21 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["synthetic_test_sites"]
     assert {"map50", "map50_95", "precision", "recall", "per_class"} <= set(scores)
     assert set(scores["per_class"]) == {"crater", "rock", "artifact"}
+
+
+@pytest.mark.slow
+def test_a_failed_training_says_why_and_keeps_its_log(tmp_path):
+    from tasks.train_detector import train
+
+    data = tmp_path / "data.yaml"
+    data.write_text(
+        f"path: {tmp_path}\nnames: {{0: crater, 1: rock, 2: artifact}}\n"
+        "train: images/train\nval: images/val\n"
+    )
+    with pytest.raises(RuntimeError) as failure:
+        train(DetectorTrainConfig(imgsz=64, epochs=1, batch=2), data, tmp_path / "run")
+    message = str(failure.value)
+    assert "detector training failed" in message
+    assert str(tmp_path / "run" / "worker.log") in message
+    assert "images/val" in message  # Ultralytics' own reason, from the log's tail
+    assert "images/val" in (tmp_path / "run" / "worker.log").read_text()
