@@ -37,7 +37,17 @@ def version() -> None:
     typer.echo(__version__)
 
 
+STOP_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
+_stopped_by: list[signal.Signals] = []
+
+
 def _exit_on_signal(signum: int, frame: FrameType | None) -> None:
+    """The first stop signal ends the command; later ones only wait for its clean-up."""
+    if _stopped_by:
+        return
+    _stopped_by.append(signal.Signals(signum))
     raise SystemExit(128 + signum)
 
 
@@ -45,14 +55,13 @@ def main() -> None:
     """Run the CLI; SIGTERM and SIGHUP end it as an exception would, so that Prefect's temporary
     server and a training worker are stopped and the flow run is marked crashed, not left
     running (the default handlers end the process before any clean-up)."""
-    for signum in (signal.SIGTERM, signal.SIGHUP):
+    for signum in STOP_SIGNALS:
         signal.signal(signum, _exit_on_signal)
     try:
         app()
-    except SystemExit as stop:
-        if isinstance(stop.code, int) and stop.code - 128 in (signal.SIGTERM, signal.SIGHUP):
-            sys.stderr.write(f"rover-vision: stopped by {signal.Signals(stop.code - 128).name}\n")
-        raise
+    finally:
+        if _stopped_by:
+            sys.stderr.write(f"rover-vision: stopped by {_stopped_by[0].name}\n")
 
 
 if __name__ == "__main__":

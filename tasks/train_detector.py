@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 
 from prefect import task
@@ -81,6 +82,12 @@ def worker_environment(config_dir: Path, threads: int, deny_network: bool) -> di
     return env
 
 
+def _tail(path: Path, size: int) -> str:
+    with path.open("rb") as log:
+        log.seek(max(0, path.stat().st_size - size))
+        return log.read().decode(errors="replace")
+
+
 def train(
     conf: DetectorTrainConfig, data_yaml: Path, out_dir: Path, *, deny_network: bool = True
 ) -> TrainResult:
@@ -95,7 +102,11 @@ def train(
     )
     env = worker_environment(out_dir / "ultralytics-config", conf.threads, deny_network)
     log = out_dir / "worker.log"  # Ultralytics' own output, to follow while it trains
-    with log.open("w") as sink:
+    with log.open("a") as sink:  # a run going on in the same folder adds to it
+        sink.write(
+            f"--- rover-vision train-detector worker, {datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S} UTC\n"
+        )
+        sink.flush()
         completed = subprocess.run(
             [sys.executable, "-m", "tasks.yolo_worker", str(request)],
             env=env,
@@ -105,7 +116,7 @@ def train(
         )
     result_file = out_dir / "result.json"
     if completed.returncode != 0 or not result_file.exists():
-        tail = log.read_text(errors="replace")[-3000:]
+        tail = _tail(log, 3000)
         raise RuntimeError(
             f"detector training failed (exit {completed.returncode}; whole log: {log}):\n{tail}"
         )

@@ -53,13 +53,13 @@ def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
     command = [sys.executable, "-m", "cli.main", "train-detector"]
     command += ["--data", str(tmp_path / "drop" / "yolo" / "data.yaml")]
     command += ["--out", str(tmp_path / "run"), "--epochs", "200", "--imgsz", "64", "--batch", "2"]
+    log = tmp_path / "stderr.log"
     process = subprocess.Popen(
         command,
         cwd=REPO,
         env=env,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
+        stderr=log.open("w"),
         start_new_session=True,  # so that a failing test can still end the whole group
     )
     try:
@@ -67,9 +67,11 @@ def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
             psutil.Process(process.pid), ("tasks.yolo_worker", "uvicorn"), timeout=180
         )
         process.send_signal(signal.SIGTERM)
-        _, stderr = process.communicate(timeout=90)
-        assert process.returncode == 128 + signal.SIGTERM
+        process.wait(timeout=90)
+        stderr = log.read_text()
+        assert process.returncode == 128 + signal.SIGTERM, stderr
         assert "stopped by SIGTERM" in stderr
+        assert "Crash detected" in stderr  # the flow run is marked crashed, not left running
         _, alive = psutil.wait_procs(children, timeout=30)
         assert [_command_line(child) for child in alive] == []
     finally:

@@ -226,7 +226,7 @@ def test_the_detection_labels_follow_from_the_truth_tables(drop):
         r["site"]: r["split"] for r in pq.read_table(drop / "truth" / "sites.parquet").to_pylist()
     }
     images = {p.stem: p for p in (drop / "nav" / "data").rglob("*.png")}
-    plains, contrasts = [], []
+    plains, by_contrast_alone = [], 0
     for pose in pq.read_table(drop / "truth" / "poses.parquet").to_pylist():
         for side in ("left", "right"):
             product = pose[f"{side}_product"]
@@ -250,15 +250,17 @@ def test_the_detection_labels_follow_from_the_truth_tables(drop):
                 contrast = 0.0
                 if row["class"] == "crater":
                     contrast = bowl_contrast(image, view, row["instance_id"], box)
-                    contrasts.append(contrast)
                 if keep_for_training(seen, OPTIONS.size, row["class"], plains[-1], contrast):
                     boxes.append((row["class"], box))
+                    by_contrast_alone += not keep_for_training(
+                        seen, OPTIONS.size, row["class"], plains[-1], 0.0
+                    )
             split = splits[pose["site"]]
             expected = label_lines(YoloExample(product, b"", split, tuple(boxes), OPTIONS.size))
             path = drop / "yolo" / "labels" / split / f"{product}.txt"
             assert path.read_text() == expected, path.name
     assert max(plains) > 0  # the frames' plains hold shadow: the rule had something to discount
-    assert max(contrasts) >= 0.4 > min(contrasts)  # the contrast rule took some craters, not all
+    assert by_contrast_alone > 0  # some craters are labelled for their walls alone
 
 
 def test_objects_cut_by_the_frame_edge_are_truncated(drop):
@@ -371,17 +373,14 @@ def test_labels_ask_for_what_a_detector_can_see():
     # a flat rock: half the side will do
     assert keep_for_training(seen(100, 10), frame, "rock", 0.0, 0.0)
     assert keep_for_training(seen(100, 10), frame, "crater", 0.0, 0.0)  # a dark streak is seen
-    assert not keep_for_training(
-        seen(100, 7), frame, "crater", 0.0, 0.0
-    )  # under 3.75 px at the input
+    # under 3.75 px at the input
+    assert not keep_for_training(seen(100, 7), frame, "crater", 0.0, 0.0)
     assert keep_for_training(seen(100, 16), frame, "crater", 0.0, 0.0)
-    assert not keep_for_training(
-        seen(100, 16, shadowed=0.14), frame, "crater", 0.0, 0.0
-    )  # no dark pool
+    # no dark pool
+    assert not keep_for_training(seen(100, 16, shadowed=0.14), frame, "crater", 0.0, 0.0)
     assert keep_for_training(seen(100, 16, shadowed=0.15), frame, "crater", 0.0, 0.0)
-    assert keep_for_training(
-        seen(100, 10, shadowed=0.0), frame, "rock", 0.0, 0.0
-    )  # a rock needs none
+    # a rock needs no shadow, and no contrast
+    assert keep_for_training(seen(100, 10, shadowed=0.0), frame, "rock", 0.0, 0.0)
     assert not keep_for_training(seen(12, 12), frame, "rock", 0.0, 0.0)  # too small at the input
     assert not keep_for_training(seen(40, 40, occlusion=0.9), frame, "artifact", 0.0, 0.0)
     # under a sun so low that the grain shadows 20 % of the plain, a bowl 25 % dark is the plain
@@ -448,9 +447,24 @@ def test_a_bowl_is_seen_by_its_difference_from_the_plain_around_it():
     other = ViewTruth(sky, rock, view.normal, view.shadow)
     assert bowl_contrast(dark, other, 7, box) == pytest.approx(1.0)
     assert bowl_contrast(dark, view, 7, box) < 0.9  # counted as plain, they would change it
-    # too little plain in sight to compare with: not seen
+    # too little plain in sight to compare with, or too little bowl: not seen
     crowded = np.where(instance == 7, 7, 9).astype(np.uint32)
     assert bowl_contrast(walls, ViewTruth(distance, crowded, view.normal, view.shadow), 7, box) == 0
+    speck = np.zeros(size, np.uint32)
+    speck[60:64, 60:64] = 7  # 16 px
+    assert bowl_contrast(walls, ViewTruth(distance, speck, view.normal, view.shadow), 7, box) == 0
+    # grain of a few grey levels ties at the ends of the plain's range: still about 0
+    narrow = rng.integers(50, 53, size).astype(np.uint8)
+    assert abs(bowl_contrast(narrow, view, 7, box)) < 0.1
+    # a bowl cut by the frame's edge is measured on what the frame holds
+    edge = np.zeros(size, np.uint32)
+    edge[100:120, 0:30] = 7
+    shaded = image.copy()
+    shaded[100:120, 0:30] = 60
+    edge_view = ViewTruth(distance, edge, view.normal, view.shadow)
+    assert bowl_contrast(shaded, edge_view, 7, (0, 100, 29, 119)) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="grey plane"):
+        bowl_contrast(np.dstack([walls] * 3), view, 7, box)
 
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():

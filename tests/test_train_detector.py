@@ -1,6 +1,7 @@
 """A tiny detector training flow completes offline, on both cores, exports an ONNX model
 carrying its classes and input size that the onnxruntime detector runs in batches, and
-scores it on held-out sites. (Slow: one real Ultralytics epoch.)"""
+scores it on held-out sites; a failed run says why and where its log is. (Slow: one real
+Ultralytics epoch.)"""
 
 from __future__ import annotations
 
@@ -76,10 +77,12 @@ def test_a_failed_training_says_why_and_keeps_its_log(tmp_path):
         f"path: {tmp_path}\nnames: {{0: crater, 1: rock, 2: artifact}}\n"
         "train: images/train\nval: images/val\n"
     )
-    with pytest.raises(RuntimeError) as failure:
-        train(DetectorTrainConfig(imgsz=64, epochs=1, batch=2), data, tmp_path / "run")
+    for _ in range(2):  # the second run in the same folder keeps the first one's log
+        with pytest.raises(RuntimeError) as failure:
+            train(DetectorTrainConfig(imgsz=64, epochs=1, batch=2), data, tmp_path / "run")
     message = str(failure.value)
     assert "detector training failed" in message
     assert str(tmp_path / "run" / "worker.log") in message
     assert "images/val" in message  # Ultralytics' own reason, from the log's tail
-    assert "images/val" in (tmp_path / "run" / "worker.log").read_text()
+    log = (tmp_path / "run" / "worker.log").read_text()
+    assert log.count("rover-vision train-detector worker") == 2 and "images/val" in log

@@ -72,8 +72,6 @@ def plain_shadow_share(view: ViewTruth) -> float:
     return float(view.shadow[plain].mean()) if plain.any() else 0.0
 
 
-# A patch of plain holds PLAIN_TAIL_SHARE of its pixels outside its own 10-90 % brightness range.
-PLAIN_TAIL_SHARE = 0.2
 MIN_CONTRAST_PX = 20  # fewer bowl or plain pixels than this tell nothing
 
 
@@ -82,11 +80,13 @@ def bowl_contrast(
 ) -> float:
     """How much a crater's visible bowl (its pixels in `view`, inside `box`, its
     `VisibleObject.box`) differs from the bare plain around it in the image: the share of its
-    pixels outside the plain's 10-90 % brightness range, beyond the 20 % a patch of plain
-    itself has, as a share of the other 80 %. A sunlit or shaded wall counts as much as a cast
-    shadow; a dent no different from the plain scores about 0 (it can go below). The plain is
-    a ring half the bowl's short side wide (4 px at least); 0 when the image holds too little
-    of either."""
+    pixels outside the plain's 10-90 % brightness range, beyond the plain's own share outside
+    it (20 %, less where grey levels tie at the ends), as a share of the rest. A sunlit or
+    shaded wall counts as much as a cast shadow; a dent no different from the plain scores
+    about 0 (it can go below). The plain is a ring half the bowl's short side wide (4 px at
+    least); 0 when the image holds too little of either. `image` is the grey frame."""
+    if image.shape != view.instance.shape:
+        raise ValueError(f"image {image.shape} is not one grey plane of the truth maps' shape")
     x0, y0, x1, y1 = box
     pad = int(max(4, 0.5 * min(x1 - x0 + 1, y1 - y0 + 1)))
     height, width = view.instance.shape
@@ -102,10 +102,12 @@ def bowl_contrast(
     if plain.sum() < MIN_CONTRAST_PX:
         return 0.0
     patch = image[window]
-    low, high = np.percentile(patch[plain], [10, 90])
+    reference = patch[plain]
+    low, high = np.percentile(reference, [10, 90])
+    plain_tails = float(np.mean((reference < low) | (reference > high)))
     inside = patch[bowl]
     tails = float(np.mean((inside < low) | (inside > high)))
-    return (tails - PLAIN_TAIL_SHARE) / (1.0 - PLAIN_TAIL_SHARE)
+    return (tails - plain_tails) / (1.0 - plain_tails)
 
 
 @dataclass

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from rovervision.enhance import clahe
-from rovervision.synth.objects import CLASSES
+from rovervision.synth.objects import CLASSES, CRATER
 from rovervision.synth.truth import VisibleObject
 
 # The labelling policy. The detector sees a frame shrunk to its 480 px input, where a box
@@ -82,7 +82,7 @@ def keep_for_training(
     big = (width * height) ** 0.5 >= min_box and min(width, height) >= min_box / 2
     big = big and seen.visible_px >= MIN_VISIBLE_PX
     seen_as_crater = (
-        cls != "crater"
+        cls != CRATER
         or crater_shadow_excess(seen.shadowed, plain_shadowed) >= MIN_CRATER_SHADOW
         or contrast >= MIN_CRATER_CONTRAST
     )
