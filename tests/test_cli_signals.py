@@ -54,14 +54,15 @@ def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
     command += ["--data", str(tmp_path / "drop" / "yolo" / "data.yaml")]
     command += ["--out", str(tmp_path / "run"), "--epochs", "200", "--imgsz", "64", "--batch", "2"]
     log = tmp_path / "stderr.log"
-    process = subprocess.Popen(
-        command,
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=log.open("w"),
-        start_new_session=True,  # so that a failing test can still end the whole group
-    )
+    with log.open("w") as sink:  # the child holds its own copy of the file
+        process = subprocess.Popen(
+            command,
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=sink,
+            start_new_session=True,  # so that a failing test can still end the whole group
+        )
     try:
         children = _wait_for_children(
             psutil.Process(process.pid), ("tasks.yolo_worker", "uvicorn"), timeout=180
