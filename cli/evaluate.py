@@ -34,10 +34,30 @@ def print_scores(scores: dict, title: str) -> None:
         *(_cell(scores[k]) for k in ("map50", "map50_95", "precision", "recall")),
     )
     console.print(table)
+    if "by_size" in scores:
+        print_size_bands(scores)
     console.print(
         f"precision and recall at score >= {scores['score_threshold']}; "
         f"model sha256 {scores['model_sha256'][:16]}..."
     )
+
+
+def print_size_bands(scores: dict) -> None:
+    """mAP50 by box area at the model input, the bands of scores['size_bands_px2']."""
+    table = Table(title="mAP50 by size (box area at the model input)")
+    classes = list(scores["per_class"])
+    for column in ("size", "px^2", "boxes", "all", *classes):
+        table.add_column(column, justify="left" if column == "size" else "right")
+    for band, entry in scores["by_size"].items():
+        lo, hi = scores["size_bands_px2"][band]
+        table.add_row(
+            band,
+            f"{lo:g}-{hi:g}" if hi is not None else f">= {lo:g}",
+            str(entry["n_truth"]),
+            _cell(entry["map50"]),
+            *(_cell(entry["per_class"][c]["map50"]) for c in classes),
+        )
+    console.print(table)
 
 
 def eval_detector(

@@ -144,23 +144,26 @@ def evaluate_model(
     threads: int = 2,
     overlay: Path | None = None,
 ) -> dict:
-    """The scores of `model` on `images` (see rovervision.detection_metrics), with the
-    model's sha256; with `overlay`, one PNG per image with true (green) and predicted boxes."""
+    """The scores of `model` on `images` (see rovervision.detection_metrics; sizes banded at
+    the model's input), with the model's sha256; with `overlay`, one PNG per image with true (green) and predicted boxes."""
     detector = Detector(
         model,
         DetectorConfig(MAP_SCORE_THRESHOLD, iou_threshold, MAX_DETECTIONS, threads),
     )
-    truths, predictions = {}, {}
+    truths, predictions, input_scale = {}, {}, {}
     if overlay:
         overlay.mkdir(parents=True, exist_ok=True)
     for image, enhanced, found in _detected(detector, images):
         truths[image.name] = image.truth
         predictions[image.name] = found
+        input_scale[image.name] = detector.input_size / max(enhanced.shape[:2])
         if overlay:
             shown = [d for d in found if d.score >= score_threshold]
             out = overlay / f"{Path(image.name).stem}.png"
             cv2.imwrite(str(out), _overlay(enhanced, image.truth, shown))
-    scores = score_detections(truths, predictions, detector.classes, score_threshold)
+    scores = score_detections(
+        truths, predictions, detector.classes, score_threshold, input_scale
+    )
     return {**scores, "model_sha256": detector.sha256, "iou_threshold": iou_threshold}
 
 

@@ -64,3 +64,35 @@ def test_a_loose_box_counts_at_iou_half_but_not_at_stricter_ious():
 def test_predictions_need_a_truth_entry():
     with pytest.raises(ValueError, match="'ghost'"):
         score_detections(TRUTH, {"ghost": []}, CLASSES, 0.25)
+
+
+def test_size_bands_are_measured_at_the_model_input():
+    # a 40x40 rock is medium in its own pixels (1600 px^2) and small at a quarter scale (100)
+    truth = {"a": (TruthBox("rock", (0, 0, 40, 40)),), "b": (TruthBox("rock", (0, 0, 40, 40)),)}
+    found = {"a": [_found("rock", (0, 0, 40, 40), 0.9)], "b": []}
+    own = score_detections(truth, found, CLASSES, 0.25)
+    assert own["by_size"]["medium"]["n_truth"] == 2 and own["by_size"]["small"]["n_truth"] == 0
+    assert own["by_size"]["medium"]["per_class"]["rock"]["recall"] == 0.5
+    scaled = score_detections(truth, found, CLASSES, 0.25, {"a": 0.25, "b": 0.25})
+    assert scaled["by_size"]["small"]["n_truth"] == 2 and scaled["by_size"]["medium"]["n_truth"] == 0
+    assert scaled["map50"] == pytest.approx(own["map50"])  # banding does not change "all"
+    assert math.isnan(scaled["by_size"]["large"]["map50"])  # no truth in the band
+    assert scaled["size_bands_px2"]["large"] == [48.0**2, None]
+
+
+def test_a_band_ignores_truth_and_unmatched_detections_of_other_sizes():
+    truth = {
+        "a": (TruthBox("rock", (0, 0, 10, 10)), TruthBox("crater", (100, 100, 300, 300))),
+        "b": (),
+    }
+    found = {
+        "a": [_found("rock", (0, 0, 10, 10), 0.9), _found("crater", (100, 100, 300, 300), 0.8)],
+        "b": [_found("rock", (0, 0, 200, 200), 0.95)],  # a large false alarm, ranked first
+    }
+    scores = score_detections(truth, found, CLASSES, 0.25)
+    small, large = scores["by_size"]["small"], scores["by_size"]["large"]
+    assert small["n_truth"] == 1 and small["per_class"]["rock"]["n_truth"] == 1
+    assert small["map50"] == pytest.approx(1.0) and small["precision"] == 1.0
+    assert large["per_class"]["rock"]["precision"] == 0.0  # the false alarm counts where it is
+    assert large["per_class"]["crater"]["map50"] == pytest.approx(1.0)
+    assert scores["per_class"]["rock"]["map50"] < 1.0  # and in "all"

@@ -75,7 +75,7 @@ def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
         )
         coco["images"].append({"id": k, "file_name": name, "width": 320, "height": 320})
         coco["annotations"].append(
-            {"id": 10 * k, "image_id": k, "category_id": 2, "bbox": [10, 10, 30, 30]}
+            {"id": 10 * k, "image_id": k, "category_id": 2, "bbox": [10, 10, 40, 40]}
         )
         coco["annotations"].append(
             {"id": 10 * k + 1, "image_id": k, "category_id": 5, "bbox": [0, 0, 300, 300]}
@@ -89,6 +89,13 @@ def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
     scores = json.loads(out.read_text())
     assert scores["n_truth"] == {"crater": 0, "rock": 2, "artifact": 0}
     assert scores["per_class"]["crater"]["map50"] is None  # no true craters: null, not NaN
+    # 40 px boxes on a 320 px image are 60 px at the 480 px input: large there, medium here
+    assert {band: v["n_truth"] for band, v in scores["by_size"].items()} == {
+        "small": 0,
+        "medium": 0,
+        "large": 2,
+    }
+    assert "by size" in result.output
 
 
 def test_bad_input_is_named(drop, tmp_path):
