@@ -161,9 +161,7 @@ def evaluate_model(
             shown = [d for d in found if d.score >= score_threshold]
             out = overlay / f"{Path(image.name).stem}.png"
             cv2.imwrite(str(out), _overlay(enhanced, image.truth, shown))
-    scores = score_detections(
-        truths, predictions, detector.classes, score_threshold, input_scale
-    )
+    scores = score_detections(truths, predictions, detector.classes, score_threshold, input_scale)
     return {**scores, "model_sha256": detector.sha256, "iou_threshold": iou_threshold}
 
 

@@ -74,7 +74,9 @@ def test_size_bands_are_measured_at_the_model_input():
     assert own["by_size"]["medium"]["n_truth"] == 2 and own["by_size"]["small"]["n_truth"] == 0
     assert own["by_size"]["medium"]["per_class"]["rock"]["recall"] == 0.5
     scaled = score_detections(truth, found, CLASSES, 0.25, {"a": 0.25, "b": 0.25})
-    assert scaled["by_size"]["small"]["n_truth"] == 2 and scaled["by_size"]["medium"]["n_truth"] == 0
+    assert (
+        scaled["by_size"]["small"]["n_truth"] == 2 and scaled["by_size"]["medium"]["n_truth"] == 0
+    )
     assert scaled["map50"] == pytest.approx(own["map50"])  # banding does not change "all"
     assert math.isnan(scaled["by_size"]["large"]["map50"])  # no truth in the band
     assert scaled["size_bands_px2"]["large"] == [48.0**2, None]
