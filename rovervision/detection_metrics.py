@@ -28,7 +28,7 @@ from rovervision.detect import Detection
 
 Box = tuple[float, float, float, float]
 MAX_DETECTIONS = 300
-SIZE_BANDS = {  # box area at the model input, px^2: (from, below)
+SIZE_BANDS = {  # box area at the model input, px^2: (from, to; COCO counts both ends)
     "small": (0.0, 16.0**2),
     "medium": (16.0**2, 48.0**2),
     "large": (48.0**2, math.inf),
@@ -191,7 +191,7 @@ def score_detections(
         "n_truth": {name: int(n_truth[0, k]) for k, name in enumerate(classes)},
         "score_threshold": score_threshold,
         "by_size": by_size,
-        "size_bands_px2": {  # [from, below]; null: no upper bound
+        "size_bands_px2": {  # [from, to]; null: no upper bound
             band: [lo, None if math.isinf(hi) else hi] for band, (lo, hi) in SIZE_BANDS.items()
         },
     }
