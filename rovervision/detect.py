@@ -67,10 +67,15 @@ class Letterbox:
         return out
 
 
+def letterbox_scale(height: int, width: int, size: int) -> float:
+    """How much an image is scaled to fit the model's `size` x `size` input."""
+    return min(size / height, size / width)
+
+
 def letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, Letterbox]:
     """The grey image scaled to fit `size` x `size`, centred on grey padding, as Ultralytics does."""
     height, width = image.shape[:2]
-    scale = min(size / height, size / width)
+    scale = letterbox_scale(height, width, size)
     new_w, new_h = round(width * scale), round(height * scale)
     resized = image
     if (new_w, new_h) != (width, height):

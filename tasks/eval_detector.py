@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from prefect import task
 
-from rovervision.detect import Detection, Detector, DetectorConfig
+from rovervision.detect import Detection, Detector, DetectorConfig, letterbox_scale
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
 from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
@@ -145,7 +145,8 @@ def evaluate_model(
     overlay: Path | None = None,
 ) -> dict:
     """The scores of `model` on `images` (see rovervision.detection_metrics; sizes banded at
-    the model's input), with the model's sha256; with `overlay`, one PNG per image with true (green) and predicted boxes."""
+    the model's input), with the model's sha256; with `overlay`, one PNG per image with true
+    (green) and predicted boxes."""
     detector = Detector(
         model,
         DetectorConfig(MAP_SCORE_THRESHOLD, iou_threshold, MAX_DETECTIONS, threads),
@@ -156,7 +157,7 @@ def evaluate_model(
     for image, enhanced, found in _detected(detector, images):
         truths[image.name] = image.truth
         predictions[image.name] = found
-        input_scale[image.name] = detector.input_size / max(enhanced.shape[:2])
+        input_scale[image.name] = letterbox_scale(*enhanced.shape[:2], detector.input_size)
         if overlay:
             shown = [d for d in found if d.score >= score_threshold]
             out = overlay / f"{Path(image.name).stem}.png"
