@@ -27,6 +27,9 @@ def train_detector(
         Path | None,
         typer.Option(help="A .pt of our own to start from (e.g. synthetic pre-training)."),
     ] = None,
+    lr0: Annotated[
+        float, typer.Option(help="Starting learning rate (less when going on from our own).")
+    ] = 0.001,
     warmup_epochs: Annotated[
         float, typer.Option(help="Epochs of learning-rate warm-up (less when going on).")
     ] = 3.0,
@@ -56,6 +59,7 @@ def train_detector(
         patience=patience,
         resume_from=str(resume) if resume else None,
         init_weights=str(init_weights) if init_weights else None,
+        lr0=lr0,
         warmup_epochs=warmup_epochs,
         warmup_bias_lr=warmup_bias_lr,
         device=device,

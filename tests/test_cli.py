@@ -93,7 +93,7 @@ def test_convert_coco_reports_what_it_did(tmp_path):
     assert missing.exit_code == 2
 
 
-def test_train_detector_passes_the_warm_up_to_the_flow(tmp_path, monkeypatch):
+def test_train_detector_passes_the_learning_rate_and_warm_up_to_the_flow(tmp_path, monkeypatch):
     import flows.train_detector
 
     seen = {}
@@ -105,6 +105,10 @@ def test_train_detector_passes_the_warm_up_to_the_flow(tmp_path, monkeypatch):
     monkeypatch.setattr(flows.train_detector, "train_detector", flow)
     (tmp_path / "data.yaml").write_text("nc: 3\n")
     args = ["train-detector", "--data", str(tmp_path / "data.yaml"), "--out", str(tmp_path)]
-    result = runner.invoke(app, [*args, "--warmup-epochs", "1", "--warmup-bias-lr", "0.001"])
+    result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
-    assert (seen["warmup_epochs"], seen["warmup_bias_lr"]) == (1.0, 0.001)
+    assert seen["lr0"] == 0.001  # the paper's
+    warm_up = ["--warmup-epochs", "1", "--warmup-bias-lr", "0.001", "--lr0", "0.0004"]
+    result = runner.invoke(app, [*args, *warm_up])
+    assert result.exit_code == 0, result.output
+    assert (seen["warmup_epochs"], seen["warmup_bias_lr"], seen["lr0"]) == (1.0, 0.001, 0.0004)
