@@ -56,6 +56,8 @@ def _coco_sets(
     for name, boxes in truths.items():
         area_scale = input_scale.get(name, 1.0) ** 2
         for t in boxes:
+            if t.cls not in category:
+                raise ValueError(f"{name}: true class {t.cls!r} is not one of {list(classes)}")
             x0, y0, x1, y1 = t.box
             gt_annotations.append(
                 {

@@ -34,6 +34,19 @@ class ConversionReport:
     dropped: dict[str, int] = field(default_factory=dict)
 
 
+def coco_box(
+    bbox: list[float], width: int, height: int
+) -> tuple[float, float, float, float] | None:
+    """A COCO [x, y, w, h] as (x0, y0, x1, y1) clipped to the image (the export's boxes
+    overhang it by up to a pixel, a detector's never do); None for a sliver."""
+    x, y, w, h = bbox
+    x0, y0 = max(0.0, x), max(0.0, y)
+    x1, y1 = min(float(width), x + w), min(float(height), y + h)
+    if x1 - x0 < MIN_BOX_PX or y1 - y0 < MIN_BOX_PX:
+        return None
+    return x0, y0, x1, y1
+
+
 def _yolo_lines(
     annotations: list[dict],
     names: dict[int, str],
@@ -48,12 +61,11 @@ def _yolo_lines(
         if name not in CATEGORY_MAP:
             report.dropped[name] = report.dropped.get(name, 0) + 1
             continue
-        x, y, w, h = annotation["bbox"]
-        x0, y0 = max(0.0, x), max(0.0, y)
-        x1, y1 = min(float(width), x + w), min(float(height), y + h)
-        if x1 - x0 < MIN_BOX_PX or y1 - y0 < MIN_BOX_PX:
+        box = coco_box(annotation["bbox"], width, height)
+        if box is None:
             report.dropped["sliver box"] = report.dropped.get("sliver box", 0) + 1
             continue
+        x0, y0, x1, y1 = box
         cls = CATEGORY_MAP[name]
         counts = report.boxes.setdefault(split, {c: 0 for c in CLASSES})
         counts[cls] += 1
@@ -72,34 +84,10 @@ def convert_coco(source: Path, out: Path) -> ConversionReport:
         annotations_file = source / folder / "_annotations.coco.json"
         if not annotations_file.exists():
             continue
-        coco = json.loads(annotations_file.read_text())
-        names = {c["id"]: c["name"] for c in coco["categories"]}
-        unknown = set(names.values()) - set(CATEGORY_MAP) - set(DROPPED) - {"objects"}
-        if unknown:
-            raise ValueError(f"{annotations_file}: categories {sorted(unknown)} have no mapping")
-        by_image: dict[int, list[dict]] = {}
-        for annotation in coco["annotations"]:
-            by_image.setdefault(annotation["image_id"], []).append(annotation)
-        (out / "images" / split).mkdir(parents=True, exist_ok=True)
-        (out / "labels" / split).mkdir(parents=True, exist_ok=True)
-        for image in coco["images"]:
-            path = source / folder / image["file_name"]
-            pixels = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-            if pixels is None:
-                raise ValueError(f"{path}: does not decode as an image")
-            if pixels.shape != (image["height"], image["width"]):
-                raise ValueError(
-                    f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {image['width']}x{image['height']}"
-                )
-            stem = Path(image["file_name"]).stem
-            cv2.imwrite(str(out / "images" / split / f"{stem}.png"), clahe(pixels))
-            lines = _yolo_lines(
-                by_image.get(image["id"], []), names, image["width"], image["height"], report, split
-            )
-            (out / "labels" / split / f"{stem}.txt").write_text(
-                "".join(line + "\n" for line in lines)
-            )
-        report.images[split] = len(coco["images"])
+        try:
+            _convert_split(source / folder, annotations_file, out, split, report)
+        except (KeyError, TypeError) as err:
+            raise ValueError(f"{annotations_file}: not a COCO detection file ({err!r})") from None
         present.append(split)
     if not present:
         raise FileNotFoundError(
@@ -116,9 +104,48 @@ def convert_coco(source: Path, out: Path) -> ConversionReport:
     return report
 
 
+def _convert_split(
+    folder: Path, annotations_file: Path, out: Path, split: str, report: ConversionReport
+) -> None:
+    """One COCO split folder into out/images/<split> and out/labels/<split>."""
+    coco = json.loads(annotations_file.read_text())
+    names = {c["id"]: c["name"] for c in coco["categories"]}
+    unknown = set(names.values()) - set(CATEGORY_MAP) - set(DROPPED) - {"objects"}
+    if unknown:
+        raise ValueError(f"{annotations_file}: categories {sorted(unknown)} have no mapping")
+    by_image: dict[int, list[dict]] = {}
+    for annotation in coco["annotations"]:
+        by_image.setdefault(annotation["image_id"], []).append(annotation)
+    (out / "images" / split).mkdir(parents=True, exist_ok=True)
+    (out / "labels" / split).mkdir(parents=True, exist_ok=True)
+    for image in coco["images"]:
+        path = folder / image["file_name"]
+        pixels = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if pixels is None:
+            raise ValueError(f"{path}: does not decode as an image")
+        if pixels.shape != (image["height"], image["width"]):
+            raise ValueError(
+                f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {image['width']}x{image['height']}"
+            )
+        stem = Path(image["file_name"]).stem
+        cv2.imwrite(str(out / "images" / split / f"{stem}.png"), clahe(pixels))
+        lines = _yolo_lines(
+            by_image.get(image["id"], []), names, image["width"], image["height"], report, split
+        )
+        (out / "labels" / split / f"{stem}.txt").write_text("".join(line + "\n" for line in lines))
+    report.images[split] = len(coco["images"])
+
+
 def grey_images_only(folder: Path) -> bool:
     """Whether every PNG under `folder` is single-channel (what the detector is trained on)."""
     return all(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).ndim == 2 for p in folder.rglob("*.png"))
 
 
-__all__ = ["CATEGORY_MAP", "DROPPED", "ConversionReport", "convert_coco", "grey_images_only"]
+__all__ = [
+    "CATEGORY_MAP",
+    "DROPPED",
+    "ConversionReport",
+    "coco_box",
+    "convert_coco",
+    "grey_images_only",
+]

@@ -24,7 +24,7 @@ from rovervision.detect import Detection, Detector, DetectorConfig, letterbox_sc
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
 from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
-from tasks.detector_dataset import CATEGORY_MAP, DROPPED
+from tasks.detector_dataset import CATEGORY_MAP, coco_box
 
 MAP_SCORE_THRESHOLD = 0.001  # mAP ranks every detection (as COCO and Ultralytics' val do)
 TRUE_COLOUR = (80, 220, 80)
@@ -49,12 +49,13 @@ def coco_images(folder: Path) -> list[LabelledImage]:
         coco = json.loads(annotations_file.read_text())
         names = {c["id"]: c["name"] for c in coco["categories"]}
         by_image: dict[int, list[TruthBox]] = {image["id"]: [] for image in coco["images"]}
+        sizes = {image["id"]: (image["width"], image["height"]) for image in coco["images"]}
         for a in coco["annotations"]:
             name = names[a["category_id"]]
-            if name in DROPPED or name not in CATEGORY_MAP:
+            box = coco_box(a["bbox"], *sizes[a["image_id"]])
+            if name not in CATEGORY_MAP or box is None:  # rocky region, rover path; slivers
                 continue
-            x, y, w, h = a["bbox"]
-            by_image[a["image_id"]].append(TruthBox(CATEGORY_MAP[name], (x, y, x + w, y + h)))
+            by_image[a["image_id"]].append(TruthBox(CATEGORY_MAP[name], box))
         return [
             LabelledImage(
                 image["file_name"], folder / image["file_name"], tuple(by_image[image["id"]])
@@ -75,11 +76,13 @@ def synth_images(root: Path, split: str = "test") -> list[LabelledImage]:
     for label in sorted(labels.glob("*.txt")):
         if label.stem not in frames:
             raise FileNotFoundError(f"{label}: no frame {label.stem}.png under {root / 'nav'}")
-        height, width = cv2.imread(str(frames[label.stem]), cv2.IMREAD_UNCHANGED).shape[:2]
+        height, width = _grey(frames[label.stem]).shape
         boxes = []
         for number, line in enumerate(label.read_text().splitlines(), 1):
             try:
                 cls, cx, cy, w, h = line.split()
+                if not 0 <= int(cls) < len(CLASSES):
+                    raise IndexError(cls)
                 cx, w = float(cx) * width, float(w) * width
                 cy, h = float(cy) * height, float(h) * height
                 boxes.append(
@@ -147,6 +150,11 @@ def evaluate_model(
     """The scores of `model` on `images` (see rovervision.detection_metrics; sizes banded at
     the model's input), with the model's sha256; with `overlay`, one PNG per image with true
     (green) and predicted boxes."""
+    seen: dict[str, Path] = {}
+    for image in images:
+        if image.name in seen:
+            raise ValueError(f"{image.path}: named {image.name!r} like {seen[image.name]}")
+        seen[image.name] = image.path
     detector = Detector(
         model,
         DetectorConfig(MAP_SCORE_THRESHOLD, iou_threshold, MAX_DETECTIONS, threads),

@@ -13,7 +13,7 @@ import json
 import os
 import subprocess
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -36,7 +36,7 @@ class DetectorTrainConfig:
     patience: int = 15
     nbs: int = 16  # nominal batch: 16 = one optimiser step per batch (64 gives 4x fewer)
     seed: int = 0
-    threads: int = 2
+    threads: int = field(default_factory=lambda: os.cpu_count() or 1)  # every core
     device: str = "cpu"  # "0" for the first GPU, where one is lent
     # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
     mosaic: float = 1.0

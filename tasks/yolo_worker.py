@@ -22,9 +22,8 @@ _attempts: list[str] = []
 def _deny_network(event: str, args: tuple) -> None:
     if event == "socket.getaddrinfo":
         host = args[0]
-    elif event == "socket.connect":
-        address = args[1]
-        host = address[0] if isinstance(address, tuple) else address
+    elif event == "socket.connect" and isinstance(args[1], tuple):  # not a local Unix socket
+        host = args[1][0]
     else:
         return
     host = host.decode() if isinstance(host, bytes) else str(host)

@@ -66,6 +66,12 @@ def test_predictions_need_a_truth_entry():
         score_detections(TRUTH, {"ghost": []}, CLASSES, 0.25)
 
 
+def test_a_true_class_the_model_lacks_is_named():
+    truth = {"a.png": [TruthBox("lander", (0, 0, 10, 10))]}
+    with pytest.raises(ValueError, match="a.png: true class 'lander'"):
+        score_detections(truth, {}, CLASSES, 0.25)
+
+
 def test_size_bands_are_measured_at_the_model_input():
     # a 40x40 rock is medium in its own pixels (1600 px^2) and small at a quarter scale (100)
     truth = {"a": (TruthBox("rock", (0, 0, 40, 40)),), "b": (TruthBox("rock", (0, 0, 40, 40)),)}

@@ -79,6 +79,17 @@ def test_unknown_categories_and_missing_splits_are_refused(tmp_path):
         convert_coco(tmp_path / "empty", tmp_path / "yolo2")
 
 
+def test_a_malformed_coco_file_is_named(tmp_path):
+    source = tmp_path / "coco"
+    write_split(source, "train", [(4, [10, 10, 20, 10])])
+    annotations_file = source / "train" / "_annotations.coco.json"
+    coco = json.loads(annotations_file.read_text())
+    coco["annotations"][0]["category_id"] = 99  # no such category
+    annotations_file.write_text(json.dumps(coco))
+    with pytest.raises(ValueError, match="train/_annotations.coco.json: not a COCO"):
+        convert_coco(source, tmp_path / "yolo")
+
+
 @pytest.mark.skipif(not REAL.exists(), reason="the shared real-data folder is not on this machine")
 def test_real_change_splits(tmp_path):
     report = convert_coco(REAL, tmp_path / "yolo")

@@ -80,19 +80,24 @@ def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
         coco["annotations"].append(
             {"id": 10 * k + 1, "image_id": k, "category_id": 5, "bbox": [0, 0, 300, 300]}
         )
+    overhang = {"id": 100, "image_id": 0, "category_id": 3, "bbox": [300, 290, 20.7, 30.4]}
+    sliver = {"id": 101, "image_id": 1, "category_id": 3, "bbox": [319.5, 10, 4, 4]}
+    coco["annotations"] += [overhang, sliver]
     (split / "_annotations.coco.json").write_text(json.dumps(coco))
     loaded = coco_images(split)
-    assert [[t.cls for t in i.truth] for i in loaded] == [["rock"], ["rock"]]
+    assert [[t.cls for t in i.truth] for i in loaded] == [["rock", "crater"], ["rock"]]
+    assert loaded[0].truth[1].box == (300, 290, 320, 320)  # clipped as for training
     out = tmp_path / "coco.json"
     result = CliRunner().invoke(app, ["eval-detector", "--coco", str(split), "--json", str(out)])
     assert result.exit_code == 0, result.output
     scores = json.loads(out.read_text())
-    assert scores["n_truth"] == {"crater": 0, "rock": 2, "artifact": 0}
-    assert scores["per_class"]["crater"]["map50"] is None  # no true craters: null, not NaN
-    # 40 px boxes on a 320 px image are 60 px at the 480 px input: large there, medium here
+    assert scores["n_truth"] == {"crater": 1, "rock": 2, "artifact": 0}
+    assert scores["per_class"]["artifact"]["map50"] is None  # no true artifacts: null, not NaN
+    # 40 px boxes on a 320 px image are 60 px at the 480 px input: large there, medium here;
+    # the clipped 20x30 crater is 30x45 px there: medium
     assert {band: v["n_truth"] for band, v in scores["by_size"].items()} == {
         "small": 0,
-        "medium": 0,
+        "medium": 1,
         "large": 2,
     }
     assert "by size" in result.output
@@ -115,3 +120,14 @@ def test_bad_input_is_named(drop, tmp_path):
         app, ["eval-detector", "--synth", str(broken), "--json", "x"], terminal_width=200
     )
     assert bad.exit_code == 2 and f"{label.name}:1" in bad.output.replace("\n", "")
+    label.write_text("7 0.5 0.5 0.1 0.1\n")  # a class id the detector has not
+    bad = runner.invoke(
+        app, ["eval-detector", "--synth", str(broken), "--json", "x"], terminal_width=200
+    )
+    assert bad.exit_code == 2 and f"{label.name}:1" in bad.output.replace("\n", "")
+    twice = runner.invoke(
+        app,
+        ["eval-detector", "--synth", str(drop), "--synth", str(drop), "--json", "x"],
+        terminal_width=200,
+    )
+    assert twice.exit_code == 2 and "named" in twice.output

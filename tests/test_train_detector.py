@@ -9,10 +9,11 @@ import ast
 import json
 
 import cv2
+import numpy as np
 import pytest
 from prefect.testing.utilities import prefect_test_harness
 
-from rovervision.detect import Detector
+from rovervision.detect import Detector, DetectorConfig
 from rovervision.synth.generate import SynthOptions, generate
 from tasks.train_detector import DetectorTrainConfig
 
@@ -61,8 +62,15 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
     assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
     assert "warmup_epochs: 1.0" in args and "warmup_bias_lr: 0.001" in args
-    frame = cv2.imread(str(next((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))), 0)
-    assert len(Detector(result["onnx"]).detect([frame, frame])) == 2  # a batch of two
+    pngs = sorted((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))[:2]
+    frames = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in pngs]
+    detector = Detector(result["onnx"], DetectorConfig(score_threshold=0.001))
+    together = detector.detect(frames)  # a batch of two: the export's batch is dynamic
+    alone = [detector.detect([frame])[0] for frame in frames]
+    assert len(together) == 2
+    for a, b in zip(together, alone, strict=True):
+        assert [d.cls for d in a] == [d.cls for d in b]
+        np.testing.assert_allclose([d.box for d in a], [d.box for d in b], atol=1e-3)
     scores = json.loads((tmp_path / "run" / "eval.json").read_text())["synthetic_test_sites"]
     assert {"map50", "map50_95", "precision", "recall", "per_class"} <= set(scores)
     assert set(scores["per_class"]) == {"crater", "rock", "artifact"}
