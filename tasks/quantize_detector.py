@@ -5,8 +5,8 @@ activations (QDQ, per-channel weights, activation ranges from MinMax calibration
 runs it on the CPU's integer dot-product units instead. The head's decoding (the box
 distribution's softmax, anchors, strides, the class sigmoid, the output concat) stays float:
 boxes in input pixels and scores in 0..1 share one output tensor, which a single int8 scale
-cannot hold. The calibration images are training images, CLAHE-enhanced as the detect stage
-sees them, fed through the Detector's own preprocessing.
+cannot hold. The calibration images are training images as the detect stage sees them, i.e. already
+CLAHE-enhanced (a YOLO export's images/train), fed through the Detector's own preprocessing.
 """
 
 from __future__ import annotations
@@ -81,13 +81,17 @@ def head_float_nodes(model: onnx.ModelProto, source: Path) -> list[str]:
 
 
 def calibration_files(folders: Sequence[Path], count: int, seed: int) -> list[Path]:
-    """`count` images drawn (seeded) from the folders: training images only, never a test split."""
-    files = sorted(
-        path
-        for folder in folders
-        for path in Path(folder).rglob("*")
-        if path.suffix.lower() in IMAGE_SUFFIXES
-    )
+    """`count` images drawn (seeded) from the folders: training images only, so a folder
+    holding a test split is refused."""
+    files = []
+    for folder in map(Path, folders):
+        for path in folder.rglob("*"):
+            if path.suffix.lower() not in IMAGE_SUFFIXES:
+                continue
+            if "test" in (folder.name, *path.relative_to(folder).parts):
+                raise ValueError(f"{path}: a test image; calibrate on training images only")
+            files.append(path)
+    files.sort()
     if not files:
         raise FileNotFoundError(f"no calibration images (png/jpg) under {list(map(str, folders))}")
     return random.Random(seed).sample(files, min(count, len(files)))

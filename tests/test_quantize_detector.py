@@ -3,6 +3,8 @@ what the float model finds."""
 
 from __future__ import annotations
 
+import shutil
+
 import cv2
 import numpy as np
 import onnx
@@ -95,6 +97,11 @@ def test_head_nodes_are_found_by_name_and_other_models_refused(tmp_path):
 def test_calibration_needs_images_and_draws_the_same_ones(tmp_path, drop):
     with pytest.raises(FileNotFoundError, match="no calibration images"):
         calibration_files([tmp_path], 4, 0)
+    held_out = tmp_path / "images" / "test"
+    held_out.mkdir(parents=True)
+    shutil.copy(next((drop / "yolo" / "images").rglob("*.png")), held_out / "a.png")
+    with pytest.raises(ValueError, match="a.png: a test image"):
+        calibration_files([tmp_path / "images"], 4, 0)
     folder = [drop / "yolo" / "images"]
     first, again = calibration_files(folder, 3, 0), calibration_files(folder, 3, 0)
     assert first == again and len(set(first)) == 3
