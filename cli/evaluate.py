@@ -14,8 +14,9 @@ from rich.table import Table
 console = Console()
 
 
-def _cell(value: float) -> str:
-    return "-" if math.isnan(value) else f"{value:.3f}"
+def score_cell(value: float | None) -> str:
+    """A score to three places; "-" where there is none (NaN, or null from a JSON)."""
+    return "-" if value is None or math.isnan(value) else f"{value:.3f}"
 
 
 def print_scores(scores: dict, title: str) -> None:
@@ -26,12 +27,12 @@ def print_scores(scores: dict, title: str) -> None:
         table.add_row(
             name,
             str(scores["n_truth"][name]),
-            *(_cell(four[k]) for k in ("map50", "map50_95", "precision", "recall")),
+            *(score_cell(four[k]) for k in ("map50", "map50_95", "precision", "recall")),
         )
     table.add_row(
         "all",
         str(sum(scores["n_truth"].values())),
-        *(_cell(scores[k]) for k in ("map50", "map50_95", "precision", "recall")),
+        *(score_cell(scores[k]) for k in ("map50", "map50_95", "precision", "recall")),
     )
     console.print(table)
     if "by_size" in scores:
@@ -54,8 +55,8 @@ def print_size_bands(scores: dict) -> None:
             band,
             f"{lo:g}-{hi:g}" if hi is not None else f">= {lo:g}",
             str(entry["n_truth"]),
-            _cell(entry["map50"]),
-            *(_cell(entry["per_class"][c]["map50"]) for c in classes),
+            score_cell(entry["map50"]),
+            *(score_cell(entry["per_class"][c]["map50"]) for c in classes),
         )
     console.print(table)
 

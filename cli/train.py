@@ -82,10 +82,12 @@ def train_detector(
     console.print(f"weights: {result['weights']}\nonnx:    {result['onnx']}")
     for name, value in sorted(result["metrics"].items()):
         console.print(f"  {name}: {value:.4f}")
+    from cli.evaluate import score_cell
+
     for name, scores in result["scores"].items():
         console.print(
-            f"{name}: mAP50 {scores['map50']:.3f}, mAP50-95 {scores['map50_95']:.3f}, "
-            f"precision {scores['precision']:.3f}, recall {scores['recall']:.3f}"
+            f"{name}: mAP50 {score_cell(scores['map50'])}, mAP50-95 {score_cell(scores['map50_95'])}, "
+            f"precision {score_cell(scores['precision'])}, recall {score_cell(scores['recall'])}"
         )
 
 

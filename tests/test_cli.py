@@ -100,7 +100,8 @@ def test_train_detector_passes_the_learning_rate_and_warm_up_to_the_flow(tmp_pat
 
     def flow(data, out, conf, eval_synth, eval_coco):
         seen.update(conf)
-        return {"weights": "w.pt", "onnx": "w.onnx", "metrics": {}, "scores": {}}
+        scores = {"map50": 0.5, "map50_95": 0.25, "precision": 0.0, "recall": None}
+        return {"weights": "w.pt", "onnx": "w.onnx", "metrics": {}, "scores": {"real": scores}}
 
     monkeypatch.setattr(flows.train_detector, "train_detector", flow)
     (tmp_path / "data.yaml").write_text("nc: 3\n")
@@ -108,6 +109,7 @@ def test_train_detector_passes_the_learning_rate_and_warm_up_to_the_flow(tmp_pat
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert seen["lr0"] == 0.001  # the paper's
+    assert "real: mAP50 0.500, mAP50-95 0.250, precision 0.000, recall -" in result.output
     warm_up = ["--warmup-epochs", "1", "--warmup-bias-lr", "0.001", "--lr0", "0.0004"]
     result = runner.invoke(app, [*args, *warm_up])
     assert result.exit_code == 0, result.output
