@@ -5,8 +5,9 @@ activations (QDQ, per-channel weights, activation ranges from MinMax calibration
 runs it on the CPU's integer dot-product units instead. The head's decoding (the box
 distribution's softmax, anchors, strides, the class sigmoid, the output concat) stays float:
 boxes in input pixels and scores in 0..1 share one output tensor, which a single int8 scale
-cannot hold. The calibration images are training images as the detect stage sees them, i.e. already
-CLAHE-enhanced (a YOLO export's images/train), fed through the Detector's own preprocessing.
+cannot hold. The calibration images are training images as the detect stage sees them,
+already CLAHE-enhanced (a YOLO export's images/train), fed through the Detector's own
+preprocessing.
 """
 
 from __future__ import annotations
