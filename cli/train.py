@@ -9,6 +9,8 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from cli.evaluate import score_cell
+
 console = Console()
 
 
@@ -82,13 +84,15 @@ def train_detector(
     console.print(f"weights: {result['weights']}\nonnx:    {result['onnx']}")
     for name, value in sorted(result["metrics"].items()):
         console.print(f"  {name}: {value:.4f}")
-    from cli.evaluate import score_cell
-
+    labels = {
+        "map50": "mAP50",
+        "map50_95": "mAP50-95",
+        "precision": "precision",
+        "recall": "recall",
+    }
     for name, scores in result["scores"].items():
-        console.print(
-            f"{name}: mAP50 {score_cell(scores['map50'])}, mAP50-95 {score_cell(scores['map50_95'])}, "
-            f"precision {score_cell(scores['precision'])}, recall {score_cell(scores['recall'])}"
-        )
+        figures = ", ".join(f"{label} {score_cell(scores[k])}" for k, label in labels.items())
+        console.print(f"{name}: {figures}")
 
 
 def convert_coco(
