@@ -38,6 +38,9 @@ def train_detector(
     warmup_bias_lr: Annotated[
         float, typer.Option(help="Bias learning rate the warm-up starts from.")
     ] = 0.1,
+    close_mosaic: Annotated[
+        int, typer.Option(help="Last epochs without mosaic (counted from the expected epochs).")
+    ] = 10,
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
@@ -64,6 +67,7 @@ def train_detector(
         lr0=lr0,
         warmup_epochs=warmup_epochs,
         warmup_bias_lr=warmup_bias_lr,
+        close_mosaic=close_mosaic,
         device=device,
     )
     prefect_defaults()

@@ -45,6 +45,9 @@ class DetectorTrainConfig:
     scale: float = 0.6
     fliplr: float = 0.5
     hsv_v: float = 0.5
+    # the last epochs train without mosaic (Ultralytics' default 10); under `hours` they are
+    # counted from the epochs it expects after the first, so J (15 epochs) had mosaic for 1
+    close_mosaic: int = 10
     hours: float | None = None  # stop after this much training time (Ultralytics' time=)
     # Ultralytics' warm-up: lr from 0 and bias lr from 0.1 down to lr0 over 3 epochs, made for
     # random weights; from our own weights the bias spike undoes the first epochs (C and D

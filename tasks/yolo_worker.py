@@ -119,6 +119,7 @@ def main(request_path: str) -> None:
         amp=False,
         plots=False,
         mosaic=conf["mosaic"],
+        close_mosaic=conf["close_mosaic"],
         degrees=conf["degrees"],
         translate=conf["translate"],
         scale=conf["scale"],
