@@ -13,6 +13,14 @@ from rich.table import Table
 
 console = Console()
 
+# the four scores of every evaluation JSON, by key, with the names they are printed under
+SCORE_NAMES = {
+    "map50": "mAP50",
+    "map50_95": "mAP50-95",
+    "precision": "precision",
+    "recall": "recall",
+}
+
 
 def score_cell(value: float | None) -> str:
     """A score to three places; "-" where there is none (NaN, or null from a JSON)."""
@@ -21,18 +29,18 @@ def score_cell(value: float | None) -> str:
 
 def print_scores(scores: dict, title: str) -> None:
     table = Table(title=title)
-    for column in ("class", "boxes", "mAP50", "mAP50-95", "precision", "recall"):
+    for column in ("class", "boxes", *SCORE_NAMES.values()):
         table.add_column(column, justify="left" if column == "class" else "right")
     for name, four in scores["per_class"].items():
         table.add_row(
             name,
             str(scores["n_truth"][name]),
-            *(score_cell(four[k]) for k in ("map50", "map50_95", "precision", "recall")),
+            *(score_cell(four[k]) for k in SCORE_NAMES),
         )
     table.add_row(
         "all",
         str(sum(scores["n_truth"].values())),
-        *(score_cell(scores[k]) for k in ("map50", "map50_95", "precision", "recall")),
+        *(score_cell(scores[k]) for k in SCORE_NAMES),
     )
     console.print(table)
     if "by_size" in scores:

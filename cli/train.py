@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from cli.evaluate import score_cell
+from cli.evaluate import SCORE_NAMES, score_cell
 
 console = Console()
 
@@ -88,14 +88,8 @@ def train_detector(
     console.print(f"weights: {result['weights']}\nonnx:    {result['onnx']}")
     for name, value in sorted(result["metrics"].items()):
         console.print(f"  {name}: {value:.4f}")
-    labels = {
-        "map50": "mAP50",
-        "map50_95": "mAP50-95",
-        "precision": "precision",
-        "recall": "recall",
-    }
     for name, scores in result["scores"].items():
-        figures = ", ".join(f"{label} {score_cell(scores[k])}" for k, label in labels.items())
+        figures = ", ".join(f"{label} {score_cell(scores[k])}" for k, label in SCORE_NAMES.items())
         console.print(f"{name}: {figures}")
 
 
