@@ -52,26 +52,27 @@ class DropFiles(Protocol):
     def read(self, path: str) -> bytes: ...
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ProductRecord:
-    """One image product as its label describes it, checked."""
+    """One image product as its label describes it, checked. The fields that default to None
+    are the ones only some missions' labels carry."""
 
     product_id: str
-    lid: str | None
     mission: str  # ch3, m2020, msl, mer
     instrument: str  # navcam
     camera: str  # left or right
     processing: str  # raw or calibrated
     start_time: datetime  # UTC
-    station: str | None
-    mobility_id: int | None
     width: int
     height: int
     bit_depth: int
-    gain: float | None
-    integration_ms: float | None
-    roll_deg: float | None
-    pitch_deg: float | None
     image_path: str  # relative to the drop
     label_path: str
+    lid: str | None = None
+    station: str | None = None
+    mobility_id: int | None = None
+    gain: float | None = None
+    integration_ms: float | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
     model: CameraModel | None = None  # the label's own camera model, where it carries one
