@@ -41,6 +41,12 @@ def train_detector(
     close_mosaic: Annotated[
         int, typer.Option(help="Last epochs without mosaic (counted from the expected epochs).")
     ] = 10,
+    degrees: Annotated[
+        float,
+        typer.Option(
+            help="Rotate training images by up to this much (boxes grow: flat ones most)."
+        ),
+    ] = 10.0,
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
@@ -68,6 +74,7 @@ def train_detector(
         warmup_epochs=warmup_epochs,
         warmup_bias_lr=warmup_bias_lr,
         close_mosaic=close_mosaic,
+        degrees=degrees,
         device=device,
     )
     prefect_defaults()

@@ -93,7 +93,9 @@ def test_convert_coco_reports_what_it_did(tmp_path):
     assert missing.exit_code == 2
 
 
-def test_train_detector_passes_learning_rate_warm_up_and_mosaic_to_the_flow(tmp_path, monkeypatch):
+def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flow(
+    tmp_path, monkeypatch
+):
     import flows.train_detector
 
     seen = {}
@@ -110,9 +112,11 @@ def test_train_detector_passes_learning_rate_warm_up_and_mosaic_to_the_flow(tmp_
     assert result.exit_code == 0, result.output
     assert seen["lr0"] == 0.001  # the paper's
     assert seen["close_mosaic"] == 10  # Ultralytics' own
+    assert seen["degrees"] == 10.0
     assert "real: mAP50 0.500, mAP50-95 0.250, precision 0.000, recall -" in result.output
     warm_up = ["--warmup-epochs", "1", "--warmup-bias-lr", "0.001", "--lr0", "0.0004"]
-    result = runner.invoke(app, [*args, *warm_up, "--close-mosaic", "4"])
+    result = runner.invoke(app, [*args, *warm_up, "--close-mosaic", "4", "--degrees", "0"])
     assert result.exit_code == 0, result.output
     assert (seen["warmup_epochs"], seen["warmup_bias_lr"], seen["lr0"]) == (1.0, 0.001, 0.0004)
     assert seen["close_mosaic"] == 4
+    assert seen["degrees"] == 0.0
