@@ -130,9 +130,10 @@ def _overlay(image: np.ndarray, truth: tuple[TruthBox, ...], found: list[Detecti
     return canvas
 
 
-def _detected(
+def detected(
     detector: Detector, images: list[LabelledImage]
 ) -> Iterator[tuple[LabelledImage, np.ndarray, list[Detection]]]:
+    """Each image with its CLAHE-enhanced pixels and what the detector finds in them."""
     for image in images:
         enhanced = clahe(_grey(image.path))
         yield image, enhanced, detector.detect([enhanced])[0]
@@ -162,7 +163,7 @@ def evaluate_model(
     truths, predictions, input_scale = {}, {}, {}
     if overlay:
         overlay.mkdir(parents=True, exist_ok=True)
-    for image, enhanced, found in _detected(detector, images):
+    for image, enhanced, found in detected(detector, images):
         truths[image.name] = image.truth
         predictions[image.name] = found
         input_scale[image.name] = letterbox_scale(*enhanced.shape[:2], detector.input_size)
