@@ -15,6 +15,7 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from pycocotools import mask as coco_mask
 from rich.console import Console
 from rich.table import Table
 
@@ -25,9 +26,9 @@ MIN_SCORE = 0.1
 MIN_OVERLAP = 0.1
 
 
-def sizes(boxes: np.ndarray) -> np.ndarray:
-    """(width, height) rows of (x0, y0, x1, y1) rows."""
-    return boxes[:, 2:] - boxes[:, :2]
+def xywh(boxes: np.ndarray) -> np.ndarray:
+    """(x, y, width, height) rows, as COCO writes boxes, of (x0, y0, x1, y1) rows."""
+    return np.column_stack([boxes[:, :2], boxes[:, 2:] - boxes[:, :2]])
 
 
 def best_overlaps(truth: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -35,11 +36,7 @@ def best_overlaps(truth: np.ndarray, predicted: np.ndarray) -> tuple[np.ndarray,
     and that prediction's box (NaN where there is none)."""
     if len(predicted) == 0:
         return np.zeros(len(truth)), np.full((len(truth), 4), np.nan)
-    lo = np.maximum(truth[:, None, :2], predicted[None, :, :2])
-    hi = np.minimum(truth[:, None, 2:], predicted[None, :, 2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=2)
-    area_t, area_p = sizes(truth).prod(axis=1), sizes(predicted).prod(axis=1)
-    iou = inter / (area_t[:, None] + area_p[None, :] - inter)
+    iou = coco_mask.iou(xywh(truth), xywh(predicted), [0] * len(predicted))
     best = iou.argmax(axis=1)
     return iou[np.arange(len(truth)), best], predicted[best]
 
@@ -55,7 +52,7 @@ def fits(model: Path, images: list[LabelledImage]) -> dict[str, np.ndarray]:
                 continue
             predicted = np.array([d.box for d in found if d.cls == name]).reshape(-1, 4)
             iou, best = best_overlaps(truth, predicted)
-            ratio = sizes(best) / sizes(truth)
+            ratio = xywh(best)[:, 2:] / xywh(truth)[:, 2:]
             rows[name].append(np.column_stack([iou, ratio[:, 1], ratio[:, 0]]))
     return {name: np.concatenate(r) for name, r in rows.items() if r}
 
