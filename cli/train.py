@@ -47,6 +47,12 @@ def train_detector(
             help="Rotate training images by up to this much (boxes grow: flat ones most)."
         ),
     ] = 10.0,
+    scale: Annotated[
+        float,
+        typer.Option(
+            help="Zoom training images by a factor within 1 +- this (small things vanish)."
+        ),
+    ] = 0.6,
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
@@ -75,6 +81,7 @@ def train_detector(
         warmup_bias_lr=warmup_bias_lr,
         close_mosaic=close_mosaic,
         degrees=degrees,
+        scale=scale,
         device=device,
     )
     prefect_defaults()
