@@ -9,6 +9,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cli.extras import require_train_extra
+
 console = Console()
 
 
@@ -43,17 +45,21 @@ def build_training_set(
 
 def train_ann(
     store: Annotated[str, typer.Option(help="The store holding the training set.")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Where to write the ONNX models and cards (models/ replaces the shipped ones)."
+        ),
+    ],
     training_set: Annotated[
         str | None, typer.Option(help="The training set's artifact key (default: the newest).")
     ] = None,
-    out: Annotated[Path, typer.Option(help="Where to write the ONNX models and cards.")] = Path(
-        "models"
-    ),
     variant: Annotated[
         list[str] | None, typer.Option(help="paper and/or physics (default: both).")
     ] = None,
 ) -> None:
     """Train the distance network (both variants), score it, write ONNX + card, register it."""
+    require_train_extra("train-ann", "torch", "onnx")
     from cli.nightly import prefect_defaults
 
     prefect_defaults()

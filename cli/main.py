@@ -11,7 +11,7 @@ import typer
 from cli import camera, distances, evaluate, nightly, perceive, store, synth, train
 
 app = typer.Typer(
-    help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects, distances and point clouds).",
+    help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects and their distances).",
     no_args_is_help=True,
 )
 app.add_typer(camera.app, name="camera")

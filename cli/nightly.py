@@ -44,7 +44,7 @@ def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | Non
 
         def listen(stage: str, done: int, total: int) -> None:
             if stage not in bars:
-                bars[stage] = progress.add_task(f"{stage}: labels", total=total)
+                bars[stage] = progress.add_task(progress_label(stage), total=total)
             progress.update(bars[stage], completed=done, total=total)
 
         add_listener(listen)
@@ -52,6 +52,11 @@ def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | Non
             return nightly(drop=drop, store=store, pair_window_s=pair_window_s, detector=detector)
         finally:
             remove_listener(listen)
+
+
+def progress_label(stage: str) -> str:
+    """A stage's bar names what it counts: ingest reads labels, every later stage pairs."""
+    return f"{stage}: {'labels' if stage == 'ingest' else 'pairs'}"
 
 
 def print_summary(result: dict, store: str) -> None:
@@ -154,7 +159,8 @@ def nightly(
         Path | None, typer.Option(help="A detector ONNX model (default: the shipped one).")
     ] = None,
 ) -> None:
-    """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect."""
+    """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect,
+    match and triangulate (each object's distance)."""
     try:
         result = run_nightly(drop, store, pair_window_s, str(detector) if detector else None)
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero

@@ -6,14 +6,17 @@ S3 stores take their endpoint and credentials from the usual AWS variables
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Annotated
 
 import pyarrow.compute as pc
+import pyarrow.fs as pafs
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from storage import ModelRegistry, open_store, read_quarantine
+from storage import ArtifactStore, IntegrityError, ModelRegistry, open_store, read_quarantine
 
 app = typer.Typer(
     help="Look inside an artifact store (a folder or s3://bucket/prefix).", no_args_is_help=True
@@ -23,10 +26,16 @@ console = Console()
 StoreArgument = Annotated[str, typer.Argument(help="The store: a folder or s3://bucket/prefix.")]
 
 
-def _open(uri: str):
+@contextmanager
+def _reading(uri: str) -> Iterator[ArtifactStore]:
+    """The store at `uri`, which must exist; whatever fails in opening or reading it (a bad
+    URI, unreachable S3, a schema this code does not read) ends the command with its message."""
     try:
-        return open_store(uri)
-    except (ValueError, TypeError, OSError) as err:
+        store = open_store(uri)
+        if store.filesystem.get_file_info(store.root).type == pafs.FileType.NotFound:
+            raise FileNotFoundError(f"{uri}: no store there")
+        yield store
+    except (ValueError, TypeError, OSError, LookupError, IntegrityError) as err:
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
 
@@ -36,7 +45,8 @@ def catalog(
     store: StoreArgument, stage: Annotated[str | None, typer.Option(help="Only this stage.")] = None
 ) -> None:
     """List the committed artifacts: stage, key, schema, rows, files, when."""
-    manifests = _open(store).catalog(stage)
+    with _reading(store) as opened:
+        manifests = opened.catalog(stage)
     table = Table(title=f"{manifests.num_rows} committed artifacts in {store}")
     for column in ("stage", "key", "schema", "rows", "files", "created"):
         table.add_column(
@@ -60,7 +70,8 @@ def catalog(
 @app.command("quarantine")
 def quarantine(store: StoreArgument) -> None:
     """List quarantined items with their stage, code and message."""
-    rows = read_quarantine(_open(store))
+    with _reading(store) as opened:
+        rows = read_quarantine(opened)
     counts = pc.value_counts(rows.column("code")).to_pylist() if rows.num_rows else []
     table = Table(title=f"{rows.num_rows} quarantined items in {store}")
     for column in ("time", "stage", "code", "item", "message"):
@@ -83,7 +94,8 @@ def models(
     store: StoreArgument, rig: Annotated[str | None, typer.Option(help="Only this rig id.")] = None
 ) -> None:
     """List registered models: name, sha256, rig, size, metrics."""
-    infos = ModelRegistry(_open(store)).list_models(rig)
+    with _reading(store) as opened:
+        infos = ModelRegistry(opened).list_models(rig)
     table = Table(title=f"{len(infos)} registered models in {store}")
     for column in ("name", "sha256", "rig id", "bytes", "metrics", "created"):
         table.add_column(

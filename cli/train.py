@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 
 from cli.evaluate import SCORE_NAMES, score_cell
+from cli.extras import require_train_extra
 
 console = Console()
 
@@ -63,11 +64,21 @@ def train_detector(
 ) -> None:
     """Train the detector (no downloaded weights), offline, on every core, then score it."""
     from cli.nightly import prefect_defaults
+    from tasks.eval_detector import coco_images, synth_images
     from tasks.train_detector import DetectorTrainConfig
 
+    require_train_extra("train-detector", "ultralytics", "torch", "onnx")
     if not data.is_file():
         console.print(f"[red]error:[/red] {data}: no such data.yaml")
         raise typer.Exit(2)
+    try:  # before hours of training, not after
+        if eval_synth:
+            synth_images(eval_synth)
+        if eval_coco:
+            coco_images(eval_coco)
+    except (FileNotFoundError, ValueError) as err:
+        console.print(f"[red]error:[/red] {err}")
+        raise typer.Exit(2) from None
     conf = DetectorTrainConfig(
         epochs=epochs,
         hours=hours,
@@ -141,6 +152,7 @@ def quantize_detector(
     seed: Annotated[int, typer.Option(help="Seed of the draw.")] = 0,
 ) -> None:
     """Build a detector's int8 flight build (onnxruntime static quantization)."""
+    require_train_extra("quantize-detector", "onnx")
     from tasks.quantize_detector import quantize_detector as quantize
 
     try:

@@ -17,8 +17,9 @@ Conventions every flow and task follows:
   reason and the run goes on.
 - Work is chunked by pairs (tens per chunk) inside a stage's run; a flow run ends with one
   table artifact of counts per outcome.
-- Training tasks (the detector, the distance network) are not cached: they write model
-  files and registry rows, not artifacts, and a new run is a new model.
+- Training tasks (the detector, the distance network) and the detector's scoring are not
+  cached: they write model files, scores and registry rows, not artifacts, and a new run is a
+  new model.
 
 The flows: ``nightly`` (ingest, enhance, detect, match, triangulate), ``training_set``
 (label), ``train_ann`` (the distance networks and their promotion gate) and

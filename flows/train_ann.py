@@ -73,8 +73,8 @@ def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
 @flow(name="train-ann", log_prints=False)
 def train_networks(
     store: str,
+    out: str,
     training_set: str | None = None,
-    out: str = "models",
     variants: tuple[str, ...] = ("paper", "physics"),
 ) -> dict:
     """Train `variants` on the training set `training_set` (its key; default: the newest)."""

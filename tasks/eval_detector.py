@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from prefect import task
+from prefect.cache_policies import NO_CACHE
 
 from rovervision.detect import Detection, Detector, DetectorConfig, letterbox_scale
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
@@ -184,7 +185,7 @@ def json_safe(value):
     return value
 
 
-@task(name="eval-detector")
+@task(name="eval-detector", cache_policy=NO_CACHE)  # a score of a model file, not an artifact
 def evaluate_task(model: str, source: str, kind: str) -> dict:
     """Prefect task: score a trained model on a COCO split folder or a synthetic drop's test sites."""
     images = coco_images(Path(source)) if kind == "coco" else synth_images(Path(source))

@@ -140,7 +140,13 @@ def main(request_path: str) -> None:
     metrics = {
         k: float(v)
         for k, v in best.val(
-            data=request["data"], imgsz=conf["imgsz"], plots=False, verbose=False
+            data=request["data"],
+            imgsz=conf["imgsz"],
+            plots=False,
+            verbose=False,
+            project=str(out),  # not runs/detect/ in whatever folder the command ran from
+            name="val",
+            exist_ok=True,
         ).results_dict.items()
     }
     import torch

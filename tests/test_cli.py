@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from camera_fixtures import ISRO
 from typer.testing import CliRunner
 
@@ -74,6 +75,39 @@ def test_train_detector_needs_a_data_file(tmp_path):
     assert result.exit_code == 2 and "no such data.yaml" in result.output
 
 
+def test_train_detector_checks_its_evaluation_folders_before_training(tmp_path, monkeypatch):
+    import flows.train_detector
+
+    def flow(**kwargs):
+        raise AssertionError("trained although an evaluation folder is missing")
+
+    monkeypatch.setattr(flows.train_detector, "train_detector", flow)
+    (tmp_path / "data.yaml").write_text("nc: 3\n")
+    args = ["train-detector", "--data", str(tmp_path / "data.yaml"), "--out", str(tmp_path)]
+    for option in ("--eval-synth", "--eval-coco"):
+        result = runner.invoke(app, [*args, option, str(tmp_path / "nowhere")])
+        assert result.exit_code == 2, result.output
+        assert "nowhere" in result.output
+
+
+def test_train_ann_writes_where_it_is_told_and_nowhere_by_default(tmp_path, monkeypatch):
+    import flows.train_ann
+
+    seen = {}
+
+    def flow(store, out, training_set, variants):
+        seen.update(store=store, out=out, variants=variants)
+        return {}
+
+    monkeypatch.setattr(flows.train_ann, "train_networks", flow)
+    result = runner.invoke(app, ["train-ann", "--store", str(tmp_path)])
+    assert result.exit_code != 0 and "--out" in result.output and not seen
+    args = ["train-ann", "--store", str(tmp_path), "--out", str(tmp_path / "run")]
+    result = runner.invoke(app, [*args, "--variant", "physics"])
+    assert result.exit_code == 0, result.output
+    assert seen == {"store": str(tmp_path), "out": str(tmp_path / "run"), "variants": ("physics",)}
+
+
 def test_convert_coco_reports_what_it_did(tmp_path):
     from test_detector_dataset import write_split
 
@@ -124,3 +158,39 @@ def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flo
     assert seen["close_mosaic"] == 4
     assert seen["degrees"] == 0.0
     assert seen["scale"] == 0.3
+
+
+def test_a_command_missing_the_train_extra_says_how_to_install_it(capsys):
+    import typer
+
+    from cli.extras import require_train_extra
+
+    require_train_extra("train-ann", "json")  # installed: nothing happens
+    with pytest.raises(typer.Exit) as ended:
+        require_train_extra("train-ann", "json", "no_such_module_here")
+    assert ended.value.exit_code == 2
+    said = " ".join(capsys.readouterr().out.split())
+    assert "train-ann needs no_such_module_here, from the [train] extra" in said
+    assert "scripts/bootstrap test,train (or pip install -e '.[train]')" in said
+
+
+def test_nightly_progress_bars_name_what_they_count():
+    from cli.nightly import progress_label
+
+    assert progress_label("ingest") == "ingest: labels"
+    assert [progress_label(s) for s in ("enhance", "detect")] == ["enhance: pairs", "detect: pairs"]
+
+
+def test_train_detector_defaults_are_the_training_configs():
+    import inspect
+
+    from cli.train import train_detector
+    from tasks.train_detector import DetectorTrainConfig
+
+    conf = DetectorTrainConfig()
+    options = inspect.signature(train_detector).parameters
+    shared = set(options) & set(vars(conf))
+    assert {"epochs", "lr0", "close_mosaic", "degrees", "scale", "patience"} <= shared
+    assert {name: options[name].default for name in shared} == {
+        name: getattr(conf, name) for name in shared
+    }

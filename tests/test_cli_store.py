@@ -55,3 +55,18 @@ def test_bad_store_uri_is_a_clear_error():
     result = runner.invoke(app, ["store", "catalog", "ftp://somewhere/store"])
     assert result.exit_code == 2
     assert "unsupported scheme" in result.output
+
+
+def test_a_store_that_is_not_there_is_a_clear_error(tmp_path):
+    result = runner.invoke(app, ["store", "catalog", str(tmp_path / "typo")], terminal_width=200)
+    assert result.exit_code == 2
+    assert "typo: no store there" in " ".join(result.output.split())  # rich wraps lines
+
+
+def test_a_bad_stage_name_is_a_clear_error(tmp_path):
+    open_store(str(tmp_path / "store")).filesystem.create_dir(str(tmp_path / "store"))
+    result = runner.invoke(
+        app, ["store", "catalog", str(tmp_path / "store"), "--stage", "a/b"], terminal_width=200
+    )
+    assert result.exit_code == 2, result.output
+    assert "one path segment" in " ".join(result.output.split())

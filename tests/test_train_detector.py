@@ -66,6 +66,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
         not in (tmp_path / "run" / "run" / "weights" / "best.pt").read_bytes()
     )
     assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result["metrics"])
+    assert (tmp_path / "run" / "val").is_dir()  # the final validation stays inside the run
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
     assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
