@@ -1,0 +1,69 @@
+"""One distance-network variant made and released: trained on a training-set artifact,
+scored on its held-out pairs, written as ONNX with its card and scores, registered for its rig,
+and made current only if it beats the current one on the same split (the promotion gate)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+
+from storage import ModelRegistry, open_store
+
+
+@task(name="train-ann", cache_policy=NO_CACHE)
+def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
+    """Train one variant, score it on the test split, write ONNX and card, register it."""
+    from rovervision.distance_net import DistanceNetwork
+    from tasks.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
+
+    store = open_store(store_uri)
+    data = load_training_data(store, store.ref("training_set", key))
+    target = Path(out) / f"distance-{variant}.onnx"
+    result = train_ann(
+        AnnConfig(variant=variant),
+        data.splits["train"],
+        data.splits["val"],
+        data.rig,
+        data.rig_id,
+        target,
+    )
+    scores = score_network(DistanceNetwork(target), data)
+    text = card(variant, result, scores, data, f"training_set artifact {key}")
+    target.with_suffix(".md").write_text(text)
+    target.with_suffix(".eval.json").write_text(json.dumps(scores, indent=2) + "\n")
+    metrics = {
+        "test_vs_cahv_median_cm": scores["vs_cahv"]["median_cm"],
+        "val_mae_m": result.val_mae_m,
+    }
+    name = f"distance-{variant}"
+    registry = ModelRegistry(store)
+    sha256 = registry.register(
+        target.read_bytes(), name=name, rig_id=data.rig_id, card=text, metrics=metrics
+    )
+    current = registry.current(data.rig_id, name)
+    current_value = None
+    if current is not None and current["sha256"] != sha256:  # score it on the same split
+        model = registry.get(current["sha256"], data.rig_id)
+        path = target.with_name(f"current-{model.sha256}.onnx")
+        path.write_bytes(model.onnx)
+        current_value = score_network(DistanceNetwork(path), data)["vs_cahv"]["median_cm"]
+        path.unlink()
+    promoted = registry.promote_if_better(
+        sha256,
+        data.rig_id,
+        name,
+        "test_vs_cahv_median_cm",
+        scores["vs_cahv"]["median_cm"],
+        current_value,
+    )
+    return {
+        "onnx": str(target),
+        "sha256": sha256,
+        "scores": scores,
+        "metadata": result.metadata,
+        "promoted": promoted,
+        "current_value": current_value,
+    }
