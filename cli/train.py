@@ -47,7 +47,7 @@ def train_detector(
         typer.Option(
             help="Rotate training images by up to this much (boxes grow: flat ones most)."
         ),
-    ] = 10.0,
+    ] = 0.0,
     scale: Annotated[
         float,
         typer.Option(

@@ -40,7 +40,10 @@ class DetectorTrainConfig:
     device: str = "cpu"  # "0" for the first GPU, where one is lent
     # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
     mosaic: float = 1.0
-    degrees: float = 10.0
+    # no rotation: a turned box is the bounding box of the turned one, and 10 degrees gave the
+    # flat crater streaks boxes of median IoU 0.67 with their own; the two stages trained
+    # without it (M, N) boxed craters 0.99-1.00 as tall as the truth, against K's 1.17
+    degrees: float = 0.0
     translate: float = 0.2
     scale: float = 0.6
     fliplr: float = 0.5

@@ -146,17 +146,17 @@ def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flo
     assert result.exit_code == 0, result.output
     assert seen["lr0"] == 0.001  # the paper's
     assert seen["close_mosaic"] == 10  # Ultralytics' own
-    assert seen["degrees"] == 10.0
+    assert seen["degrees"] == 0.0  # a turned flat box grows
     assert seen["scale"] == 0.6
     assert "real: mAP50 0.500, mAP50-95 0.250, precision 0.000, recall -" in result.output
     warm_up = ["--warmup-epochs", "1", "--warmup-bias-lr", "0.001", "--lr0", "0.0004"]
     result = runner.invoke(
-        app, [*args, *warm_up, "--close-mosaic", "4", "--degrees", "0", "--scale", "0.3"]
+        app, [*args, *warm_up, "--close-mosaic", "4", "--degrees", "5", "--scale", "0.3"]
     )
     assert result.exit_code == 0, result.output
     assert (seen["warmup_epochs"], seen["warmup_bias_lr"], seen["lr0"]) == (1.0, 0.001, 0.0004)
     assert seen["close_mosaic"] == 4
-    assert seen["degrees"] == 0.0
+    assert seen["degrees"] == 5.0
     assert seen["scale"] == 0.3
 
 

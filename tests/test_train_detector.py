@@ -42,7 +42,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
         warmup_epochs=1.0,
         warmup_bias_lr=0.001,
         close_mosaic=0,
-        degrees=0.0,
+        degrees=5.0,
         scale=0.3,
     )
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
@@ -71,7 +71,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     assert "model: yolo11n.yaml" in args  # built from its yaml: no pretrained weights
     assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
     assert "warmup_epochs: 1.0" in args and "warmup_bias_lr: 0.001" in args
-    assert "close_mosaic: 0" in args and "degrees: 0.0" in args and "scale: 0.3" in args
+    assert "close_mosaic: 0" in args and "degrees: 5.0" in args and "scale: 0.3" in args
     pngs = sorted((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))[:2]
     frames = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in pngs]
     detector = Detector(result["onnx"], DetectorConfig(score_threshold=0.001))
