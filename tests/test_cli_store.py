@@ -64,7 +64,7 @@ def test_a_store_that_is_not_there_is_a_clear_error(tmp_path):
 
 
 def test_a_bad_stage_name_is_a_clear_error(tmp_path):
-    open_store(str(tmp_path / "store")).filesystem.create_dir(str(tmp_path / "store"))
+    (tmp_path / "store").mkdir()
     result = runner.invoke(
         app, ["store", "catalog", str(tmp_path / "store"), "--stage", "a/b"], terminal_width=200
     )
