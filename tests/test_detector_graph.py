@@ -4,9 +4,10 @@ gives the same outputs, once."""
 from __future__ import annotations
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import pytest
+
+onnx = pytest.importorskip("onnx", reason="rewriting ONNX graphs needs the [train] extra")
 from onnx import TensorProto, helper, numpy_helper
 
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model

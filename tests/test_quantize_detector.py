@@ -7,8 +7,9 @@ import shutil
 
 import cv2
 import numpy as np
-import onnx
 import pytest
+
+onnx = pytest.importorskip("onnx", reason="quantizing needs the [train] extra")
 from onnx import numpy_helper
 
 from rovervision.detect import Detector
