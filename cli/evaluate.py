@@ -89,9 +89,13 @@ def eval_detector(
     score_threshold: Annotated[
         float, typer.Option(help="Operating threshold for precision, recall and overlays.")
     ] = 0.25,
+    iou: Annotated[
+        float | None, typer.Option(help="Class-wise NMS overlap (default: the pipeline's).")
+    ] = None,
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 2,
 ) -> None:
     """Score a detector: mAP50, mAP50-95, precision and recall, overall and per class."""
+    from rovervision.detect import NMS_IOU
     from rovervision.shipped import DETECTOR, shipped_model
     from tasks.eval_detector import coco_images, evaluate_model, json_safe, synth_images
 
@@ -106,6 +110,7 @@ def eval_detector(
                 model_path,
                 images,
                 score_threshold=score_threshold,
+                iou_threshold=NMS_IOU if iou is None else iou,
                 threads=threads,
                 overlay=overlay,
             )

@@ -39,12 +39,17 @@ class Detection:
         return (self.x0, self.y0, self.x1, self.y1)
 
 
+# Class-wise NMS overlap: chosen by mAP50 on the validation sets (synthetic val sites and
+# Chang'e valid), sweeping 0.45-0.7 with the shipped detector (its model card has the sweep).
+NMS_IOU = 0.5
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Decoding thresholds and onnxruntime threads (thresholds are part of stage keys)."""
 
     score_threshold: float = 0.25
-    iou_threshold: float = 0.45
+    iou_threshold: float = NMS_IOU
     max_detections: int = 300
     threads: int = 1
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pyarrow as pa
 from prefect import task
 
-from rovervision.detect import Detector, DetectorConfig
+from rovervision.detect import NMS_IOU, Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
@@ -36,7 +36,7 @@ class DetectConfig:
 
     model: str = field(default_factory=lambda: str(shipped_model(DETECTOR)))
     score_threshold: float = 0.25
-    iou_threshold: float = 0.45
+    iou_threshold: float = NMS_IOU
     max_detections: int = 300
     threads: int = 2
     chunk_pairs: int = 16

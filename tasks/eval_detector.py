@@ -21,7 +21,7 @@ import numpy as np
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
-from rovervision.detect import Detection, Detector, DetectorConfig, letterbox_scale
+from rovervision.detect import NMS_IOU, Detection, Detector, DetectorConfig, letterbox_scale
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
 from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
@@ -145,7 +145,7 @@ def evaluate_model(
     images: list[LabelledImage],
     *,
     score_threshold: float = 0.25,
-    iou_threshold: float = 0.45,
+    iou_threshold: float = NMS_IOU,
     threads: int = 2,
     overlay: Path | None = None,
 ) -> dict:

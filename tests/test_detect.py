@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rovervision.detect import Detector, DetectorConfig, decode, letterbox, to_grey8
+from rovervision.detect import NMS_IOU, Detector, DetectorConfig, decode, letterbox, to_grey8
 from rovervision.shipped import DETECTOR, MODELS_ENV, models_dir, shipped_model
 from rovervision.synth.generate import SynthOptions, generate
 
@@ -125,7 +125,7 @@ def test_same_boxes_as_ultralytics_own_predictor(model, frames):
         cv2.cvtColor(frames[0], cv2.COLOR_GRAY2BGR),
         imgsz=480,
         conf=0.1,
-        iou=0.45,
+        iou=NMS_IOU,
         device="cpu",
         verbose=False,
     )[0]

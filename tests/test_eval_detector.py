@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from rovervision.detect import NMS_IOU
 from rovervision.synth.generate import SynthOptions, generate
 from tasks.eval_detector import coco_images, synth_images
 
@@ -54,6 +55,15 @@ def test_synthetic_test_sites_are_scored_with_overlays(drop, tmp_path):
     assert sum(scores["n_truth"].values()) == sum(len(i.truth) for i in images) > 0
     assert len(list((tmp_path / "ov").glob("*.png"))) == 4
     assert "mAP50" in result.output and len(scores["model_sha256"]) == 64
+    assert scores["iou_threshold"] == NMS_IOU  # the pipeline's NMS unless told otherwise
+
+
+def test_nms_overlap_can_be_set_and_is_recorded(drop, tmp_path):
+    out = tmp_path / "scores.json"
+    args = ["eval-detector", "--synth", str(drop), "--json", str(out), "--iou", "0.7"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert json.loads(out.read_text())["iou_threshold"] == 0.7
 
 
 def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
