@@ -40,7 +40,7 @@ class Detection:
 
 
 # Class-wise NMS overlap: chosen by mAP50 on the validation sets (synthetic val sites and
-# Chang'e valid), sweeping 0.45-0.7 with the shipped detector and the one before it (its card).
+# Chang'e valid) with benchmarks/nms_sweep.py; the shipped detector's card has the sweep.
 NMS_IOU = 0.5
 
 
