@@ -114,16 +114,19 @@ def test_thread_count_is_the_sessions(model):
 @pytest.mark.skipif(
     importlib.util.find_spec("ultralytics") is None, reason="needs the [train] extra"
 )
-def test_same_boxes_as_ultralytics_own_predictor(model, frames):
+@pytest.mark.parametrize("name", [DETECTOR, "detector-yolo11n-640.onnx"])
+def test_same_boxes_as_ultralytics_own_predictor(name, frames):
     """Our ONNX path (rewritten graph, letterbox, decoding, NMS) against Ultralytics running
-    the PyTorch weights the ONNX file was exported from."""
+    the PyTorch weights the ONNX file was exported from, for each shipped float model."""
     os.environ.setdefault("YOLO_OFFLINE", "1")
     from ultralytics import YOLO
 
-    ours = Detector(model, DetectorConfig(score_threshold=0.1)).detect(frames[:1])[0]
+    model = shipped_model(name)
+    detector = Detector(model, DetectorConfig(score_threshold=0.1))
+    ours = detector.detect(frames[:1])[0]
     theirs = YOLO(str(model.with_suffix(".pt")), task="detect").predict(
         cv2.cvtColor(frames[0], cv2.COLOR_GRAY2BGR),
-        imgsz=480,
+        imgsz=detector.input_size,
         conf=0.1,
         iou=NMS_IOU,
         device="cpu",

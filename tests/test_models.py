@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import hashlib
+import re
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,8 @@ def test_shipped_model_is_valid_and_carded(path):
     metadata = {p.key: p.value for p in model.metadata_props}
     if path.name.startswith("detector-"):
         assert ast.literal_eval(metadata["names"]) == {0: "crater", 1: "rock", 2: "artifact"}
-        assert ast.literal_eval(metadata["imgsz"]) == [480, 480]
+        size = int(re.match(r"detector-yolo11n-(\d+)", path.name).group(1))
+        assert ast.literal_eval(metadata["imgsz"]) == [size, size], "the name says the input size"
 
 
 PRAGYAN = Path(__file__).resolve().parent / "data" / "realdata"
