@@ -4,11 +4,11 @@
 in the same run on the same pairs; then triangulation throughput in points per second:
 CAHV vectorized, the distance networks through onnxruntime, the per-point loop, OpenCV.
 
-    python benchmarks/perceive.py [--pairs 4] [--runs 5] [--seed 5]
+    python benchmarks/perceive.py [--pairs 4] [--runs 5] [--seed 5] [--detector M ...]
 
 The pairs are a synthetic drop's (ISRO rig; `--seed` draws another site); our chain runs
-with each shipped detector build (the int8 flight build and the float model), each warm, pair
-after pair as onboard; the naive chain runs once a pair, with the float model.
+with each shipped detector build (the int8 flight build and the float model, and each
+`--detector` given), each warm, pair after pair as onboard; the naive chain runs once a pair, with the float model.
 """
 
 from __future__ import annotations
@@ -76,6 +76,13 @@ def main() -> None:
     parser.add_argument("--pairs", type=int, default=4)
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--seed", type=int, default=5, help="the synthetic drop's seed")
+    parser.add_argument(
+        "--detector",
+        type=Path,
+        action="append",
+        default=[],
+        help="another detector build to time in the chain (repeatable)",
+    )
     args = parser.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as root:
@@ -100,6 +107,8 @@ def main() -> None:
             shipped_model(DETECTOR), DetectorConfig(threads=1)
         ),
     }
+    for path in args.detector:
+        chains[f"rover-vision, {path.name}"] = Detector(path, DetectorConfig(threads=1))
     timings: dict[str, dict[str, list[float]]] = {}
     objects: dict[str, int] = {}
     for name, detector in chains.items():  # each chain warm, pair after pair, as onboard
