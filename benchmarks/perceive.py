@@ -8,7 +8,8 @@ CAHV vectorized, the distance networks through onnxruntime, the per-point loop, 
 
 The pairs are a synthetic drop's (ISRO rig; `--seed` draws another site); our chain runs
 with each shipped detector build (the int8 flight build and the float model, and each
-`--detector` given), each warm, pair after pair as onboard; the naive chain runs once a pair, with the float model.
+`--detector` given), each warm, pair after pair as onboard; the naive chain runs once a pair,
+with the float model.
 """
 
 from __future__ import annotations
