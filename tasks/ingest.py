@@ -40,7 +40,7 @@ from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
 STAGE = "ingest"
-STAGE_VERSION = 2  # 2: pairs carry their camera models
+STAGE_VERSION = 3  # 2: pairs carry their camera models; 3: CPU-independent rig and model ids
 CHUNK_PRODUCTS = 64
 
 
@@ -117,7 +117,8 @@ def _model_id(record: ProductRecord, rig_id: str | None) -> str | None:
     """The drop's rig id, or for a label with its own model the sha256 of that model."""
     if record.model is None:
         return rig_id
-    return hashlib.sha256(format_model(record.model, units="m", header=False).encode()).hexdigest()
+    text = format_model(record.model, units="m", header=False, derived=False)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], dict[str, set[str]]]:

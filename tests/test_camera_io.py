@@ -138,6 +138,21 @@ def test_rig_id_is_stable_and_changes_with_either_model():
     )
 
 
+PRAGYAN_RIG_ID = "e1d29f42acfdf5665067695a47eb9d9b5644de4ecdafcc172bf5c1b939993639"
+
+
+def test_rig_id_hashes_only_the_vectors_as_written_so_every_cpu_agrees():
+    """The derived Hs/Hc/Vs/Vc/Theta differ in their last bits between CPUs: an AMD EPYC
+    gave the Pragyan rig another id than the machine its distance networks were trained on."""
+    left, right = (
+        read_model(ISRO / f"ch3_nav_{side}_cahv.txt", units="mm") for side in ("left", "right")
+    )
+    text = format_model(left, units="m", header=False, derived=False)
+    assert "Hs" not in text and "Theta" not in text
+    assert parse_model(text, units="m") == left
+    assert StereoRig(left, right).rig_id == PRAGYAN_RIG_ID
+
+
 @pytest.mark.parametrize(
     "bad",
     ["Dimensions = 5.5 5", "Dimensions = nan 5", "T = inf", "T = 2.5"],

@@ -167,8 +167,14 @@ def _model_line(model: CameraModel) -> str:
     return f"Model = {name} = {_DESCRIPTIONS[name]}"
 
 
-def format_model(model: CameraModel, *, units: Units, header: bool = True) -> str:
-    """JPL text of a model, lengths written in `units`, every number round-tripping exactly."""
+def format_model(
+    model: CameraModel, *, units: Units, header: bool = True, derived: bool = True
+) -> str:
+    """JPL text of a model, lengths written in `units`, every number round-tripping exactly.
+
+    derived=False leaves out Hs, Hc, Vs, Vc and Theta: computed from the vectors, their last
+    bits follow the CPU's float kernels, so text that identifies a model must not hold them.
+    """
     scale = 1.0 / _metres_per_unit(units)
     lines = [f"# rover-vision {__version__}, lengths in {units}"] if header else []
     lines.append(_model_line(model))
@@ -181,6 +187,8 @@ def format_model(model: CameraModel, *, units: Units, header: bool = True) -> st
         if key in ("C", "E"):
             vec = vec * scale
         lines.append(f"{key} = " + " ".join(f"{x!r}" for x in vec.tolist()))
+    if not derived:
+        return "\n".join(lines) + "\n"
     lines += [
         f"Hs    = {model.hs!r}",
         f"Hc    = {model.hc!r}",

@@ -25,8 +25,9 @@ class StereoRig:
 
     @property
     def rig_id(self) -> str:
-        """sha256 of both models' exact text: the key a trained model is registered under."""
-        text = format_model(self.left, units="m", header=False) + format_model(
-            self.right, units="m", header=False
+        """sha256 of both models' parameters as written, in metres: the key a trained model
+        is registered under, the same on every machine."""
+        text = "".join(
+            format_model(m, units="m", header=False, derived=False) for m in (self.left, self.right)
         )
         return hashlib.sha256(text.encode("ascii")).hexdigest()
