@@ -114,7 +114,7 @@ def eval_detector(
                 threads=threads,
                 overlay=overlay,
             )
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
     data = str(coco) if coco else " + ".join(map(str, synth))

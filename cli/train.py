@@ -76,7 +76,7 @@ def train_detector(
             synth_images(eval_synth)
         if eval_coco:
             coco_images(eval_coco)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
     conf = DetectorTrainConfig(
@@ -129,7 +129,7 @@ def convert_coco(
 
     try:
         report = convert_coco(coco, out)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
     for split, count in report.images.items():
@@ -157,7 +157,7 @@ def quantize_detector(
 
     try:
         report = quantize(model, images, out, count=count, seed=seed)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
         console.print(f"[red]error:[/red] {err}")
         raise typer.Exit(2) from None
     console.print(

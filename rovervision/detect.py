@@ -56,17 +56,23 @@ class DetectorConfig:
 
 @dataclass(frozen=True)
 class Letterbox:
-    """How an image was fitted into the square model input: scale, then pad."""
+    """How an image was fitted into the square model input: scale, then pad.
+
+    Each side is rounded to whole pixels on its own, so the scale each axis really got
+    (`gain_x`, `gain_y`) can differ slightly from `scale`; boxes map back by those.
+    """
 
     scale: float
     pad_x: float
     pad_y: float
+    gain_x: float
+    gain_y: float
 
     def to_image(self, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
         """Input-pixel (x0, y0, x1, y1) boxes back in image pixels, clipped to the image."""
         out = boxes.copy()
-        out[:, [0, 2]] = (out[:, [0, 2]] - self.pad_x) / self.scale
-        out[:, [1, 3]] = (out[:, [1, 3]] - self.pad_y) / self.scale
+        out[:, [0, 2]] = (out[:, [0, 2]] - self.pad_x) / self.gain_x
+        out[:, [1, 3]] = (out[:, [1, 3]] - self.pad_y) / self.gain_y
         out[:, [0, 2]] = out[:, [0, 2]].clip(0, width)
         out[:, [1, 3]] = out[:, [1, 3]].clip(0, height)
         return out
@@ -81,7 +87,7 @@ def letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, Letterbox]:
     """The grey image scaled to fit `size` x `size`, centred on grey padding, as Ultralytics does."""
     height, width = image.shape[:2]
     scale = letterbox_scale(height, width, size)
-    new_w, new_h = round(width * scale), round(height * scale)
+    new_w, new_h = max(round(width * scale), 1), max(round(height * scale), 1)
     resized = image
     if (new_w, new_h) != (width, height):
         resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
@@ -89,7 +95,7 @@ def letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, Letterbox]:
     top, left = round(pad_y - 0.1), round(pad_x - 0.1)
     canvas = np.full((size, size), PAD_GREY, np.uint8)
     canvas[top : top + new_h, left : left + new_w] = resized
-    return canvas, Letterbox(scale, left, top)
+    return canvas, Letterbox(scale, left, top, new_w / width, new_h / height)
 
 
 def to_grey8(image: np.ndarray) -> np.ndarray:
@@ -175,13 +181,18 @@ class Detector:
         self.sha256 = file_sha256(self.path)
 
     def _run(self, batch: np.ndarray) -> np.ndarray:
+        """The raw outputs of a batch of any length, in chunks of a fixed-batch model's size
+        (the last chunk padded with blank inputs whose outputs are dropped)."""
         if self.max_batch is None or self.max_batch == len(batch):
             return self.session.run(None, {self._input_name: batch})[0]
         step = self.max_batch
-        parts = [
-            self.session.run(None, {self._input_name: batch[i : i + step]})[0]
-            for i in range(0, len(batch), step)
-        ]
+        parts = []
+        for i in range(0, len(batch), step):
+            chunk = batch[i : i + step]
+            if len(chunk) < step:
+                blank = np.zeros((step - len(chunk), *chunk.shape[1:]), chunk.dtype)
+                chunk = np.concatenate([chunk, blank])
+            parts.append(self.session.run(None, {self._input_name: chunk})[0][: len(batch) - i])
         return np.concatenate(parts)
 
     def preprocess(self, greys: Sequence[np.ndarray]) -> tuple[np.ndarray, list[Letterbox]]:

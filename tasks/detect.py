@@ -26,7 +26,7 @@ from tasks.progress import report_progress
 from tasks.retry import failed_on_io
 
 STAGE = "detect"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: boxes of non-square frames mapped back per axis
 _CARRIED = ("pair_id", "side", "product_id", "version", "mission", "instrument", "acquisition_date")
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
@@ -45,6 +46,53 @@ def coco_box(
     if x1 - x0 < MIN_BOX_PX or y1 - y0 < MIN_BOX_PX:
         return None
     return x0, y0, x1, y1
+
+
+def read_coco(annotations_file: Path) -> tuple[dict, dict[int, str]]:
+    """A COCO file and its category names by id; refuses a file that is not COCO JSON and
+    categories with no mapping (a renamed one must not silently score against no truth)."""
+    try:
+        coco = json.loads(annotations_file.read_text())
+        names = {c["id"]: c["name"] for c in coco["categories"]}
+    except (KeyError, TypeError, ValueError) as err:  # ValueError: not JSON, not UTF-8
+        raise ValueError(f"{annotations_file}: not a COCO detection file ({err!r})") from None
+    unknown = set(names.values()) - set(CATEGORY_MAP) - set(DROPPED) - {"objects"}
+    if unknown:
+        raise ValueError(f"{annotations_file}: categories {sorted(unknown)} have no mapping")
+    return coco, names
+
+
+def read_grey(path: Path) -> np.ndarray:
+    """A labelled image's pixels as one 8- or 16-bit grey channel, decoded the one way that
+    training data and evaluation share (colour converted as the pipeline converts it)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such image file")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ValueError(f"{path}: does not decode as an image")
+    if image.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"{path}: has {image.dtype} pixels, not 8- or 16-bit")
+    if image.ndim == 2:
+        return image
+    if image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.shape[2] == 4:  # colour or grey, with alpha (OpenCV reads grey + alpha so)
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    raise ValueError(f"{path}: has {image.shape[2]} channels, not 1, 3 or 4")
+
+
+def check_annotated_size(pixels: np.ndarray, path: Path, width: int, height: int) -> None:
+    """Refuse an image whose size is not the one its boxes were drawn on."""
+    if pixels.shape[:2] != (height, width):
+        raise ValueError(
+            f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {width}x{height}"
+        )
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """Write an image, raising (OpenCV only returns False) when it cannot be written."""
+    if not cv2.imwrite(str(path), image):
+        raise OSError(f"{path}: the image could not be written")
 
 
 def _yolo_lines(
@@ -84,8 +132,9 @@ def convert_coco(source: Path, out: Path) -> ConversionReport:
         annotations_file = source / folder / "_annotations.coco.json"
         if not annotations_file.exists():
             continue
+        coco, names = read_coco(annotations_file)
         try:
-            _convert_split(source / folder, annotations_file, out, split, report)
+            _convert_split(source / folder, coco, names, out, split, report)
         except (KeyError, TypeError) as err:
             raise ValueError(f"{annotations_file}: not a COCO detection file ({err!r})") from None
         present.append(split)
@@ -105,14 +154,14 @@ def convert_coco(source: Path, out: Path) -> ConversionReport:
 
 
 def _convert_split(
-    folder: Path, annotations_file: Path, out: Path, split: str, report: ConversionReport
+    folder: Path,
+    coco: dict,
+    names: dict[int, str],
+    out: Path,
+    split: str,
+    report: ConversionReport,
 ) -> None:
     """One COCO split folder into out/images/<split> and out/labels/<split>."""
-    coco = json.loads(annotations_file.read_text())
-    names = {c["id"]: c["name"] for c in coco["categories"]}
-    unknown = set(names.values()) - set(CATEGORY_MAP) - set(DROPPED) - {"objects"}
-    if unknown:
-        raise ValueError(f"{annotations_file}: categories {sorted(unknown)} have no mapping")
     by_image: dict[int, list[dict]] = {}
     for annotation in coco["annotations"]:
         by_image.setdefault(annotation["image_id"], []).append(annotation)
@@ -120,15 +169,10 @@ def _convert_split(
     (out / "labels" / split).mkdir(parents=True, exist_ok=True)
     for image in coco["images"]:
         path = folder / image["file_name"]
-        pixels = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if pixels is None:
-            raise ValueError(f"{path}: does not decode as an image")
-        if pixels.shape != (image["height"], image["width"]):
-            raise ValueError(
-                f"{path}: is {pixels.shape[1]}x{pixels.shape[0]}, its annotation says {image['width']}x{image['height']}"
-            )
+        pixels = read_grey(path)
+        check_annotated_size(pixels, path, image["width"], image["height"])
         stem = Path(image["file_name"]).stem
-        cv2.imwrite(str(out / "images" / split / f"{stem}.png"), clahe(pixels))
+        write_png(out / "images" / split / f"{stem}.png", clahe(pixels))
         lines = _yolo_lines(
             by_image.get(image["id"], []), names, image["width"], image["height"], report, split
         )
@@ -145,7 +189,11 @@ __all__ = [
     "CATEGORY_MAP",
     "DROPPED",
     "ConversionReport",
+    "check_annotated_size",
     "coco_box",
     "convert_coco",
     "grey_images_only",
+    "read_coco",
+    "read_grey",
+    "write_png",
 ]

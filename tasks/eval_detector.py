@@ -10,7 +10,6 @@ precision/recall at the operating threshold. Two label sources:
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -25,7 +24,14 @@ from rovervision.detect import NMS_IOU, Detection, Detector, DetectorConfig, let
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
 from rovervision.enhance import clahe
 from rovervision.synth.objects import CLASSES
-from tasks.detector_dataset import CATEGORY_MAP, coco_box
+from tasks.detector_dataset import (
+    CATEGORY_MAP,
+    check_annotated_size,
+    coco_box,
+    read_coco,
+    read_grey,
+    write_png,
+)
 
 MAP_SCORE_THRESHOLD = 0.001  # mAP ranks every detection (as COCO and Ultralytics' val do)
 TRUE_COLOUR = (80, 220, 80)
@@ -34,11 +40,13 @@ PREDICTED_COLOURS = {"crater": (60, 170, 255), "rock": (255, 120, 60), "artifact
 
 @dataclass(frozen=True)
 class LabelledImage:
-    """One image to score: a name, where its pixels are, and its true boxes."""
+    """One image to score: a name, where its pixels are, its true boxes and, where the
+    labels say, the (width, height) they were drawn on."""
 
     name: str
     path: Path
     truth: tuple[TruthBox, ...]
+    size: tuple[int, int] | None = None
 
 
 def coco_images(folder: Path) -> list[LabelledImage]:
@@ -46,9 +54,8 @@ def coco_images(folder: Path) -> list[LabelledImage]:
     annotations_file = folder / "_annotations.coco.json"
     if not annotations_file.is_file():
         raise FileNotFoundError(f"{folder}: no _annotations.coco.json (give one split folder)")
+    coco, names = read_coco(annotations_file)
     try:
-        coco = json.loads(annotations_file.read_text())
-        names = {c["id"]: c["name"] for c in coco["categories"]}
         by_image: dict[int, list[TruthBox]] = {image["id"]: [] for image in coco["images"]}
         sizes = {image["id"]: (image["width"], image["height"]) for image in coco["images"]}
         for a in coco["annotations"]:
@@ -59,11 +66,14 @@ def coco_images(folder: Path) -> list[LabelledImage]:
             by_image[a["image_id"]].append(TruthBox(CATEGORY_MAP[name], box))
         return [
             LabelledImage(
-                image["file_name"], folder / image["file_name"], tuple(by_image[image["id"]])
+                image["file_name"],
+                folder / image["file_name"],
+                tuple(by_image[image["id"]]),
+                sizes[image["id"]],
             )
             for image in coco["images"]
         ]
-    except (KeyError, TypeError, ValueError) as err:
+    except (KeyError, TypeError) as err:
         raise ValueError(f"{annotations_file}: not a COCO detection file ({err!r})") from None
 
 
@@ -77,7 +87,7 @@ def synth_images(root: Path, split: str = "test") -> list[LabelledImage]:
     for label in sorted(labels.glob("*.txt")):
         if label.stem not in frames:
             raise FileNotFoundError(f"{label}: no frame {label.stem}.png under {root / 'nav'}")
-        height, width = _grey(frames[label.stem]).shape
+        height, width = read_grey(frames[label.stem]).shape
         boxes = []
         for number, line in enumerate(label.read_text().splitlines(), 1):
             try:
@@ -95,15 +105,6 @@ def synth_images(root: Path, split: str = "test") -> list[LabelledImage]:
     if not images:
         raise FileNotFoundError(f"{labels}: no label files")
     return images
-
-
-def _grey(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ValueError(f"{path}: does not decode as an image")
-    if image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return image
 
 
 def _overlay(image: np.ndarray, truth: tuple[TruthBox, ...], found: list[Detection]) -> np.ndarray:
@@ -136,7 +137,10 @@ def detected(
 ) -> Iterator[tuple[LabelledImage, np.ndarray, list[Detection]]]:
     """Each image with its CLAHE-enhanced pixels and what the detector finds in them."""
     for image in images:
-        enhanced = clahe(_grey(image.path))
+        pixels = read_grey(image.path)
+        if image.size:
+            check_annotated_size(pixels, image.path, *image.size)
+        enhanced = clahe(pixels)
         yield image, enhanced, detector.detect([enhanced])[0]
 
 
@@ -171,7 +175,7 @@ def evaluate_model(
         if overlay:
             shown = [d for d in found if d.score >= score_threshold]
             out = overlay / f"{Path(image.name).stem}.png"
-            cv2.imwrite(str(out), _overlay(enhanced, image.truth, shown))
+            write_png(out, _overlay(enhanced, image.truth, shown))
     scores = score_detections(truths, predictions, detector.classes, score_threshold, input_scale)
     return {**scores, "model_sha256": detector.sha256, "iou_threshold": iou_threshold}
 

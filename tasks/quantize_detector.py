@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import onnx
 from onnxruntime.quantization import (
     CalibrationDataReader,
@@ -32,6 +31,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from rovervision.detect import Detector, to_grey8
 from rovervision.onnx_session import file_sha256
+from tasks.detector_dataset import read_grey
 from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -110,10 +110,7 @@ class _Calibration(CalibrationDataReader):
         path = next(self.files, None)
         if path is None:
             return None
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise ValueError(f"{path}: not a readable image")
-        batch, _ = self.detector.preprocess([to_grey8(image)])
+        batch, _ = self.detector.preprocess([to_grey8(read_grey(path))])
         return {self.input_name: batch}
 
 

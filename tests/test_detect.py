@@ -39,11 +39,19 @@ def test_letterbox_fits_and_maps_boxes_back():
     assert (canvas[: int(fit.pad_y)] == 114).all() and (canvas[int(fit.pad_y) + 5] == 7).all()
     box = np.array([[10.0, 20.0, 110.0, 220.0]])
     inside = box.copy()
-    inside[:, [0, 2]] = inside[:, [0, 2]] * fit.scale + fit.pad_x
-    inside[:, [1, 3]] = inside[:, [1, 3]] * fit.scale + fit.pad_y
+    inside[:, [0, 2]] = inside[:, [0, 2]] * fit.gain_x + fit.pad_x
+    inside[:, [1, 3]] = inside[:, [1, 3]] * fit.gain_y + fit.pad_y
     np.testing.assert_allclose(fit.to_image(inside, 432, 300), box, atol=1e-9)
+    # the 300 rows became 333 (not 333.3): the image's own edges map back onto its edges
+    edges = np.array([[0.0, fit.pad_y, 480.0, fit.pad_y + 333]])
+    np.testing.assert_allclose(fit.to_image(edges, 432, 300), [[0, 0, 432, 300]], atol=1e-9)
     beyond = np.array([[-5.0, -5.0, 600.0, 600.0]])
     np.testing.assert_allclose(fit.to_image(beyond, 432, 300), [[0, 0, 432, 300]])
+
+
+def test_a_sliver_of_an_image_still_fits():
+    canvas, fit = letterbox(np.zeros((1, 1000), np.uint8), 480)
+    assert canvas.shape == (480, 480) and fit.gain_y == 1.0
 
 
 def _raw(anchors: list[tuple[float, float, float, float, int, float]], n: int = 50) -> np.ndarray:
@@ -106,6 +114,25 @@ def test_a_pair_in_one_batch_equals_each_image_alone(model, frames):
     assert detector.detect([]) == []
 
 
+@pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")
+def test_a_fixed_batch_model_takes_any_number_of_images(model, frames, tmp_path):
+    import onnx
+
+    graph = onnx.load(model)
+    for value in (*graph.graph.input, *graph.graph.output):
+        value.type.tensor_type.shape.dim[0].dim_value = 2
+    onnx.save(graph, tmp_path / "batch2.onnx")
+    fixed = Detector(tmp_path / "batch2.onnx", DetectorConfig(score_threshold=0.05))
+    assert fixed.max_batch == 2
+    images = [frames[0], frames[1], frames[0]]
+    got = fixed.detect(images)
+    want = Detector(model, DetectorConfig(score_threshold=0.05)).detect(images)
+    assert len(got) == 3 and sum(map(len, got)) > 0
+    for a, b in zip(got, want, strict=True):
+        assert [d.cls for d in a] == [d.cls for d in b]
+        np.testing.assert_allclose([d.box for d in a], [d.box for d in b], atol=1e-3)
+
+
 def test_thread_count_is_the_sessions(model):
     detector = Detector(model, DetectorConfig(threads=2))
     assert detector.session.get_session_options().intra_op_num_threads == 2
@@ -135,6 +162,25 @@ def test_same_boxes_as_ultralytics_own_predictor(name, frames):
     assert len(ours) == len(theirs.boxes) > 0
     np.testing.assert_allclose([d.box for d in ours], theirs.boxes.xyxy.numpy(), atol=0.05)
     np.testing.assert_allclose([d.score for d in ours], theirs.boxes.conf.numpy(), atol=1e-5)
+
+
+@pytest.mark.skipif(
+    importlib.util.find_spec("ultralytics") is None, reason="needs the [train] extra"
+)
+@pytest.mark.parametrize("shape", [(300, 432), (701, 1011), (960, 1280), (1024, 1024)])
+def test_letterbox_and_box_mapping_match_ultralytics(shape):
+    """Ultralytics' square letterbox and its scale_boxes, on sizes whose sides round apart."""
+    from ultralytics.data.augment import LetterBox
+    from ultralytics.utils.ops import scale_boxes
+
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 255, shape, np.uint8)
+    ours, fit = letterbox(image, 480)
+    theirs = LetterBox((480, 480), auto=False)(image=cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+    np.testing.assert_array_equal(ours, theirs[..., 0])
+    boxes = np.array([[0.0, 0.0, 480.0, 480.0], [101.5, 77.25, 333.0, 402.75]])
+    want = scale_boxes((480, 480), boxes.copy(), shape)
+    np.testing.assert_allclose(fit.to_image(boxes, shape[1], shape[0]), want, atol=1e-9)
 
 
 def test_bad_model_files_are_named(tmp_path):

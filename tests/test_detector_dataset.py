@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from tasks.detector_dataset import convert_coco, grey_images_only
+from tasks.detector_dataset import convert_coco, grey_images_only, read_grey, write_png
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chandai_lunar_scene_coco"
 CATEGORIES = [
@@ -88,6 +90,60 @@ def test_a_malformed_coco_file_is_named(tmp_path):
     annotations_file.write_text(json.dumps(coco))
     with pytest.raises(ValueError, match="train/_annotations.coco.json: not a COCO"):
         convert_coco(source, tmp_path / "yolo")
+
+
+def test_a_file_that_is_not_json_is_named(tmp_path):
+    source = tmp_path / "coco"
+    write_split(source, "train", [])
+    (source / "train" / "_annotations.coco.json").write_text("<html>not json</html>")
+    with pytest.raises(ValueError, match="train/_annotations.coco.json: not a COCO"):
+        convert_coco(source, tmp_path / "yolo")
+
+
+def grey_alpha_png(grey: np.ndarray) -> bytes:
+    """An 8-bit grey-and-alpha PNG (colour type 4), which OpenCV cannot write."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
+    height, width = grey.shape
+    pixels = np.dstack([grey, np.full_like(grey, 255)]).reshape(height, 2 * width)
+    rows = b"".join(b"\x00" + row.tobytes() for row in pixels)  # filter type 0 on each row
+    header = struct.pack(">IIBBBBB", width, height, 8, 4, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
+
+
+def test_images_are_read_as_one_grey_channel_or_refused_by_name(tmp_path):
+    grey = np.arange(60, dtype=np.uint8).reshape(6, 10)
+    (tmp_path / "grey-alpha.png").write_bytes(grey_alpha_png(grey))
+    np.testing.assert_array_equal(read_grey(tmp_path / "grey-alpha.png"), grey)
+    bgra = np.dstack([np.zeros((6, 10, 2), np.uint8), np.full((6, 10), 200, np.uint8), grey])
+    cv2.imwrite(str(tmp_path / "bgra.png"), bgra)
+    assert read_grey(tmp_path / "bgra.png").shape == (6, 10)  # weighed like BGR, alpha dropped
+    assert 55 < read_grey(tmp_path / "bgra.png").mean() < 65  # 0.299 x 200
+    deep = (grey.astype(np.uint16) * 1000).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    assert read_grey(tmp_path / "deep.png").dtype == np.uint16
+    cv2.imwrite(str(tmp_path / "float.tiff"), grey.astype(np.float32))
+    with pytest.raises(ValueError, match="float.tiff: has float32 pixels"):
+        read_grey(tmp_path / "float.tiff")
+    with pytest.raises(FileNotFoundError, match="gone.png: no such image file"):
+        read_grey(tmp_path / "gone.png")
+    (tmp_path / "junk.png").write_bytes(b"not an image")
+    with pytest.raises(ValueError, match="junk.png: does not decode"):
+        read_grey(tmp_path / "junk.png")
+
+
+def test_an_image_that_cannot_be_written_raises(tmp_path):
+    with pytest.raises(OSError, match="no-such-folder/a.png: the image could not be written"):
+        write_png(tmp_path / "no-such-folder" / "a.png", np.zeros((4, 4), np.uint8))
 
 
 @pytest.mark.skipif(not REAL.exists(), reason="the shared real-data folder is not on this machine")

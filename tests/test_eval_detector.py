@@ -113,6 +113,41 @@ def test_coco_split_maps_boulders_to_rocks_and_drops_areas(drop, tmp_path):
     assert "by size" in result.output
 
 
+def _one_image_split(drop, folder, categories, width=320):
+    """A COCO split of one synthetic frame, its one box in the first category."""
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), cv2.imread(str(synth_images(drop)[0].path), 0))
+    coco = {
+        "categories": categories,
+        "images": [{"id": 0, "file_name": "a.png", "width": width, "height": 320}],
+        "annotations": [{"id": 0, "image_id": 0, "category_id": 1, "bbox": [10, 10, 40, 40]}],
+    }
+    (folder / "_annotations.coco.json").write_text(json.dumps(coco))
+    return folder
+
+
+def test_coco_splits_that_would_score_wrongly_are_refused(drop, tmp_path):
+    runner = CliRunner()
+    renamed = _one_image_split(drop, tmp_path / "renamed", [{"id": 1, "name": "Crater"}])
+    result = runner.invoke(
+        app, ["eval-detector", "--coco", str(renamed), "--json", "x"], terminal_width=200
+    )
+    assert result.exit_code == 2 and "['Crater'] have no mapping" in result.output
+    crater = [{"id": 1, "name": "crater"}]
+    resized = _one_image_split(drop, tmp_path / "resized", crater, width=300)
+    result = runner.invoke(
+        app, ["eval-detector", "--coco", str(resized), "--json", "x"], terminal_width=200
+    )
+    assert result.exit_code == 2
+    assert "a.png: is 320x320, its annotation says 300x320" in result.output.replace("\n", "")
+    missing = _one_image_split(drop, tmp_path / "missing", crater)
+    (missing / "a.png").unlink()
+    result = runner.invoke(
+        app, ["eval-detector", "--coco", str(missing), "--json", "x"], terminal_width=200
+    )
+    assert result.exit_code == 2 and "a.png: no such image file" in result.output.replace("\n", "")
+
+
 def test_bad_input_is_named(drop, tmp_path):
     runner = CliRunner()
     both = runner.invoke(
