@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from rovervision.camera import CameraModel, StereoRig, triangulate
-from rovervision.detect import Detection
+from rovervision.detect import Detection, to_grey8
 
 # why an object was dropped
 NO_KEYPOINTS = "no_keypoints"  # SIFT found too few keypoints in the left box
@@ -105,11 +105,15 @@ def box_keypoints(
 
 
 def _reaches(
-    left: CameraModel, right: CameraModel, boxes: Sequence[Detection], conf: MatchConfig
+    left: CameraModel,
+    right: CameraModel,
+    boxes: Sequence[Detection],
+    right_size: tuple[int, int],
+    conf: MatchConfig,
 ) -> list[np.ndarray | None]:
     """Per left box, the right-image rectangle (x0, y0, x1, y1) where it can appear (its
-    corners and centre seen between the range bracket's ends), or None: one projection
-    for all boxes."""
+    corners and centre seen between the range bracket's ends) in a right image of
+    `right_size` (width, height), or None: one projection for all boxes."""
     if not boxes:
         return []
     x0, y0, x1, y1 = np.array([d.box for d in boxes]).T
@@ -127,7 +131,7 @@ def _reaches(
     ranges = np.array([conf.min_range_m, conf.max_range_m])
     points = origins[:, None, :] + ranges[None, :, None] * directions[:, None, :]
     projected = right.project(points.reshape(-1, 3)).reshape(len(boxes), -1, 2)
-    width, height = right.image_size
+    width, height = right_size
     regions: list[np.ndarray | None] = []
     for seen in projected:
         seen = seen[np.all(np.isfinite(seen), axis=1)]
@@ -213,6 +217,9 @@ def match_objects(
 ) -> PairMatches:
     """The detected objects of a pair matched left to right, with their keypoint matches."""
     conf = conf or MatchConfig()
+    left_image, right_image = to_grey8(left_image), to_grey8(right_image)  # SIFT takes 8-bit
+    # a model file need not say its image size (older CAHV files do not): the image does
+    right_size = rig.right.image_size or (right_image.shape[1], right_image.shape[0])
     # the strongest keypoints, before descriptors; the precise upscale maps pixel x to 2x
     # (the default is off by a quarter pixel, which a shrunk crop would magnify)
     sift = cv2.SIFT_create(nfeatures=conf.max_keypoints, enable_precise_upscale=True)
@@ -225,7 +232,7 @@ def match_objects(
 
     rejected: Counter[str] = Counter()
     mutual: list[_BoxMatches] = []
-    for i, region in enumerate(_reaches(rig.left, rig.right, left_boxes, conf)):
+    for i, region in enumerate(_reaches(rig.left, rig.right, left_boxes, right_size, conf)):
         if region is None:
             rejected[OUTSIDE_OVERLAP] += 1
             continue

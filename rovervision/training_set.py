@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from rovervision.camera import StereoRig, triangulate
+from rovervision.detect import to_grey8
 from rovervision.match import MatchConfig, geometric_inliers
 
 SPLITS = (("train", 0.7), ("val", 0.15), ("test", 0.15))
@@ -67,6 +68,7 @@ def label_pair(
 ) -> LabelledKeypoints:
     """Whole-frame SIFT matches of a pair that the rig accepts, with their CAHV points."""
     conf = conf or LabelConfig()
+    left, right = to_grey8(left), to_grey8(right)  # SIFT takes 8-bit; enhanced 16-bit data
     sift = cv2.SIFT_create()
     (kl, dl), (kr, dr) = (_spread_keypoints(sift, image, conf) for image in (left, right))
     empty = LabelledKeypoints(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0))

@@ -90,6 +90,7 @@ def test_jpl_covariance_rows_are_skipped():
         ("C = 0 0\nA = 0 0 1\nH = 1000 0 500\nV = 0 1000 400\n", "line 1: C needs 3 numbers"),
         ("C = 0 0 x\n", "line 1: C is not numeric"),
         ("Model = PSPH\n", "unknown model 'PSPH'"),
+        ("Model = CAHVORE3,1e\n", "line 1: the model's linearity is not numeric: '1e'"),
         ("C = 0 0 0\nA = 0 0 0\nH = 1000 0 500\nV = 0 1000 400\n", "A is a zero vector"),
         (
             "Model = CAHVORE3\nC = 0 0 0\nA = 0 0 1\nH = 1000 0 500\nV = 0 1000 400\nO = 0 0 1\nR = 0 0 0\nE = 0 0 0\n",

@@ -155,6 +155,16 @@ def test_zero_byte_file(drop, tmp_path):
     assert_one_refused(drop, tmp_path, "empty_file")
 
 
+@pytest.mark.parametrize("size", ["1,048,576", "inf", "12.5"])
+def test_a_file_size_that_is_not_a_whole_number(drop, tmp_path, size):
+    label = labels(drop)[0]
+    declared = r'(<file_size unit="byte">)\d+(</file_size>)'
+    label.write_text(re.sub(declared, rf"\g<1>{size}\g<2>", label.read_text()))
+    rows = assert_one_refused(drop, tmp_path, "malformed_label")
+    message = next(r for r in rows if r["code"] == "malformed_label")["message"]
+    assert label.name in message and "file_size" in message
+
+
 def test_malformed_xml(drop, tmp_path):
     label = labels(drop)[2]
     label.write_text(label.read_text()[:500])

@@ -3,6 +3,8 @@ distances, on a synthetic pair whose truth gives the boxes and the distances."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pyarrow.parquet as pq
@@ -118,6 +120,23 @@ def test_objects_pair_with_their_own_right_box_and_truthful_distances(pair):
         # the rays meet to under a pixel as the left camera sees it (the check allows 1.5)
         assert d.miss_m / d.range_m * rig.left.hs < 1.0 and d.n_keypoints >= 4
         assert np.hypot(np.hypot(d.x_m, d.y_m), d.z_m) == pytest.approx(d.range_m, rel=0.2)
+
+
+def test_16_bit_frames_and_models_without_a_size_match_alike(pair):
+    """Ingest takes 16-bit PNGs and CAHV files with no Dimensions line; both must match."""
+    (left, right), rig, left_boxes, right_boxes, _ = pair
+    want = match_objects(left, right, left_boxes, right_boxes, rig)
+    deep = [image.astype(np.uint16) << 8 for image in (left, right)]
+    sizeless = StereoRig(
+        dataclasses.replace(rig.left, image_size=None),
+        dataclasses.replace(rig.right, image_size=None),
+    )
+    for images, cameras in (((left, right), sizeless), (deep, rig)):
+        got = match_objects(*images, left_boxes, right_boxes, cameras)
+        assert got.rejected == want.rejected and len(got.objects) == len(want.objects) > 0
+        for a, b in zip(got.objects, want.objects, strict=True):
+            assert (a.left, a.right) == (b.left, b.right)
+            np.testing.assert_array_equal(a.px_left, b.px_left)
 
 
 def test_the_geometric_check_refuses_what_the_rig_cannot_see(pair):

@@ -42,6 +42,14 @@ def test_cahv_labels_agree_with_the_truth(pair):
     assert smooth.sum() > 100 and np.median(error) < 0.01  # the 1 % of range
 
 
+def test_16_bit_frames_are_labelled_as_their_8_bit_view(pair):
+    (left, right), rig, _ = pair
+    want = label_pair(left, right, rig)
+    got = label_pair(left.astype(np.uint16) << 8, right.astype(np.uint16) << 8, rig)
+    assert len(got.xyz) == len(want.xyz) > 0
+    np.testing.assert_array_equal(got.px_left, want.px_left)
+
+
 def test_true_points_interpolate_along_the_keypoints_ray(pair):
     _, rig, truth = pair
     pixel = np.array([[500.0, 700.0]])

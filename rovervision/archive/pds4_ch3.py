@@ -98,6 +98,18 @@ def _float_or_none(value: str | None, path: str, name: str) -> float | None:
         ) from None
 
 
+def _declared_file_size(root, path: str) -> int | None:
+    """The image file's size in bytes as its label declares it (a whole number), or None."""
+    value = _first_anywhere(_find(root, "File_Area_Observational", "File"), "file_size")
+    if value is None:
+        return None
+    if not value.isdigit():
+        raise ProductError(
+            "malformed_label", f"{path}: file_size is not a whole number of bytes: {value!r}"
+        )
+    return int(value)
+
+
 def parse_time(text: str, path: str) -> datetime:
     """A PDS4 UTC date-time (``2023-08-25T10:40:15.3807Z``) as an aware datetime."""
     try:
@@ -209,14 +221,14 @@ def read_ch3(
         raise ProductError(
             "missing_file", f"{label_path}: its image {image_path} is not in the drop"
         )
-    declared_size = _first_anywhere(_find(root, "File_Area_Observational", "File"), "file_size")
+    declared_size = _declared_file_size(root, label_path)
     actual_size = files.size(image_path)
     if actual_size == 0:
         raise ProductError("empty_file", f"{image_path}: the image file is empty")
-    if declared_size is not None and int(float(declared_size)) != actual_size:
+    if declared_size is not None and declared_size != actual_size:
         raise ProductError(
             "bad_image",
-            f"{image_path}: the file is {actual_size:,} bytes, its label declares {int(float(declared_size)):,}",
+            f"{image_path}: the file is {actual_size:,} bytes, its label declares {declared_size:,}",
         )
     image = files.read(image_path)
     decode_png(image, image_path, (width, height, BIT_DEPTHS[data_type]))

@@ -112,7 +112,8 @@ def parse_model(text: str, *, units: Units, source: str = "<text>") -> CameraMod
                 raise CameraModelFileError(f"{where}: unknown model {value!r}")
             kind = name.group(1).upper()
             model_type = int(name.group(2)) if name.group(2) else model_type
-            linearity = float(name.group(3)) if name.group(3) else linearity
+            if name.group(3):
+                linearity = _numbers(name.group(3), 1, "the model's linearity", where)[0]
         elif key == "Dimensions":
             width, height = _integers(value, 2, key, where)
             image_size = (width, height)
