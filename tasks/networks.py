@@ -8,17 +8,22 @@ import tempfile
 from pathlib import Path
 
 from rovervision.distance_net import NETWORK_PREFERENCE, DistanceNetwork, shipped_network
+from rovervision.onnx_session import file_sha256
 from storage import ArtifactStore, ModelRegistry
 
 
-def _cached(sha256: str, onnx: bytes) -> Path:
-    folder = Path(tempfile.gettempdir()) / "rover-vision-models"
+def cached_model_file(sha256: str, onnx: bytes, folder: Path | None = None) -> Path:
+    """The registry model as a local file for onnxruntime, named by its sha256: written
+    once under a name of its own and renamed (workers beside each other may race), and
+    written again if what is there is not those bytes."""
+    folder = folder or Path(tempfile.gettempdir()) / "rover-vision-models"
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{sha256}.onnx"
-    if not path.exists():
-        partial = path.with_suffix(".partial")
-        partial.write_bytes(onnx)
-        partial.replace(path)
+    if path.exists() and file_sha256(path) == sha256:
+        return path
+    with tempfile.NamedTemporaryFile(dir=folder, suffix=".partial", delete=False) as partial:
+        partial.write(onnx)
+    Path(partial.name).replace(path)
     return path
 
 
@@ -31,5 +36,5 @@ def network_for_rig(store: ArtifactStore, rig_id: str | None) -> DistanceNetwork
         record = registry.current(rig_id, name)
         if record is not None:
             model = registry.get(record["sha256"], rig_id)
-            return DistanceNetwork(_cached(model.sha256, model.onnx))
+            return DistanceNetwork(cached_model_file(model.sha256, model.onnx))
     return shipped_network(rig_id)
