@@ -59,10 +59,9 @@ class Letterbox:
     """How an image was fitted into the square model input: scale, then pad.
 
     Each side is rounded to whole pixels on its own, so the scale each axis really got
-    (`gain_x`, `gain_y`) can differ slightly from `scale`; boxes map back by those.
+    (`gain_x`, `gain_y`) can differ slightly from `letterbox_scale`; boxes map back by those.
     """
 
-    scale: float
     pad_x: float
     pad_y: float
     gain_x: float
@@ -95,7 +94,7 @@ def letterbox(image: np.ndarray, size: int) -> tuple[np.ndarray, Letterbox]:
     top, left = round(pad_y - 0.1), round(pad_x - 0.1)
     canvas = np.full((size, size), PAD_GREY, np.uint8)
     canvas[top : top + new_h, left : left + new_w] = resized
-    return canvas, Letterbox(scale, left, top, new_w / width, new_h / height)
+    return canvas, Letterbox(left, top, new_w / width, new_h / height)
 
 
 def to_grey8(image: np.ndarray) -> np.ndarray:

@@ -34,7 +34,7 @@ def test_letterbox_fits_and_maps_boxes_back():
     image = np.full((300, 432), 7, np.uint8)
     canvas, fit = letterbox(image, 480)
     assert canvas.shape == (480, 480)
-    assert fit.scale == pytest.approx(480 / 432)
+    assert fit.gain_x == pytest.approx(480 / 432)  # 432 columns became exactly 480
     assert fit.pad_x == 0 and fit.pad_y == round((480 - 333) / 2 - 0.1)
     assert (canvas[: int(fit.pad_y)] == 114).all() and (canvas[int(fit.pad_y) + 5] == 7).all()
     box = np.array([[10.0, 20.0, 110.0, 220.0]])
