@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from rovervision.detect import Detector, DetectorConfig
-from tasks.eval_detector import LabelledImage, coco_images, detected, synth_images
+from training.eval_detector import LabelledImage, coco_images, detected, synth_images
 
 MIN_SCORE = 0.1
 MIN_OVERLAP = 0.1

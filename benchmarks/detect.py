@@ -23,7 +23,7 @@ from rich.table import Table
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.enhance import clahe
 from rovervision.shipped import DETECTOR, shipped_model
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 
 def timings(fn, runs: int, warmup: int = 5) -> list[float]:

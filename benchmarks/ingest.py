@@ -18,8 +18,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from rovervision.synth.generate import SynthOptions, generate
 from storage import open_store
+from synth.generate import SynthOptions, generate
 from tasks.ingest import IngestConfig, run
 
 

@@ -38,7 +38,7 @@ from rovervision.enhance import clahe
 from rovervision.match import MatchConfig, geometric_inliers
 from rovervision.perceive import perceive_pair
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from camera import loop_triangulate

@@ -17,7 +17,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 
 def main() -> None:

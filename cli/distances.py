@@ -122,8 +122,8 @@ def eval_distances(
     from flows.training_set import training_set
     from schemas import ArtifactRef
     from storage import open_store
-    from tasks.distance_plots import plot_error_by_distance, plot_true_vs_predicted
-    from tasks.eval_distances import evaluate
+    from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
+    from training.eval_distances import evaluate
 
     if pairs not in ("test", "all"):
         console.print(f"[red]error:[/red] --pairs is test or all, not {pairs!r}")

@@ -97,7 +97,7 @@ def eval_detector(
     """Score a detector: mAP50, mAP50-95, precision and recall, overall and per class."""
     from rovervision.detect import NMS_IOU
     from rovervision.shipped import DETECTOR, shipped_model
-    from tasks.eval_detector import coco_images, evaluate_model, json_safe, synth_images
+    from training.eval_detector import coco_images, evaluate_model, json_safe, synth_images
 
     if (coco is None) == (not synth):
         console.print("[red]error:[/red] give exactly one of --coco DIR and --synth DIR")

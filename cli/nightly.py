@@ -176,7 +176,7 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the generated drop.")] = 0,
 ) -> None:
     """Generate a small synthetic drop and run the nightly flow on it."""
-    from rovervision.synth.generate import SynthOptions, generate
+    from synth.generate import SynthOptions, generate
 
     drop, store = out / "drop", out / "store"
     if not (drop / "nav" / "bundle.xml").exists():

@@ -9,8 +9,8 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from rovervision.synth.generate import SynthOptions, generate
-from rovervision.synth.rigs import RIG_KINDS
+from synth.generate import SynthOptions, generate
+from synth.rigs import RIG_KINDS
 
 console = Console()
 

@@ -64,8 +64,8 @@ def train_detector(
 ) -> None:
     """Train the detector (no downloaded weights), offline, on every core, then score it."""
     from cli.nightly import prefect_defaults
-    from tasks.eval_detector import coco_images, synth_images
-    from tasks.train_detector import DetectorTrainConfig
+    from training.eval_detector import coco_images, synth_images
+    from training.train_detector import DetectorTrainConfig
 
     require_train_extra("train-detector", "ultralytics", "torch", "onnx")
     if not data.is_file():
@@ -125,7 +125,7 @@ def convert_coco(
     out: Annotated[Path, typer.Option(help="Where to write the grey YOLO dataset.")],
 ) -> None:
     """Convert labelled lunar images (COCO) into a grey YOLO dataset with the detector's classes."""
-    from tasks.detector_dataset import DROPPED, convert_coco
+    from training.detector_dataset import DROPPED, convert_coco
 
     try:
         report = convert_coco(coco, out)
@@ -153,7 +153,7 @@ def quantize_detector(
 ) -> None:
     """Build a detector's int8 flight build (onnxruntime static quantization)."""
     require_train_extra("quantize-detector", "onnx")
-    from tasks.quantize_detector import quantize_detector as quantize
+    from training.quantize_detector import quantize_detector as quantize
 
     try:
         report = quantize(model, images, out, count=count, seed=seed)

@@ -10,7 +10,7 @@ from pathlib import Path
 from prefect import flow
 
 from storage import open_store
-from tasks.ann_variant import train_variant
+from training.ann_variant import train_variant
 
 
 @flow(name="train-ann", log_prints=False)

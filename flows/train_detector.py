@@ -10,8 +10,8 @@ from pathlib import Path
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
-from tasks.eval_detector import evaluate_task
-from tasks.train_detector import DetectorTrainConfig, train_task
+from training.eval_detector import evaluate_task
+from training.train_detector import DetectorTrainConfig, train_task
 
 
 @flow(name="train-detector", log_prints=False)

@@ -1,5 +1,5 @@
 """The distance network as a triangulation method: (x1, y1, x2, y2) -> (X, Y, Z) by an ONNX
-model served by onnxruntime (trained by tasks/train_ann.py).
+model served by onnxruntime (trained by training/train_ann.py).
 
 The model's metadata names its rig and the range of distances it was trained on. Points
 it puts outside that range are returned as they are and flagged, never capped: the

@@ -21,9 +21,9 @@ from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from tasks.caching import committed_cache_key
-from tasks.pair_images import decode_image, pairs_of
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
+from tasks.stage_inputs import decode_image, pairs_of
 
 STAGE = "detect"
 STAGE_VERSION = 2  # 2: boxes of non-square frames mapped back per axis

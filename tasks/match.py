@@ -20,9 +20,9 @@ from rovervision.match import REASONS, MatchConfig, match_objects
 from schemas import MATCH_REJECTIONS, MATCHES, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from tasks.caching import committed_cache_key
-from tasks.pair_images import decode_image, pairs_of
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
+from tasks.stage_inputs import decode_image, pairs_of
 
 STAGE = "match"
 REJECTIONS = "match_rejections"

@@ -22,9 +22,9 @@ from schemas import TRAINING_SET, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
 from tasks.caching import committed_cache_key
 from tasks.match import PARTITIONS, pair_rigs
-from tasks.pair_images import decode_image, pairs_of
 from tasks.progress import report_progress
 from tasks.retry import failed_on_io
+from tasks.stage_inputs import decode_image, pairs_of
 
 STAGE = "training_set"
 STAGE_VERSION = 1

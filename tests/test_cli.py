@@ -185,7 +185,7 @@ def test_train_detector_defaults_are_the_training_configs():
     import inspect
 
     from cli.train import train_detector
-    from tasks.train_detector import DetectorTrainConfig
+    from training.train_detector import DetectorTrainConfig
 
     conf = DetectorTrainConfig()
     options = inspect.signature(train_detector).parameters

@@ -14,7 +14,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 
@@ -65,7 +65,7 @@ def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
         )
     try:
         children = _wait_for_children(
-            psutil.Process(process.pid), ("tasks.yolo_worker", "uvicorn"), timeout=180
+            psutil.Process(process.pid), ("training.yolo_worker", "uvicorn"), timeout=180
         )
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=90)

@@ -11,7 +11,7 @@ import pytest
 
 from rovervision.detect import NMS_IOU, Detector, DetectorConfig, decode, letterbox, to_grey8
 from rovervision.shipped import DETECTOR, MODELS_ENV, models_dir, shipped_model
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 CLASSES = ("crater", "rock", "artifact")
 

@@ -11,7 +11,7 @@ import pytest
 
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 from tasks import detect, enhance, ingest
 
 

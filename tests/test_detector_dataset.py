@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tasks.detector_dataset import convert_coco, grey_images_only, read_grey, write_png
+from training.detector_dataset import convert_coco, grey_images_only, read_grey, write_png
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chandai_lunar_scene_coco"
 CATEGORIES = [

@@ -11,7 +11,7 @@ onnx = pytest.importorskip("onnx", reason="rewriting ONNX graphs needs the [trai
 from onnx import TensorProto, helper, numpy_helper
 
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
-from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
+from training.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
 ANCHORS = 300
 

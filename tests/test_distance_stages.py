@@ -11,9 +11,9 @@ import pytest
 from rovervision.distance_net import DistanceNetwork
 from rovervision.match import REASONS
 from rovervision.shipped import shipped_model
-from rovervision.synth.generate import SynthOptions, generate
 from schemas import DETECTIONS, PAIRS
 from storage import IMAGE_PARTITIONS, open_store
+from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, match, triangulate
 
 

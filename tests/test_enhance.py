@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from rovervision.enhance import clahe
-from rovervision.synth.generate import SynthOptions, generate
 from storage import open_store
+from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest
 
 

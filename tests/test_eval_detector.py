@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from rovervision.detect import NMS_IOU
-from rovervision.synth.generate import SynthOptions, generate
-from tasks.eval_detector import coco_images, synth_images
+from synth.generate import SynthOptions, generate
+from training.eval_detector import coco_images, synth_images
 
 KEYS = {"map50", "map50_95", "precision", "recall"}
 

@@ -9,7 +9,7 @@ from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 KEYS = {
     "ann_vs_cahv_median_cm",

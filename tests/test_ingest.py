@@ -16,8 +16,8 @@ import pytest
 from rovervision.archive.pds4_ch3 import parse_xml
 from rovervision.archive.records import ProductError
 from rovervision.camera import parse_model, read_model
-from rovervision.synth.generate import SynthOptions, generate
 from storage import open_store, read_quarantine
+from synth.generate import SynthOptions, generate
 from tasks.ingest import IngestConfig, run
 
 CONF = IngestConfig()

@@ -15,7 +15,7 @@ from rovervision.detect import Detection
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.enhance import clahe
 from rovervision.match import REASONS, MatchConfig, box_keypoints, geometric_inliers, match_objects
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 
 @pytest.fixture(scope="module")

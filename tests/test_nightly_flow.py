@@ -10,9 +10,9 @@ from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
-from rovervision.synth.generate import SynthOptions, generate
 from schemas import ArtifactRef
 from storage import open_store, read_quarantine
+from synth.generate import SynthOptions, generate
 
 
 def _ref(data: dict) -> ArtifactRef:

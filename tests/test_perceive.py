@@ -13,7 +13,7 @@ from rovervision.camera import StereoRig, read_model
 from rovervision.detect import Detector
 from rovervision.perceive import perceive_pair
 from rovervision.shipped import DETECTOR, shipped_model
-from rovervision.synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions, generate
 
 
 @pytest.fixture(scope="module")

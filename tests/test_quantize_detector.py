@@ -16,8 +16,8 @@ from rovervision.detect import Detector
 from rovervision.enhance import clahe
 from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
-from rovervision.synth.generate import SynthOptions, generate
-from tasks.quantize_detector import calibration_files, head_float_nodes, quantize_detector
+from synth.generate import SynthOptions, generate
+from training.quantize_detector import calibration_files, head_float_nodes, quantize_detector
 
 
 @pytest.fixture(scope="module")

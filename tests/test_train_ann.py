@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from rovervision.distance_net import DistanceNetwork
-from rovervision.synth.generate import SynthOptions, generate
 from storage import open_store
+from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, training_set
 
 torch = pytest.importorskip("torch", reason="training needs the [train] extra")
 pytest.importorskip("onnx")
 
-from tasks.train_ann import AnnConfig, Split, load_training_data, train_ann
+from training.train_ann import AnnConfig, Split, load_training_data, train_ann
 
 
 class _Handle:

@@ -14,8 +14,8 @@ import pytest
 from prefect.testing.utilities import prefect_test_harness
 
 from rovervision.detect import Detector, DetectorConfig
-from rovervision.synth.generate import SynthOptions, generate
-from tasks.train_detector import DetectorTrainConfig
+from synth.generate import SynthOptions, generate
+from training.train_detector import DetectorTrainConfig
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 onnx = pytest.importorskip("onnx")
@@ -88,7 +88,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_a_failed_training_says_why_and_keeps_its_log(tmp_path):
-    from tasks.train_detector import train
+    from training.train_detector import train
 
     data = tmp_path / "data.yaml"
     data.write_text(

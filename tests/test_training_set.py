@@ -10,8 +10,8 @@ import pytest
 
 from rovervision.camera import StereoRig, read_model
 from rovervision.enhance import clahe
-from rovervision.synth.generate import SynthOptions, generate
 from rovervision.training_set import label_pair, split_of, true_points
+from synth.generate import SynthOptions, generate
 
 
 @pytest.fixture(scope="module")

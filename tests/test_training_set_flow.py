@@ -8,9 +8,9 @@ from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
-from rovervision.synth.generate import SynthOptions, generate
 from schemas import ArtifactRef
 from storage import open_store
+from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, training_set
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from tasks import yolo_worker
+from training import yolo_worker
 
 
 def test_remote_hosts_are_refused_and_recorded():

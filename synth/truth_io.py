@@ -17,9 +17,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rovervision.camera import CameraModel, format_model
-from rovervision.synth.render import SiteScene, ViewTruth
-from rovervision.synth.traverse import Stop
-from rovervision.synth.truth import VisibleObject
+from synth.render import SiteScene, ViewTruth
+from synth.traverse import Stop
+from synth.truth import VisibleObject
 
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed, so the same maps give the same bytes
 

@@ -27,11 +27,7 @@ class SynthRig:
 
 
 def _isro(side: str) -> tuple[CameraModel, str]:
-    text = (
-        resources.files("rovervision.synth")
-        .joinpath(f"data/ch3_nav_{side}_cahv.txt")
-        .read_text("ascii")
-    )
+    text = resources.files("synth").joinpath(f"data/ch3_nav_{side}_cahv.txt").read_text("ascii")
     return parse_model(text, units="mm", source=f"ch3_nav_{side}_cahv.txt"), text
 
 

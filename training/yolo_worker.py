@@ -1,4 +1,4 @@
-"""The training process of tasks.train_detector: `python -m tasks.yolo_worker REQUEST.json`.
+"""The training process of training.train_detector: `python -m training.yolo_worker REQUEST.json`.
 
 Its environment (threads, offline switches, a private settings folder) was set by the
 parent before this interpreter started; here, before Ultralytics is imported, it blocks and
@@ -49,12 +49,12 @@ def _finish_export(onnx_path: Path) -> None:
     on the last axis."""
     import onnx
 
-    from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
+    from training.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
     model = onnx.load(str(onnx_path))
     for prop in model.metadata_props:
         if prop.key == "description":
-            prop.value = "YOLO detector trained by rover-vision (tasks.train_detector)"
+            prop.value = "YOLO detector trained by rover-vision (training.train_detector)"
     fold_grey_input(model)
     rewrite_dfl_softmax(model)
     onnx.save(model, str(onnx_path))

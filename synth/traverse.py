@@ -13,8 +13,8 @@ from datetime import datetime, timedelta, timezone
 
 import numpy as np
 
-from rovervision.synth.archive import STATIONS
-from rovervision.synth.terrain import Terrain
+from synth.archive import STATIONS
+from synth.terrain import Terrain
 
 ROVER_ORIGIN_HEIGHT_M = 0.25  # assumed: puts the NavCams about 0.58 m above the ground
 WHEEL_X_M, WHEEL_Y_M = 0.35, 0.30  # half wheelbase and half track

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 
 from rovervision.enhance import clahe
-from rovervision.synth.objects import CLASSES, CRATER
-from rovervision.synth.truth import VisibleObject
+from synth.objects import CLASSES, CRATER
+from synth.truth import VisibleObject
 
 # The labelling policy. The detector sees a frame shrunk to its 480 px input, where a box
 # under 7.5 px across (the square root of its area; 16 px of a 1024 px frame) is about the

@@ -31,8 +31,8 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from rovervision.detect import Detector, to_grey8
 from rovervision.onnx_session import file_sha256
-from tasks.detector_dataset import read_grey
-from tasks.detector_graph import fold_grey_input, rewrite_dfl_softmax
+from training.detector_dataset import read_grey
+from training.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 QUANTIZED_OPS = ("Conv", "Mul", "Sigmoid", "Add", "Concat", "MaxPool", "Resize", "Split")

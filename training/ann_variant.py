@@ -17,7 +17,7 @@ from storage import ModelRegistry, open_store
 def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
     """Train one variant, score it on the test split, write ONNX and card, register it."""
     from rovervision.distance_net import DistanceNetwork
-    from tasks.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
+    from training.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
 
     store = open_store(store_uri)
     data = load_training_data(store, store.ref("training_set", key))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rovervision.synth.terrain import Terrain
+from synth.terrain import Terrain
 
 CRATER, ROCK, ARTIFACT = "crater", "rock", "artifact"
 CLASSES = (CRATER, ROCK, ARTIFACT)

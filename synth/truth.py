@@ -16,8 +16,8 @@ import numpy as np
 import open3d as o3d
 
 from rovervision.camera import CameraModel
-from rovervision.synth.objects import CRATER, SiteObject
-from rovervision.synth.render import SiteScene, ViewTruth
+from synth.objects import CRATER, SiteObject
+from synth.render import SiteScene, ViewTruth
 
 # Each object's own ray-casting scene is kept for the next views of it, but only so many:
 # thousands of live Embree scenes (a site's gravel) crashed Open3D.

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from rovervision.enhance import clahe
-from rovervision.synth.objects import CLASSES
+from synth.objects import CLASSES
 
 CATEGORY_MAP = {"crater": "crater", "rock": "rock", "boulder": "rock", "artifact": "artifact"}
 DROPPED = ("rocky region", "rover path")

@@ -1,7 +1,7 @@
 """Training the detector: YOLO11n from its model yaml (no pretrained weights), offline, on
 every core, exported to ONNX with its class names and input size in the metadata.
 
-Training runs in a child process (`python -m tasks.yolo_worker`) whose environment is set
+Training runs in a child process (`python -m training.yolo_worker`) whose environment is set
 before Ultralytics is imported: it would otherwise pin torch to one thread, look for a font
 on GitHub and try to install packages. Ultralytics is AGPL-3.0 and is needed only here;
 the inference path reads the ONNX file with onnxruntime and never imports it.
@@ -114,7 +114,7 @@ def train(
         )
         sink.flush()
         completed = subprocess.run(
-            [sys.executable, "-m", "tasks.yolo_worker", str(request)],
+            [sys.executable, "-m", "training.yolo_worker", str(request)],
             env=env,
             stdout=sink,
             stderr=subprocess.STDOUT,

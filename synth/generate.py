@@ -20,22 +20,22 @@ import numpy as np
 
 from rovervision import __version__
 from rovervision.camera import CameraModel
-from rovervision.synth.archive import Observation, product_id, write_drop
-from rovervision.synth.objects import CRATER, place_objects
-from rovervision.synth.preview import write_preview
-from rovervision.synth.render import SiteScene, build_scene, render_view
-from rovervision.synth.rigs import SynthRig, make_rig
-from rovervision.synth.sensor import Detector, expose, exposure_for
-from rovervision.synth.terrain import make_terrain
-from rovervision.synth.traverse import Stop, plan_path, plan_track, stops
-from rovervision.synth.truth import (
+from synth.archive import Observation, product_id, write_drop
+from synth.objects import CRATER, place_objects
+from synth.preview import write_preview
+from synth.render import SiteScene, build_scene, render_view
+from synth.rigs import SynthRig, make_rig
+from synth.sensor import Detector, expose, exposure_for
+from synth.terrain import make_terrain
+from synth.traverse import Stop, plan_path, plan_track, stops
+from synth.truth import (
     SilhouetteCaster,
     bowl_contrast,
     plain_shadow_share,
     view_objects,
 )
-from rovervision.synth.truth_io import TruthWriter
-from rovervision.synth.yolo import YoloExample, keep_for_training, write_yolo
+from synth.truth_io import TruthWriter
+from synth.yolo import YoloExample, keep_for_training, write_yolo
 
 NOMINAL_ELECTRONS_PER_UNIT = 400_000.0  # what 7 ms (20 lines) of integration gives
 RIGHT_GAIN = 1.015  # the right camera reads 1.5 % brighter than the left

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rovervision.synth.yolo import YoloExample
+from synth.yolo import YoloExample
 
 COLOURS = {"crater": (80, 200, 255), "rock": (90, 255, 90), "artifact": (255, 120, 60)}  # BGR
 

@@ -23,8 +23,8 @@ from prefect.cache_policies import NO_CACHE
 from rovervision.detect import NMS_IOU, Detection, Detector, DetectorConfig, letterbox_scale
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
 from rovervision.enhance import clahe
-from rovervision.synth.objects import CLASSES
-from tasks.detector_dataset import (
+from synth.objects import CLASSES
+from training.detector_dataset import (
     CATEGORY_MAP,
     check_annotated_size,
     coco_box,

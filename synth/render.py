@@ -14,8 +14,8 @@ import numpy as np
 import open3d as o3d
 
 from rovervision.camera import CameraModel
-from rovervision.synth.objects import CLASSES, CRATER, METAL, PANEL, STONE, ObjectMeshes, SiteObject
-from rovervision.synth.terrain import Terrain
+from synth.objects import CLASSES, CRATER, METAL, PANEL, STONE, ObjectMeshes, SiteObject
+from synth.terrain import Terrain
 
 REGOLITH_ALBEDO = 0.12
 AMBIENT = 0.012  # light scattered from the sunlit surroundings into shadows, relative
