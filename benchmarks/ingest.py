@@ -44,10 +44,10 @@ def main() -> None:
             table.add_column(column, justify="right" if column != "run" else "left")
         for name in ("first (empty store)", "again (nothing new)"):
             start = time.perf_counter()
-            result = run(IngestConfig(), str(drop), store)
+            result = run(IngestConfig(), {"drop": str(drop)}, store)
             seconds = time.perf_counter() - start
-            products = 0 if result.reused else result.products.rows
-            pairs = 0 if result.reused else result.pairs.rows
+            products = 0 if result.reused else result.outputs["products"].rows
+            pairs = 0 if result.reused else result.outputs["pairs"].rows
             rate = f"{products / seconds:.0f}" if products else "-"
             table.add_row(name, str(products), str(pairs), f"{seconds:.2f}", rate)
         Console().print(table)

@@ -10,7 +10,7 @@ from pathlib import Path
 from prefect import flow
 
 from storage import open_store
-from training.ann_variant import train_variant
+from training.tasks import train_ann_variant
 
 
 @flow(name="train-ann", log_prints=False)
@@ -27,4 +27,4 @@ def train_networks(
             raise LookupError(f"{store}: no training set (run rover-vision build-training-set)")
         training_set = max(built, key=lambda m: m["created"])["key"]
     Path(out).mkdir(parents=True, exist_ok=True)
-    return {variant: train_variant(store, training_set, variant, out) for variant in variants}
+    return {variant: train_ann_variant(store, training_set, variant, out) for variant in variants}

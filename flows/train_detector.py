@@ -10,8 +10,8 @@ from pathlib import Path
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
-from training.eval_detector import evaluate_task
-from training.train_detector import DetectorTrainConfig, train_task
+from training.tasks import evaluate_detector, train_detector_run
+from training.train_detector import DetectorTrainConfig
 
 
 @flow(name="train-detector", log_prints=False)
@@ -26,12 +26,12 @@ def train_detector(
 
     The scores go to `out`/eval.json and to a table artifact "detector-scores".
     """
-    trained = train_task(conf or asdict(DetectorTrainConfig()), data, out)
+    trained = train_detector_run(conf or asdict(DetectorTrainConfig()), data, out)
     scores = {}
     if eval_synth:
-        scores["synthetic_test_sites"] = evaluate_task(trained["onnx"], eval_synth, "synth")
+        scores["synthetic_test_sites"] = evaluate_detector(trained["onnx"], eval_synth, "synth")
     if eval_coco:
-        scores["real_test"] = evaluate_task(trained["onnx"], eval_coco, "coco")
+        scores["real_test"] = evaluate_detector(trained["onnx"], eval_coco, "coco")
     if scores:
         (Path(out) / "eval.json").write_text(json.dumps(scores, indent=2) + "\n")
         rows = [

@@ -21,7 +21,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime, timezone
 from types import TracebackType
-from typing import TYPE_CHECKING, Any, final
+from typing import Any, Protocol, final
 
 import pyarrow as pa
 
@@ -30,8 +30,21 @@ from schemas.keys import canonical_json
 from schemas.spec import SchemaVersionError
 from storage import layout
 
-if TYPE_CHECKING:
-    from storage.store import ArtifactStore
+
+class FileTarget(Protocol):
+    """What a writer needs of the store it writes into (storage.store.ArtifactStore)."""
+
+    def exists(self, stage: str, key: str) -> bool: ...
+
+    def manifest(self, stage: str, key: str) -> Manifest: ...
+
+    def describe(self, path: str) -> str: ...
+
+    def put_file(self, path: str, table: pa.Table, spec: SchemaSpec) -> FileEntry: ...
+
+    def put_content_addressed(
+        self, folder: str, table: pa.Table, spec: SchemaSpec
+    ) -> FileEntry: ...
 
 
 def _split(table: pa.Table, columns: Sequence[str]) -> list[tuple[str, pa.Table]]:
@@ -53,7 +66,7 @@ class ArtifactWriter:
 
     def __init__(
         self,
-        store: ArtifactStore,
+        store: FileTarget,
         stage: str,
         spec: SchemaSpec,
         *,

@@ -22,21 +22,19 @@ from synth.truth import VisibleObject
 # under 7.5 px across (the square root of its area; 16 px of a 1024 px frame) is about the
 # smallest thing a stride-8 head can learn, and about what a person labelling the frame still
 # marks (the Chang'e labels go as small). Things seen at a grazing angle are flat, so the short
-# side may be half that. A crater is a dent, seen only by the shadow in its bowl: most are
-# shallow, degraded dents that, under a sun higher than their walls are steep, are no different
-# from the plain around them in the frame (session 4's model found 7 % of such labels). Looked
-# at crater by crater: with 15 % of the visible bowl in shadow it is a dark pool one sees, even
-# foreshortened to a streak a few px tall (session 2 left out every crater under 7.5 px tall,
-# before a crater had to hold a shadow); under 10 % it is mostly nothing. Under the lowest suns
-# the grain alone shadows part of the flat plain too (14-22 % at 6 deg on a test site), and a
-# bowl darkened only that much is the plain again: so the 15 % counts the bowl's shadow beyond
-# the plain's own share in the same frame, as a share of what the plain leaves lit. A bowl
-# without that much shadow is still seen when its walls are lit or shaded unlike the plain
-# around it: session 6's model put 71 of its 136 crater boxes scoring 0.1 or more on held-out
-# sites on such unlabelled craters (against 29 on labelled ones), and looked at crater by
-# crater, a `bowl_contrast` of 0.4 or more is a dent one sees, under 0.2 mostly nothing. So a
-# crater is labelled by either sign. Smaller or unseen objects stay in the truth tables, not in
-# the detection set.
+# side may be half that. A crater is a dent, seen only by the shadow in its bowl or by its
+# walls: most are shallow, degraded dents that, under a sun higher than their walls are steep,
+# are no different from the plain around them in the frame, and a detector trained on them
+# learns noise. Looked at crater by crater: with 15 % of the visible bowl in shadow it is a
+# dark pool one sees, even foreshortened to a streak a few px tall; under 10 % it is mostly
+# nothing. Under the lowest suns the grain alone shadows part of the flat plain too (14-22 % at
+# 6 deg on a test site), and a bowl darkened only that much is the plain again: so the 15 %
+# counts the bowl's shadow beyond the plain's own share in the same frame, as a share of what
+# the plain leaves lit. A bowl without that much shadow is still seen when its walls are lit
+# or shaded unlike the plain around it: a `bowl_contrast` of 0.4 or more is a dent one sees,
+# under 0.2 mostly nothing (on held-out sites, about half of a detector's confident crater
+# boxes fell on such craters when only the shadow rule labelled them). So a crater is labelled
+# by either sign. Smaller or unseen objects stay in the truth tables, not in the detection set.
 DETECTOR_INPUT_PX = 480
 MIN_BOX_INPUT_PX = 7.5
 MIN_VISIBLE_PX = 30

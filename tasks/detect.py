@@ -8,21 +8,17 @@ every row: a new model gives new detections, the same model finds them committed
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import pyarrow as pa
-from prefect import task
 
-from rovervision.detect import NMS_IOU, Detector, DetectorConfig
+from rovervision.detect import Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
-from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
-from tasks.caching import committed_cache_key
-from tasks.progress import report_progress
-from tasks.retry import failed_on_io
+from storage import IMAGE_PARTITIONS, ArtifactStore
+from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.stage_inputs import decode_image, pairs_of
 
 STAGE = "detect"
@@ -32,25 +28,19 @@ _CARRIED = ("pair_id", "side", "product_id", "version", "mission", "instrument",
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """The model (a path; its sha256 is what enters the key), thresholds, pairs per chunk."""
+    """The model (a path; its sha256 is what enters the key), the detector's thresholds and
+    threads, pairs per chunk. A batch run has the machine's two cores to itself; onboard
+    (rovervision.perceive) the detector runs on one."""
 
     model: str = field(default_factory=lambda: str(shipped_model(DETECTOR)))
-    score_threshold: float = 0.25
-    iou_threshold: float = NMS_IOU
-    max_detections: int = 300
-    threads: int = 2
+    detector: DetectorConfig = field(default_factory=lambda: DetectorConfig(threads=2))
     chunk_pairs: int = 16
 
     def key_params(self, model_sha256: str) -> dict:
         """What decides the detections: the model's bytes and the thresholds."""
-        params = asdict(self)
-        del params["model"], params["threads"]
-        return {**params, "model_sha256": model_sha256}
-
-    def detector_config(self) -> DetectorConfig:
-        return DetectorConfig(
-            self.score_threshold, self.iou_threshold, self.max_detections, self.threads
-        )
+        thresholds = asdict(self.detector)
+        del thresholds["threads"]
+        return {**thresholds, "chunk_pairs": self.chunk_pairs, "model_sha256": model_sha256}
 
 
 def _rows(pair: list[dict], found: list, sha256: str) -> list[dict]:
@@ -74,25 +64,27 @@ def _rows(pair: list[dict], found: list, sha256: str) -> list[dict]:
     return rows
 
 
-def detect_key(conf: DetectConfig, enhanced: ArtifactRef) -> str:
-    """The detections artifact key for this model file, thresholds and input."""
+def key(conf: DetectConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The detections artifact key for this model file, thresholds and enhanced pairs."""
     params = conf.key_params(file_sha256(Path(conf.model)))
-    return artifact_key(STAGE, STAGE_VERSION, params, [enhanced.key])
+    return artifact_key(STAGE, STAGE_VERSION, params, [inputs["enhanced"].key])
+
+
+def _result(detections: ArtifactRef, *, reused: bool) -> StageResult:
+    return StageResult({"detections": detections}, {"detections": detections.rows}, reused)
 
 
 def run(
-    conf: DetectConfig,
-    enhanced: ArtifactRef,
-    store: ArtifactStore,
-    progress: Callable[[int, int], None] | None = None,
-) -> ArtifactRef:
-    """Detect objects in the pairs of `enhanced`; returns at once if this was done before."""
+    conf: DetectConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+) -> StageResult:
+    """Detect objects in the enhanced pairs; returns at once if this was done before."""
+    enhanced = inputs["enhanced"]
     sha256 = file_sha256(Path(conf.model))
     params = conf.key_params(sha256)
-    key = artifact_key(STAGE, STAGE_VERSION, params, [enhanced.key])
-    if store.exists(STAGE, key):
-        return store.ref(STAGE, key)
-    detector = Detector(conf.model, conf.detector_config())
+    detections_key = artifact_key(STAGE, STAGE_VERSION, params, [enhanced.key])
+    if store.exists(STAGE, detections_key):
+        return _result(store.ref(STAGE, detections_key), reused=True)
+    detector = Detector(conf.model, conf.detector)
     total = store.manifest(enhanced).rows // 2
     with store.writer(
         STAGE,
@@ -115,31 +107,7 @@ def run(
         out.write(pa.Table.from_pylist(rows, schema=DETECTIONS.schema))
         if progress:
             progress(done, total)
-    return out.ref
+    return _result(out.ref, reused=False)
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """The detections artifact key (tasks.caching)."""
-    key = detect_key(
-        DetectConfig(**parameters["conf"]), ArtifactRef.from_dict(parameters["enhanced"])
-    )
-    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
-
-
-@task(
-    name="detect",
-    cache_key_fn=_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=[2, 10],
-    retry_condition_fn=failed_on_io,
-)
-def detect(conf: dict, enhanced: dict, store_uri: str) -> dict:
-    """Prefect task: the detector on the enhanced pairs; returns the detections reference."""
-    ref = run(
-        DetectConfig(**conf),
-        ArtifactRef.from_dict(enhanced),
-        open_store(store_uri),
-        report_progress(STAGE),
-    )
-    return ref.to_dict()
+stage = Stage(STAGE, DetectConfig, ("enhanced",), run, key)

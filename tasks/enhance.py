@@ -7,13 +7,11 @@ artifact, chunk by chunk of pairs, with the CLAHE parameters in every row and in
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 import pyarrow as pa
-from prefect import task
 
 from rovervision.enhance import clahe
 from schemas import (
@@ -24,11 +22,9 @@ from schemas import (
     artifact_key,
     entries_to_table,
 )
-from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
+from storage import IMAGE_PARTITIONS, ArtifactStore
 from storage.drops import read_uri
-from tasks.caching import committed_cache_key
-from tasks.progress import report_progress
-from tasks.retry import failed_on_io
+from tasks._stage import Inputs, Progress, Stage, StageResult
 
 STAGE = "enhance"
 STAGE_VERSION = 1
@@ -72,17 +68,24 @@ def _grey(data: bytes, uri: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 
+def key(conf: EnhanceConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The enhanced artifact's key: the CLAHE parameters and the pairs."""
+    return artifact_key(STAGE, STAGE_VERSION, asdict(conf), [inputs["pairs"].key])
+
+
+def _result(enhanced: ArtifactRef, *, reused: bool) -> StageResult:
+    return StageResult({"enhanced": enhanced}, {"images_enhanced": enhanced.rows}, reused)
+
+
 def run(
-    conf: EnhanceConfig,
-    pairs: ArtifactRef,
-    store: ArtifactStore,
-    progress: Callable[[int, int], None] | None = None,
-) -> ArtifactRef:
-    """Enhance the images of `pairs`; returns at once if this was done before."""
+    conf: EnhanceConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+) -> StageResult:
+    """Enhance the images of the pairs; returns at once if this was done before."""
+    pairs = inputs["pairs"]
     params = asdict(conf)
-    key = artifact_key(STAGE, STAGE_VERSION, params, [pairs.key])
-    if store.exists(STAGE, key):
-        return store.ref(STAGE, key)
+    enhanced_key = key(conf, inputs, store)
+    if store.exists(STAGE, enhanced_key):
+        return _result(store.ref(STAGE, enhanced_key), reused=True)
     pair_rows = store.read_table(pairs).to_pylist()
     sources = _sources(store) if pair_rows else {}
     entries: list[QuarantineEntry] = []
@@ -133,33 +136,9 @@ def run(
             out.write(pa.Table.from_pylist([], schema=ENHANCED.schema))
         if entries:
             store.put_file(
-                f"quarantine/{STAGE}/{key}.parquet", entries_to_table(entries), QUARANTINE
+                f"quarantine/{STAGE}/{enhanced_key}.parquet", entries_to_table(entries), QUARANTINE
             )
-    return out.ref
+    return _result(out.ref, reused=False)
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """The enhanced artifact key (tasks.caching)."""
-    conf = EnhanceConfig(**parameters["conf"])
-    pairs = ArtifactRef.from_dict(parameters["pairs"])
-    key = artifact_key(STAGE, STAGE_VERSION, asdict(conf), [pairs.key])
-    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
-
-
-@task(
-    name="enhance",
-    cache_key_fn=_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=[2, 10],
-    retry_condition_fn=failed_on_io,
-)
-def enhance(conf: dict, pairs: dict, store_uri: str) -> dict:
-    """Prefect task: CLAHE on the pairs of an ingest run; returns the enhanced artifact's reference."""
-    ref = run(
-        EnhanceConfig(**conf),
-        ArtifactRef.from_dict(pairs),
-        open_store(store_uri),
-        report_progress(STAGE),
-    )
-    return ref.to_dict()
+stage = Stage(STAGE, EnhanceConfig, ("pairs",), run, key)

@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import hashlib
 import posixpath
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import pyarrow as pa
-from prefect import task
 
 from rovervision.archive import pds4_ch3
-from rovervision.archive.pairing import make_pairs
+from rovervision.archive.pairing import DEFAULT_WINDOW_S, make_pairs
 from rovervision.archive.readers import is_image, label_paths, read_product
 from rovervision.archive.records import ProductError, ProductRecord
 from rovervision.camera import CameraModel, StereoRig, format_model
@@ -28,16 +26,13 @@ from schemas import (
     PAIRS,
     PRODUCTS,
     QUARANTINE,
-    ArtifactRef,
     QuarantineEntry,
     artifact_key,
     entries_to_table,
 )
-from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
+from storage import IMAGE_PARTITIONS, ArtifactStore
 from storage.drops import Drop, open_drop
-from tasks.caching import committed_cache_key
-from tasks.progress import report_progress
-from tasks.retry import failed_on_io
+from tasks._stage import Inputs, Progress, Stage, StageResult
 
 STAGE = "ingest"
 STAGE_VERSION = 3  # 2: pairs carry their camera models; 3: CPU-independent rig and model ids
@@ -48,34 +43,7 @@ CHUNK_PRODUCTS = 64
 class IngestConfig:
     """Ingest parameters (part of the artifact key)."""
 
-    pair_window_s: float = 120.0
-
-
-@dataclass
-class IngestResult:
-    """What one ingest run produced, as references and counts (JSON-serializable)."""
-
-    products: ArtifactRef
-    pairs: ArtifactRef
-    counts: dict[str, int] = field(default_factory=dict)
-    reused: bool = False
-
-    def to_dict(self) -> dict:
-        return {
-            "products": self.products.to_dict(),
-            "pairs": self.pairs.to_dict(),
-            "counts": self.counts,
-            "reused": self.reused,
-        }
-
-    @classmethod
-    def from_dict(cls, data: dict) -> IngestResult:
-        return cls(
-            ArtifactRef.from_dict(data["products"]),
-            ArtifactRef.from_dict(data["pairs"]),
-            data["counts"],
-            data["reused"],
-        )
+    pair_window_s: float = DEFAULT_WINDOW_S
 
 
 class _RecordingFiles:
@@ -101,9 +69,13 @@ def _params(conf: IngestConfig, drop: Drop) -> dict:
     return {**asdict(conf), "drop": drop.digest}
 
 
-def ingest_key(conf: IngestConfig, drop: Drop) -> str:
-    """The products artifact key of ingesting `drop` with `conf` (also the task's cache key)."""
+def _products_key(conf: IngestConfig, drop: Drop) -> str:
     return artifact_key("products", STAGE_VERSION, _params(conf, drop), [])
+
+
+def key(conf: IngestConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The products artifact key of ingesting the drop (its listing's digest) with `conf`."""
+    return _products_key(conf, open_drop(inputs["drop"]))
 
 
 def _stem(path: str) -> str:
@@ -209,19 +181,16 @@ def _quarantine(
 
 
 def run(
-    conf: IngestConfig,
-    drop_uri: str,
-    store: ArtifactStore,
-    progress: Callable[[int, int], None] | None = None,
-) -> IngestResult:
-    """Ingest the drop at `drop_uri` into `store`; returns at once if this drop is done."""
-    drop = open_drop(drop_uri)
+    conf: IngestConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+) -> StageResult:
+    """Ingest the drop (`inputs["drop"]`, a URI) into `store`; returns at once if it is done."""
+    drop = open_drop(inputs["drop"])
     params = _params(conf, drop)
-    key = ingest_key(conf, drop)
-    pairs_key = artifact_key("pairs", STAGE_VERSION, params, [key])
-    quarantine_path = f"quarantine/{STAGE}/{key}.parquet"
-    if store.exists("products", key) and store.exists("pairs", pairs_key):
-        return _summary(store, key, pairs_key, quarantine_path, reused=True)
+    products_key = _products_key(conf, drop)
+    pairs_key = artifact_key("pairs", STAGE_VERSION, params, [products_key])
+    quarantine_path = f"quarantine/{STAGE}/{products_key}.parquet"
+    if store.exists("products", products_key) and store.exists("pairs", pairs_key):
+        return _summary(store, products_key, pairs_key, quarantine_path, reused=True)
 
     models, problems = pds4_ch3.read_rig(drop, list(drop.listing))
     rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
@@ -301,7 +270,7 @@ def run(
         PAIRS,
         stage_version=STAGE_VERSION,
         params=params,
-        inputs=[key],
+        inputs=[products_key],
         partition_by=IMAGE_PARTITIONS,
     ) as out:
         if not out.committed:
@@ -318,7 +287,7 @@ def run(
                 out.write(_table(rows[start : start + CHUNK_PRODUCTS], PRODUCTS))
             if not rows:
                 out.write(_table([], PRODUCTS))
-    return _summary(store, key, pairs_key, quarantine_path, reused=False)
+    return _summary(store, products_key, pairs_key, quarantine_path, reused=False)
 
 
 def _side_model(record: ProductRecord, side: str, drop_rig: dict) -> CameraModel | None:
@@ -367,9 +336,9 @@ def _write_quarantine(store: ArtifactStore, path: str, entries: list[QuarantineE
 
 
 def _summary(
-    store: ArtifactStore, key: str, pairs_key: str, quarantine_path: str, *, reused: bool
-) -> IngestResult:
-    products = store.ref("products", key)
+    store: ArtifactStore, products_key: str, pairs_key: str, quarantine_path: str, *, reused: bool
+) -> StageResult:
+    products = store.ref("products", products_key)
     pairs = store.ref("pairs", pairs_key)
     counts: dict[str, int] = {}
     table = store.read_table(products, columns=["status"]).column("status").to_pylist()
@@ -379,25 +348,7 @@ def _summary(
     if store.file_exists(quarantine_path):
         for code in store.read_file(quarantine_path, QUARANTINE.name).column("code").to_pylist():
             counts[f"quarantined_{code}"] = counts.get(f"quarantined_{code}", 0) + 1
-    return IngestResult(products, pairs, counts, reused)
+    return StageResult({"products": products, "pairs": pairs}, counts, reused)
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """The products artifact key (tasks.caching)."""
-    key = ingest_key(IngestConfig(**parameters["conf"]), open_drop(parameters["drop_uri"]))
-    return committed_cache_key(context, "products", key, parameters["store_uri"])
-
-
-@task(
-    name="ingest",
-    cache_key_fn=_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=[2, 10],
-    retry_condition_fn=failed_on_io,
-)
-def ingest(conf: dict, drop_uri: str, store_uri: str) -> dict:
-    """Prefect task: ingest a drop into the store; returns the IngestResult as a dict."""
-    return run(
-        IngestConfig(**conf), drop_uri, open_store(store_uri), progress=report_progress("ingest")
-    ).to_dict()
+stage = Stage(STAGE, IngestConfig, ("drop",), run, key, artifact="products")

@@ -9,22 +9,17 @@ only; the folder enters the key through a digest of its options file, not its pa
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from prefect import task
 
 from rovervision.training_set import LabelConfig, label_pair, split_of, true_points
 from schemas import TRAINING_SET, ArtifactRef, artifact_key
-from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
-from tasks.caching import committed_cache_key
-from tasks.match import PARTITIONS, pair_rigs
-from tasks.progress import report_progress
-from tasks.retry import failed_on_io
-from tasks.stage_inputs import decode_image, pairs_of
+from storage import IMAGE_PARTITIONS, ArtifactStore
+from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.stage_inputs import decode_image, pair_rigs, pairs_of, rig_ids
 
 STAGE = "training_set"
 STAGE_VERSION = 1
@@ -32,22 +27,16 @@ STAGE_VERSION = 1
 
 @dataclass(frozen=True)
 class TrainingSetConfig:
-    """rovervision.training_set.LabelConfig's fields (all in the key), pairs per chunk."""
+    """The core's labelling parameters and pairs per chunk (all in the key)."""
 
-    grid: int = 16
-    per_cell: int = 24
-    max_epipolar_px: float = 1.0
-    min_range_m: float = 0.5
-    max_range_m: float = 20.0
+    label: LabelConfig = field(default_factory=LabelConfig)
     chunk_pairs: int = 8
 
-    def core(self) -> LabelConfig:
-        params = asdict(self)
-        del params["chunk_pairs"]
-        return LabelConfig(**params)
+    def key_params(self, truth: str | None) -> dict:
+        return {**asdict(self.label), "chunk_pairs": self.chunk_pairs, "truth": truth_digest(truth)}
 
 
-def truth_digest(truth: Path | None) -> str | None:
+def truth_digest(truth: str | Path | None) -> str | None:
     """What identifies a synthetic drop's truth: the sha256 of its options file."""
     if truth is None:
         return None
@@ -57,11 +46,10 @@ def truth_digest(truth: Path | None) -> str | None:
     return hashlib.sha256(options.read_bytes()).hexdigest()
 
 
-def training_set_key(
-    conf: TrainingSetConfig, pairs: ArtifactRef, enhanced: ArtifactRef, truth: Path | None
-) -> str:
-    params = {**asdict(conf), "truth": truth_digest(truth)}
-    return artifact_key(STAGE, STAGE_VERSION, params, [pairs.key, enhanced.key])
+def key(conf: TrainingSetConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The training set's key: the labelling config, the truth's digest and the inputs."""
+    input_keys = [inputs["pairs"].key, inputs["enhanced"].key]
+    return artifact_key(STAGE, STAGE_VERSION, conf.key_params(inputs.get("truth")), input_keys)
 
 
 def _truth_range(truth: Path | None, product_id: str) -> np.ndarray | None:
@@ -85,7 +73,7 @@ def _rows(pair: list[dict], rig, rig_id: str, conf: LabelConfig, truth: Path | N
     else:
         true_xyz, spread = np.full((n, 3), np.nan), np.full(n, np.nan)
     pair_id = pair[0]["pair_id"]
-    where = {name: pair[0][name] for name in PARTITIONS}
+    where = {name: pair[0][name] for name in IMAGE_PARTITIONS}
     split = split_of(pair_id)
     columns = {
         "x_left": labelled.px_left[:, 0],
@@ -112,24 +100,26 @@ def _rows(pair: list[dict], rig, rig_id: str, conf: LabelConfig, truth: Path | N
     return rows
 
 
+def _result(training_set: ArtifactRef, *, reused: bool) -> StageResult:
+    return StageResult({"training_set": training_set}, {"keypoints": training_set.rows}, reused)
+
+
 def run(
     conf: TrainingSetConfig,
-    pairs: ArtifactRef,
-    enhanced: ArtifactRef,
+    inputs: Inputs,
     store: ArtifactStore,
-    truth: Path | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> ArtifactRef:
-    """The training set of the pairs of `enhanced`; returns at once if built before."""
-    params = {**asdict(conf), "truth": truth_digest(truth)}
-    key = artifact_key(STAGE, STAGE_VERSION, params, [pairs.key, enhanced.key])
-    if store.exists(STAGE, key):
-        return store.ref(STAGE, key)
+    progress: Progress | None = None,
+) -> StageResult:
+    """The training set of the enhanced pairs (`inputs["truth"]`: a synthetic drop's truth
+    folder, or None); returns at once if built before."""
+    pairs, enhanced = inputs["pairs"], inputs["enhanced"]
+    truth = Path(inputs["truth"]) if inputs.get("truth") else None
+    params = conf.key_params(inputs.get("truth"))
+    training_set_key = artifact_key(STAGE, STAGE_VERSION, params, [pairs.key, enhanced.key])
+    if store.exists(STAGE, training_set_key):
+        return _result(store.ref(STAGE, training_set_key), reused=True)
     rigs = pair_rigs(store, pairs)
-    rig_ids = {
-        r["pair_id"]: r["rig_id"]
-        for r in store.read_table(pairs, columns=["pair_id", "rig_id"]).to_pylist()
-    }
+    pair_rig_ids = rig_ids(store, pairs)
     total = store.manifest(enhanced).rows // 2
     with store.writer(
         STAGE,
@@ -143,44 +133,14 @@ def run(
         for done, pair in enumerate(pairs_of(store, enhanced), 1):
             rig = rigs.get(pair[0]["pair_id"])
             if len(pair) == 2 and rig is not None:
-                rows += _rows(pair, rig, rig_ids[pair[0]["pair_id"]], conf.core(), truth)
+                rows += _rows(pair, rig, pair_rig_ids[pair[0]["pair_id"]], conf.label, truth)
             if done % conf.chunk_pairs == 0:
                 out.write(pa.Table.from_pylist(rows, schema=TRAINING_SET.schema))
                 rows = []
                 if progress:
                     progress(done, total)
         out.write(pa.Table.from_pylist(rows, schema=TRAINING_SET.schema))
-    return out.ref
+    return _result(out.ref, reused=False)
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """The training set artifact key (tasks.caching)."""
-    truth = Path(parameters["truth"]) if parameters["truth"] else None
-    key = training_set_key(
-        TrainingSetConfig(**parameters["conf"]),
-        ArtifactRef.from_dict(parameters["pairs"]),
-        ArtifactRef.from_dict(parameters["enhanced"]),
-        truth,
-    )
-    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
-
-
-@task(
-    name="training-set",
-    cache_key_fn=_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=[2, 10],
-    retry_condition_fn=failed_on_io,
-)
-def build(conf: dict, pairs: dict, enhanced: dict, store_uri: str, truth: str | None) -> dict:
-    """Prefect task: label the pairs' keypoints; returns the training set's reference."""
-    ref = run(
-        TrainingSetConfig(**conf),
-        ArtifactRef.from_dict(pairs),
-        ArtifactRef.from_dict(enhanced),
-        open_store(store_uri),
-        Path(truth) if truth else None,
-        report_progress(STAGE),
-    )
-    return ref.to_dict()
+stage = Stage(STAGE, TrainingSetConfig, ("pairs", "enhanced", "truth"), run, key)

@@ -9,27 +9,24 @@ the key, so promoting a new network gives a new objects table.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import pyarrow as pa
-from prefect import task
 
 from rovervision.distance_net import DistanceNetwork
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.match import MatchedObject
 from schemas import OBJECTS, ArtifactRef, artifact_key
-from storage import IMAGE_PARTITIONS, ArtifactStore, open_store
-from tasks.caching import committed_cache_key
-from tasks.match import PARTITIONS, detections_by_image, pair_rigs
+from storage import IMAGE_PARTITIONS, ArtifactStore
+from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.networks import network_for_rig
-from tasks.progress import report_progress
-from tasks.retry import failed_on_io
+from tasks.stage_inputs import detections_by_image, pair_rigs, rig_ids
 
 STAGE = "triangulate"
 STAGE_VERSION = 1
 METHODS = ("auto", "cahv", "ann")
+INPUTS = ("pairs", "detections", "matches")
 
 
 @dataclass(frozen=True)
@@ -79,34 +76,33 @@ def _matched(rows: list[dict]) -> list[MatchedObject]:
     ]
 
 
-def _rig_ids(store: ArtifactStore, pairs: ArtifactRef) -> dict[str, str | None]:
-    columns = ["pair_id", "rig_id"]
-    return {r["pair_id"]: r["rig_id"] for r in store.read_table(pairs, columns=columns).to_pylist()}
+def key(conf: TriangulateConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The objects artifact key: the method, the networks it chose and the inputs."""
+    networks = networks_by_rig(conf, store, set(rig_ids(store, inputs["pairs"]).values()))
+    input_keys = [inputs[name].key for name in INPUTS]
+    return artifact_key(STAGE, STAGE_VERSION, _params(conf, networks), input_keys)
 
 
-def triangulate_key(
-    conf: TriangulateConfig, inputs: list[ArtifactRef], store: ArtifactStore
-) -> str:
-    networks = networks_by_rig(conf, store, set(_rig_ids(store, inputs[0]).values()))
-    return artifact_key(STAGE, STAGE_VERSION, _params(conf, networks), [r.key for r in inputs])
+def _result(objects: ArtifactRef, *, reused: bool) -> StageResult:
+    return StageResult({"objects": objects}, {"objects": objects.rows}, reused)
 
 
 def run(
     conf: TriangulateConfig,
-    pairs: ArtifactRef,
-    detections: ArtifactRef,
-    matches: ArtifactRef,
+    inputs: Inputs,
     store: ArtifactStore,
-    progress: Callable[[int, int], None] | None = None,
-) -> ArtifactRef:
+    progress: Progress | None = None,
+) -> StageResult:
     """The objects table of the matched objects; returns at once if this was done before."""
-    inputs = [pairs, detections, matches]
-    rig_ids = _rig_ids(store, pairs)
-    networks = networks_by_rig(conf, store, set(rig_ids.values()))
+    pairs, detections, matches = (inputs[name] for name in INPUTS)
+    pair_rig_ids = rig_ids(store, pairs)
+    networks = networks_by_rig(conf, store, set(pair_rig_ids.values()))
     params = _params(conf, networks)
-    key = artifact_key(STAGE, STAGE_VERSION, params, [r.key for r in inputs])
-    if store.exists(STAGE, key):
-        return store.ref(STAGE, key)
+    objects_key = artifact_key(
+        STAGE, STAGE_VERSION, params, [r.key for r in (pairs, detections, matches)]
+    )
+    if store.exists(STAGE, objects_key):
+        return _result(store.ref(STAGE, objects_key), reused=True)
     rigs = pair_rigs(store, pairs)
     detected = store.read_table(detections).to_pylist()
     boxes = detections_by_image(detected)
@@ -119,7 +115,7 @@ def run(
         OBJECTS,
         stage_version=STAGE_VERSION,
         params=params,
-        inputs=inputs,
+        inputs=[pairs, detections, matches],
         partition_by=IMAGE_PARTITIONS,
     ) as out:
         ordered = sorted(by_pair)
@@ -128,8 +124,8 @@ def run(
             for pair_id in ordered[start : start + conf.chunk_pairs]:
                 rig, matched = rigs[pair_id], by_pair[pair_id]
                 left, right = boxes[(pair_id, "left")], boxes[(pair_id, "right")]
-                where = {name: matched[0][name] for name in PARTITIONS}
-                method = networks.get(rig_ids.get(pair_id)) or CahvLeastSquares(rig)
+                where = {name: matched[0][name] for name in IMAGE_PARTITIONS}
+                method = networks.get(pair_rig_ids.get(pair_id)) or CahvLeastSquares(rig)
                 found = object_distances(_matched(matched), left, right, rig, method)
                 for index, o in enumerate(found):
                     rows.append(
@@ -164,7 +160,7 @@ def run(
                             "model_sha256": o.model_sha256,
                             "beyond_training": o.beyond_training,
                             "detector_sha256": detector.get(pair_id),
-                            "rig_id": rig_ids.get(pair_id),
+                            "rig_id": pair_rig_ids.get(pair_id),
                             **where,
                         }
                     )
@@ -173,33 +169,7 @@ def run(
                 progress(min(start + conf.chunk_pairs, len(ordered)), len(ordered))
         if not ordered:
             out.write(pa.Table.from_pylist([], schema=OBJECTS.schema))
-    return out.ref
+    return _result(out.ref, reused=False)
 
 
-def _cache_key(context, parameters: dict) -> str:
-    """The objects artifact key (tasks.caching)."""
-    inputs = [ArtifactRef.from_dict(parameters[k]) for k in ("pairs", "detections", "matches")]
-    store = open_store(parameters["store_uri"])
-    key = triangulate_key(TriangulateConfig(**parameters["conf"]), inputs, store)
-    return committed_cache_key(context, STAGE, key, parameters["store_uri"])
-
-
-@task(
-    name="triangulate",
-    cache_key_fn=_cache_key,
-    persist_result=True,
-    retries=2,
-    retry_delay_seconds=[2, 10],
-    retry_condition_fn=failed_on_io,
-)
-def triangulate(conf: dict, pairs: dict, detections: dict, matches: dict, store_uri: str) -> dict:
-    """Prefect task: the objects table; returns its reference."""
-    ref = run(
-        TriangulateConfig(**conf),
-        ArtifactRef.from_dict(pairs),
-        ArtifactRef.from_dict(detections),
-        ArtifactRef.from_dict(matches),
-        open_store(store_uri),
-        report_progress(STAGE),
-    )
-    return ref.to_dict()
+stage = Stage(STAGE, TriangulateConfig, INPUTS, run, key)

@@ -24,13 +24,18 @@ def drop(tmp_path_factory):
 
 @pytest.fixture()
 def enhanced(drop, store):
-    result = ingest.run(ingest.IngestConfig(), str(drop), store)
-    return enhance.run(enhance.EnhanceConfig(chunk_pairs=2), result.pairs, store)
+    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    result = enhance.run(enhance.EnhanceConfig(chunk_pairs=2), {"pairs": pairs}, store)
+    return result.outputs["enhanced"]
 
 
 def test_detections_are_the_detectors_on_each_pair(store, enhanced):
-    conf = detect.DetectConfig(score_threshold=0.05, chunk_pairs=2, threads=1)
-    ref = detect.run(conf, enhanced, store)
+    conf = detect.DetectConfig(
+        detector=DetectorConfig(score_threshold=0.05, threads=1), chunk_pairs=2
+    )
+    result = detect.run(conf, {"enhanced": enhanced}, store)
+    ref = result.outputs["detections"]
+    assert result.counts == {"detections": ref.rows} and not result.reused
     rows = store.read_table(ref).to_pylist()
     assert ref.stage == "detect" and ref.rows == len(rows) > 0
     sha = file_sha256(conf.model)
@@ -55,17 +60,22 @@ def test_detections_are_the_detectors_on_each_pair(store, enhanced):
         assert {r["side"] for r in stored} <= {image["side"]}
     manifest = store.manifest(ref)
     assert sha in manifest.params and manifest.inputs == (enhanced.key,)
-    assert detect.run(conf, enhanced, store) == ref  # done before: nothing recomputed
+    again = detect.run(conf, {"enhanced": enhanced}, store)  # done before: nothing recomputed
+    assert again.outputs["detections"] == ref and again.reused
 
 
 def test_the_key_follows_the_model_and_thresholds_not_the_threads(store, enhanced, tmp_path):
-    conf = detect.DetectConfig(score_threshold=0.3)
-    key = detect.detect_key(conf, enhanced)
-    assert detect.detect_key(replace(conf, threads=1), enhanced) == key
-    assert detect.detect_key(replace(conf, score_threshold=0.4), enhanced) != key
+    conf = detect.DetectConfig(detector=DetectorConfig(score_threshold=0.3))
+    inputs = {"enhanced": enhanced}
+
+    def key(changed):
+        return detect.key(changed, inputs, store)
+
+    assert key(replace(conf, detector=DetectorConfig(score_threshold=0.3, threads=1))) == key(conf)
+    assert key(replace(conf, detector=DetectorConfig(score_threshold=0.4))) != key(conf)
     copy = tmp_path / "same-model.onnx"
     copy.write_bytes(Path(conf.model).read_bytes())
-    assert detect.detect_key(replace(conf, model=str(copy)), enhanced) == key  # bytes, not path
+    assert key(replace(conf, model=str(copy))) == key(conf)  # the bytes, not the path
     other = tmp_path / "other.onnx"
     other.write_bytes(Path(conf.model).read_bytes() + b"\0")
-    assert detect.detect_key(replace(conf, model=str(other)), enhanced) != key
+    assert key(replace(conf, model=str(other))) != key(conf)

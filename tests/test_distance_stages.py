@@ -17,15 +17,28 @@ from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, match, triangulate
 
 
+def _match(conf, store, pairs, enhanced, detections):
+    """The match stage's (matches, rejections)."""
+    inputs = {"pairs": pairs, "enhanced": enhanced, "detections": detections}
+    made = match.run(conf, inputs, store).outputs
+    return made["matches"], made["match_rejections"]
+
+
+def _objects(conf, store, pairs, detections, matches):
+    inputs = {"pairs": pairs, "detections": detections, "matches": matches}
+    return triangulate.run(conf, inputs, store).outputs["objects"]
+
+
 @pytest.fixture(scope="module")
 def staged(tmp_path_factory):
     root = tmp_path_factory.mktemp("distance-stages")
     generate(root / "drop", SynthOptions(sites=1, frames=2, seed=4))
     store = open_store(str(root / "store"))
-    ingested = ingest.run(ingest.IngestConfig(), str(root / "drop"), store)
-    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
+    ingested = ingest.run(ingest.IngestConfig(), {"drop": str(root / "drop")}, store).outputs
+    inputs = {"pairs": ingested["pairs"]}
+    enhanced = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
     truth = pq.read_table(root / "drop" / "truth" / "objects.parquet").to_pylist()
-    pairs = store.read_table(ingested.pairs).to_pylist()
+    pairs = store.read_table(ingested["pairs"]).to_pylist()
     rows, truth_of = [], {}
     for pair in pairs:
         seen = [
@@ -66,15 +79,15 @@ def staged(tmp_path_factory):
         partition_by=IMAGE_PARTITIONS,
     ) as out:
         out.write(pa.Table.from_pylist(rows, schema=DETECTIONS.schema))
-    return store, ingested.pairs, enhanced, out.ref, truth_of
+    return store, ingested["pairs"], enhanced, out.ref, truth_of
 
 
 def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
     store, pairs, enhanced, detections, truth_of = staged
     conf = match.MatchStageConfig(chunk_pairs=1)
-    matches, rejections = match.run(conf, pairs, enhanced, detections, store)
+    matches, rejections = _match(conf, store, pairs, enhanced, detections)
     cahv = triangulate.TriangulateConfig(method="cahv")
-    objects_ref = triangulate.run(cahv, pairs, detections, matches, store)
+    objects_ref = _objects(cahv, store, pairs, detections, matches)
     objects = store.read_table(objects_ref).to_pylist()
     refused = store.read_table(rejections).to_pylist()
     assert {r["reason"] for r in refused} <= set(REASONS)
@@ -95,19 +108,17 @@ def test_objects_have_truthful_distances_and_every_drop_is_counted(staged):
         if 1.0 <= true <= 10.0:
             errors.append(abs(o["range_m"] - true) / true)
     assert len(errors) >= 10 and np.median(errors) < 0.02
-    again = match.run(conf, pairs, enhanced, detections, store)
+    again = _match(conf, store, pairs, enhanced, detections)
     assert again == (matches, rejections)  # done before: nothing recomputed
-    assert triangulate.run(cahv, pairs, detections, matches, store) == objects_ref
+    assert _objects(cahv, store, pairs, detections, matches) == objects_ref
 
 
 def test_auto_uses_the_network_serving_the_rig(staged):
     store, pairs, enhanced, detections, _ = staged
-    matches, _ = match.run(
-        match.MatchStageConfig(chunk_pairs=1), pairs, enhanced, detections, store
-    )
+    matches, _ = _match(match.MatchStageConfig(chunk_pairs=1), store, pairs, enhanced, detections)
     cahv = triangulate.TriangulateConfig(method="cahv")
-    by_cahv = store.read_table(triangulate.run(cahv, pairs, detections, matches, store)).to_pylist()
-    auto = triangulate.run(triangulate.TriangulateConfig(), pairs, detections, matches, store)
+    by_cahv = store.read_table(_objects(cahv, store, pairs, detections, matches)).to_pylist()
+    auto = _objects(triangulate.TriangulateConfig(), store, pairs, detections, matches)
     by_network = store.read_table(auto).to_pylist()
     physics = DistanceNetwork(shipped_model("distance-physics.onnx"))
     assert {o["method"] for o in by_network} == {"ann"}  # the shipped network for this rig
@@ -117,7 +128,7 @@ def test_auto_uses_the_network_serving_the_rig(staged):
     for a, b in zip(by_cahv, by_network, strict=True):
         assert b["range_m"] == pytest.approx(a["range_m"], abs=1e-3)
     ann = triangulate.TriangulateConfig(method="ann")
-    explicit = triangulate.run(ann, pairs, detections, matches, store)
+    explicit = _objects(ann, store, pairs, detections, matches)
     assert explicit.key != auto.key  # the method is part of the key, the network too
 
 
@@ -130,7 +141,7 @@ def test_pairs_without_camera_models_are_counted_not_matched(staged):
         "pairs", PAIRS, stage_version=1, params={"models": "removed"}, partition_by=IMAGE_PARTITIONS
     ) as out:
         out.write(pa.Table.from_pylist(rows, schema=PAIRS.schema))
-    matches, rejections = match.run(match.MatchStageConfig(), out.ref, enhanced, detections, store)
+    matches, rejections = _match(match.MatchStageConfig(), store, out.ref, enhanced, detections)
     assert matches.rows == 0
     refused = store.read_table(rejections).to_pylist()
     assert {r["reason"] for r in refused} == {"no_camera_model"}

@@ -36,31 +36,36 @@ def ingested(tmp_path_factory):
     root = tmp_path_factory.mktemp("enhance")
     generate(root / "drop", SynthOptions(sites=1, frames=3, seed=6, size=(128, 128)))
     store = open_store(str(root / "store"))
-    result = ingest.run(ingest.IngestConfig(), str(root / "drop"), store)
-    return store, result
+    result = ingest.run(ingest.IngestConfig(), {"drop": str(root / "drop")}, store)
+    return store, result.outputs
 
 
 def test_enhance_stage_writes_both_images_of_every_pair(ingested):
-    store, result = ingested
+    store, ingest_out = ingested
+    pairs = ingest_out["pairs"]
     conf = enhance.EnhanceConfig(chunk_pairs=1)
-    ref = enhance.run(conf, result.pairs, store)
+    result = enhance.run(conf, {"pairs": pairs}, store)
+    ref = result.outputs["enhanced"]
+    assert result.counts == {"images_enhanced": ref.rows} and not result.reused
     rows = store.read_table(ref).to_pylist()
-    assert ref.rows == 2 * result.pairs.rows == len(rows)
+    assert ref.rows == 2 * pairs.rows == len(rows)
     assert {r["side"] for r in rows} == {"left", "right"}
-    products = {r["product_id"]: r for r in store.read_table(result.products).to_pylist()}
+    products = {r["product_id"]: r for r in store.read_table(ingest_out["products"]).to_pylist()}
     for row in rows[:2]:
         original = cv2.imread(products[row["product_id"]]["source_uri"], cv2.IMREAD_UNCHANGED)
         stored = cv2.imdecode(np.frombuffer(row["png"], np.uint8), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(stored, clahe(original, 2.0, (8, 8)))
         assert (row["clip_limit"], row["tiles_x"], row["tiles_y"]) == (2.0, 8, 8)
     manifest = store.manifest(ref)
-    assert '"clip_limit":2.0' in manifest.params and manifest.inputs == (result.pairs.key,)
+    assert '"clip_limit":2.0' in manifest.params and manifest.inputs == (pairs.key,)
     assert len(manifest.files) >= 2  # written chunk by chunk
-    assert enhance.run(conf, result.pairs, store) == ref  # done before: nothing recomputed
+    again = enhance.run(conf, {"pairs": pairs}, store)  # done before: nothing recomputed
+    assert again.outputs["enhanced"] == ref and again.reused
 
 
 def test_other_parameters_are_another_artifact(ingested):
-    store, result = ingested
-    a = enhance.run(enhance.EnhanceConfig(), result.pairs, store)
-    b = enhance.run(enhance.EnhanceConfig(clip_limit=3.0), result.pairs, store)
+    store, ingest_out = ingested
+    inputs = {"pairs": ingest_out["pairs"]}
+    a = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
+    b = enhance.run(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs["enhanced"]
     assert a.key != b.key

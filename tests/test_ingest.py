@@ -18,9 +18,17 @@ from rovervision.archive.records import ProductError
 from rovervision.camera import parse_model, read_model
 from storage import open_store, read_quarantine
 from synth.generate import SynthOptions, generate
-from tasks.ingest import IngestConfig, run
+from tasks.ingest import IngestConfig
+from tasks.ingest import run as run_ingest
 
 CONF = IngestConfig()
+
+
+def run(conf, drop_uri, store):
+    """The ingest stage on one drop."""
+    return run_ingest(conf, {"drop": drop_uri}, store)
+
+
 SHARED_CALIBRATION = (
     Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ch3_navcam_pradan_calibration"
 )
@@ -55,7 +63,7 @@ def ingest(drop: Path, store_path: Path):
 
 
 def product_ids(store, result) -> list[str]:
-    return sorted(store.read_table(result.products).column("product_id").to_pylist())
+    return sorted(store.read_table(result.outputs["products"]).column("product_id").to_pylist())
 
 
 def codes(store) -> list[str]:
@@ -64,8 +72,8 @@ def codes(store) -> list[str]:
 
 def test_a_good_drop(drop, tmp_path):
     result, store = ingest(drop, tmp_path / "store")
-    assert result.counts["products_new"] == 6 and result.pairs.rows == 3
-    table = store.read_table(result.products)
+    assert result.counts["products_new"] == 6 and result.outputs["pairs"].rows == 3
+    table = store.read_table(result.outputs["products"])
     row = table.to_pylist()[0]
     assert (
         row["mission"] == "ch3"
@@ -77,12 +85,12 @@ def test_a_good_drop(drop, tmp_path):
     image = Path(row["source_uri"]).read_bytes()
     assert row["sha256_image"] == hashlib.sha256(image).hexdigest()
     assert row["gain"] == 2.0 and row["integration_ms"] > 0 and row["roll_deg"] is not None
-    pairs = store.read_table(result.pairs).to_pylist()
+    pairs = store.read_table(result.outputs["pairs"]).to_pylist()
     assert all(30.0 <= p["delay_s"] <= 43.0 for p in pairs)
     assert all(p["left_product_id"].replace("_ncl_", "") != "" for p in pairs)
     assert codes(store) == []
     # partitioned by mission, instrument, acquisition date
-    files = store.manifest(result.products).files
+    files = store.manifest(result.outputs["products"]).files
     assert all(
         re.search(r"mission=ch3/instrument=navcam/acquisition_date=\d{4}-\d\d-\d\d/", f.path)
         for f in files
@@ -94,7 +102,9 @@ def test_rerun_writes_nothing_new(drop, tmp_path):
     before = sorted(p for p in (tmp_path / "store").rglob("*") if p.is_file())
     again, _ = ingest(drop, tmp_path / "store")
     after = sorted(p for p in (tmp_path / "store").rglob("*") if p.is_file())
-    assert again.reused and again.products == first.products and before == after
+    assert (
+        again.reused and again.outputs["products"] == first.outputs["products"] and before == after
+    )
 
 
 def test_the_nav_folder_itself_is_a_drop(drop, tmp_path):
@@ -233,7 +243,7 @@ def test_right_image_without_its_left(drop, tmp_path):
     left.unlink()
     left.with_suffix(".png").unlink()
     result, store = ingest(drop, tmp_path / "store")
-    assert result.counts["products_new"] == 5 and result.pairs.rows == 2
+    assert result.counts["products_new"] == 5 and result.outputs["pairs"].rows == 2
     rows = read_quarantine(store).to_pylist()
     assert [r["code"] for r in rows] == ["orphan"] and rows[0]["stage"] == "pair"
     assert "no left image" in rows[0]["message"]
@@ -261,14 +271,14 @@ def test_redelivered_product_is_a_new_version(drop, tmp_path):
     png.write_bytes(data)
     declare_file(label, data)
     second = run(CONF, str(second_drop), store)
-    rows = store.read_table(second.products).to_pylist()
+    rows = store.read_table(second.outputs["products"]).to_pylist()
     assert [(r["product_id"], r["version"], r["status"]) for r in rows] == [
         (png.stem, 2, "redelivered")
     ]
-    old = store.read_table(first.products)
+    old = store.read_table(first.outputs["products"])
     assert png.stem in old.column("product_id").to_pylist()  # the old version is kept
     assert np.count_nonzero(pc.equal(old.column("version"), 1)) == 6
-    assert second.pairs.rows == 1  # re-paired with its partner
+    assert second.outputs["pairs"].rows == 1  # re-paired with its partner
 
 
 def test_later_drop_adds_only_its_new_products(drop, tmp_path):
@@ -281,12 +291,15 @@ def test_later_drop_adds_only_its_new_products(drop, tmp_path):
     first = run(CONF, str(partial), store)
     second = run(CONF, str(drop), store)
     assert first.counts["products_new"] == 4 and second.counts["products_new"] == 2
-    assert first.pairs.rows + second.pairs.rows == 3
+    assert first.outputs["pairs"].rows + second.outputs["pairs"].rows == 3
     rig = [
         read_model(drop / "nav" / "calibration" / f"ch3_nav_{side}_cahv.txt", units="mm")
         for side in ("left", "right")
     ]
-    for ref in (first.pairs, second.pairs):  # models carried, also for an earlier drop's product
+    for ref in (
+        first.outputs["pairs"],
+        second.outputs["pairs"],
+    ):  # models carried, also for an earlier drop's product
         for row in store.read_table(ref).to_pylist():
             for side, model in zip(("left", "right"), rig, strict=True):
                 carried = parse_model(row[f"{side}_model"], units="m")
@@ -334,11 +347,11 @@ def test_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
     store = open_store(s3_server.uri(), **s3_server.options)
     result = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
-    assert result.counts["products_new"] == 6 and result.pairs.rows == 3
-    row = store.read_table(result.products).to_pylist()[0]
+    assert result.counts["products_new"] == 6 and result.outputs["pairs"].rows == 3
+    row = store.read_table(result.outputs["products"]).to_pylist()[0]
     assert row["source_uri"].startswith(f"s3://{s3_server.bucket}/{prefix}/nav/data/calibrated/")
     again = run(CONF, f"s3://{s3_server.bucket}/{prefix}", store)
-    assert again.reused and again.products == result.products
+    assert again.reused and again.outputs["products"] == result.outputs["products"]
 
 
 def test_other_missions_labels_in_one_drop(drop, tmp_path):
@@ -360,7 +373,7 @@ def test_other_missions_labels_in_one_drop(drop, tmp_path):
         image = np.random.default_rng(0).integers(0, 255, (968, 1288, 3), dtype=np.uint8)
         (m2020 / f"{stem}.png").write_bytes(cv2.imencode(".png", image)[1].tobytes())
     result, store = ingest(drop, tmp_path / "store")
-    rows = store.read_table(result.products).to_pylist()
+    rows = store.read_table(result.outputs["products"]).to_pylist()
     missions = sorted(r["mission"] for r in rows)
     assert missions.count("ch3") == 6 and "mer" in missions and "m2020" in missions
     mer = next(r for r in rows if r["mission"] == "mer")

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rovervision.distance_net import DistanceNetwork
+from rovervision.onnx_session import file_sha256
 from storage import open_store
 from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, training_set
@@ -29,11 +30,14 @@ def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("ann")
     generate(root / "drop", SynthOptions(sites=1, frames=4, seed=13))
     store = open_store(str(root / "store"))
-    ingested = ingest.run(ingest.IngestConfig(), str(root / "drop"), store)
-    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
-    ref = training_set.run(
-        training_set.TrainingSetConfig(), ingested.pairs, enhanced, store, root / "drop" / "truth"
-    )
+    made = {"drop": str(root / "drop"), "truth": str(root / "drop" / "truth")}
+    for module, conf in (
+        (ingest, ingest.IngestConfig()),
+        (enhance, enhance.EnhanceConfig()),
+        (training_set, training_set.TrainingSetConfig()),
+    ):
+        made |= module.run(conf, made, store).outputs
+    ref = made["training_set"]
     loaded = load_training_data(store, ref)
     pixels = np.concatenate([s.pixels for s in loaded.splits.values()])
     xyz = np.concatenate([s.xyz for s in loaded.splits.values()])
@@ -114,5 +118,7 @@ def test_flow_registers_promotes_once_and_writes_cards(data, tmp_path, monkeypat
     assert trained["promoted"] and not second["physics"]["promoted"]  # same bytes: no change
     current = ModelRegistry(_Handle.store).current(loaded.rig_id, "distance-physics")
     assert current["sha256"] == trained["sha256"]
-    assert (tmp_path / "distance-physics.md").read_text().startswith("# distance network")
+    card = (tmp_path / "distance-physics.md").read_text()
+    assert card.startswith("# distance-physics")
+    assert file_sha256(tmp_path / "distance-physics.onnx") in card  # as tests/test_models.py asks
     assert (tmp_path / "distance-physics.eval.json").is_file()

@@ -23,10 +23,17 @@ def drop(tmp_path_factory):
 
 def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     store = open_store(str(tmp_path / "store"))
-    ingested = ingest.run(ingest.IngestConfig(), str(drop), store)
-    enhanced = enhance.run(enhance.EnhanceConfig(), ingested.pairs, store)
+    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
     conf = training_set.TrainingSetConfig(chunk_pairs=1)
-    ref = training_set.run(conf, ingested.pairs, enhanced, store, drop / "truth")
+
+    def label(truth):
+        inputs = {"pairs": pairs, "enhanced": enhanced, "truth": truth}
+        return training_set.run(conf, inputs, store)
+
+    result = label(str(drop / "truth"))
+    ref = result.outputs["training_set"]
+    assert result.counts == {"keypoints": ref.rows} and not result.reused
     rows = store.read_table(ref).to_pylist()
     assert len({r["pair_id"] for r in rows}) == 3
     for pair_id in {r["pair_id"] for r in rows}:
@@ -45,12 +52,12 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     smooth = spread < 0.01 * ranges
     error = np.linalg.norm(cahv - true, axis=1)[smooth] / ranges[smooth]
     assert np.median(error) < 0.01
-    assert training_set.run(conf, ingested.pairs, enhanced, store, drop / "truth") == ref
-    without = training_set.run(conf, ingested.pairs, enhanced, store)  # another key: no truth
+    assert label(str(drop / "truth")).outputs["training_set"] == ref  # nothing recomputed
+    without = label(None).outputs["training_set"]  # another key: no truth
     assert without.key != ref.key
     assert all(r["truth_x_m"] is None for r in store.read_table(without).to_pylist())
     with pytest.raises(FileNotFoundError, match="options.json"):
-        training_set.run(conf, ingested.pairs, enhanced, store, tmp_path)
+        label(str(tmp_path))
 
 
 def test_flow_and_cli(drop, tmp_path, monkeypatch):

@@ -17,8 +17,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from prefect import task
-from prefect.cache_policies import NO_CACHE
 
 from rovervision.detect import NMS_IOU, Detection, Detector, DetectorConfig, letterbox_scale
 from rovervision.detection_metrics import MAX_DETECTIONS, TruthBox, score_detections
@@ -187,10 +185,3 @@ def json_safe(value):
     if isinstance(value, float) and math.isnan(value):
         return None
     return value
-
-
-@task(name="eval-detector", cache_policy=NO_CACHE)  # a score of a model file, not an artifact
-def evaluate_task(model: str, source: str, kind: str) -> dict:
-    """Prefect task: score a trained model on a COCO split folder or a synthetic drop's test sites."""
-    images = coco_images(Path(source)) if kind == "coco" else synth_images(Path(source))
-    return json_safe({**evaluate_model(Path(model), images), "data": source})

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict, dataclass
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ import torch
 from torch import nn
 
 from rovervision.camera import CAHV, StereoRig
+from rovervision.onnx_session import file_sha256
 
 VARIANTS = ("paper", "physics")
 
@@ -224,7 +226,7 @@ class TrainingData:
 
 def load_training_data(store, ref) -> TrainingData:
     """The splits of one training-set artifact; it must hold one rig only."""
-    from tasks.match import pair_rigs
+    from tasks.stage_inputs import pair_rigs
 
     table = store.read_table(ref).to_pylist()
     rig_ids = {row["rig_id"] for row in table}
@@ -273,29 +275,55 @@ def score_network(network, data: TrainingData, split: str = "test") -> dict:
 
 
 def card(variant: str, result: AnnResult, scores: dict, data: TrainingData, source: str) -> str:
-    """The model card of a trained distance network (markdown)."""
+    """The model card of a trained distance network (markdown, on the cards' template)."""
     counts = {name: len(s.xyz) for name, s in data.splits.items()}
-    v, t, c = scores["vs_cahv"], scores["vs_truth"], scores["cahv_vs_truth"]
-    return "\n".join(
-        [
-            f"# distance network, {variant} variant",
-            "",
-            f"- Rig: {data.rig_id} (the Pragyan NavCam rig when trained on a default drop)",
-            (
-                f"- Training set: {source}; keypoints train {counts['train']}, val {counts['val']}, "
-                f"test {counts['test']} (split by pair)"
-            ),
-            (
-                f"- Trained distances: {result.metadata['range_min_m']}-{result.metadata['range_max_m']} m "
-                "(beyond them the network's points are flagged)"
-            ),
-            f"- Epochs: {result.epochs} (best {result.best_epoch}), validation MAE {result.val_mae_m * 100:.4f} cm",
-            "",
-            "| test split, 1-10 m | median | IQR | points |",
-            "|---|---|---|---|",
-            f"| network vs CAHV labels | {v['median_cm']:.4f} cm | {v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm | {v['n']} |",
-            f"| network vs truth | {t['median_cm']:.4f} cm | {t['iqr_cm'][0]:.4f}-{t['iqr_cm'][1]:.4f} cm | {t['n']} |",
-            f"| CAHV vs truth | {c['median_cm']:.4f} cm | {c['iqr_cm'][0]:.4f}-{c['iqr_cm'][1]:.4f} cm | {c['n']} |",
-            "",
-        ]
-    )
+    meta = result.metadata
+
+    def row(name: str, s: dict) -> str:
+        low, high = s["iqr_cm"]
+        return f"| {name} | {s['median_cm']:.4f} cm | {low:.4f}-{high:.4f} cm | {s['n']} |"
+
+    return f"""# distance-{variant}
+
+{_WHAT[variant]}: a keypoint's pixels in the left and right images to its point in metres in
+the rig frame, for the rig {data.rig_id}.
+
+## File
+- `{result.onnx.name}`, sha256 `{file_sha256(result.onnx)}`, {result.onnx.stat().st_size} bytes,
+  made {date.today().isoformat()}.
+- Input `pixels`, float32 (points, 4): x1, y1, x2, y2, JPL pixels of the left and right images.
+  Output `xyz`, float32 (points, 3): metres in the rig frame.
+- Metadata: variant {variant}, rig_id {data.rig_id}, trained distances
+  {meta["range_min_m"]}-{meta["range_max_m"]} m (points beyond them are flagged, not capped).
+
+## Data
+{source}: keypoints train {counts["train"]}, val {counts["val"]}, test {counts["test"]}, split by
+pair, labelled by CAHV least squares on each pair's own camera models.
+
+## Training
+`rover-vision train-ann --variant {variant}`: MAE, NAdam 1e-3, early stopping with patience 10:
+{result.epochs} epochs (best {result.best_epoch}), validation MAE {result.val_mae_m * 100:.4f} cm.
+
+## Scores
+| test split, 1-10 m | median | IQR | points |
+|---|---|---|---|
+{row("network vs CAHV labels", scores["vs_cahv"])}
+{row("network vs truth", scores["vs_truth"])}
+{row("CAHV vs truth", scores["cahv_vs_truth"])}
+
+## Limits
+Trained on CAHV labels, it is at best as accurate as CAHV; it serves only the rig whose id it
+carries.
+
+## Licence
+Apache-2.0, as rover-vision.
+"""
+
+
+_WHAT = {
+    "paper": "The paper's distance network (4 -> 128 -> 64 -> 16 -> 3, LeakyReLU)",
+    "physics": (
+        "The physics-informed distance network (the rig's CAHV triangulation inside the graph "
+        "plus a learned 4 -> 64 -> 16 -> 3 residual)"
+    ),
+}

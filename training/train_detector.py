@@ -17,9 +17,6 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-from prefect import task
-from prefect.cache_policies import NO_CACHE
-
 
 @dataclass(frozen=True)
 class DetectorTrainConfig:
@@ -40,21 +37,20 @@ class DetectorTrainConfig:
     device: str = "cpu"  # "0" for the first GPU, where one is lent
     # aggressive augmentation: lunar frames differ in sun angle, exposure and scale
     mosaic: float = 1.0
-    # no rotation: a turned box is the bounding box of the turned one, and 10 degrees gave the
-    # flat crater streaks boxes of median IoU 0.67 with their own; the two stages trained
-    # without it (M, N) boxed craters 0.99-1.00 as tall as the truth, against K's 1.17
+    # no rotation: a turned box is the bounding box of the turned one, so the flat crater
+    # streaks get boxes too tall (10 degrees: a median 1.17 times the true height; none: 1.00)
     degrees: float = 0.0
     translate: float = 0.2
     scale: float = 0.6
     fliplr: float = 0.5
     hsv_v: float = 0.5
     # the last epochs train without mosaic (Ultralytics' default 10); under `hours` they are
-    # counted from the epochs it expects after the first, so J (15 epochs) had mosaic for 1
+    # counted from the epochs it expects after the first, so a short run may have mosaic for 1
     close_mosaic: int = 10
     hours: float | None = None  # stop after this much training time (Ultralytics' time=)
     # Ultralytics' warm-up: lr from 0 and bias lr from 0.1 down to lr0 over 3 epochs, made for
-    # random weights; from our own weights the bias spike undoes the first epochs (C and D
-    # each lost about 0.1 mAP50 in theirs), so a stage that goes on from one uses less.
+    # random weights; from our own weights the bias spike undoes the first epochs (about 0.1
+    # mAP50 lost in them), so a run that goes on from trained weights uses less.
     warmup_epochs: float = 3.0
     warmup_bias_lr: float = 0.1
     resume_from: str | None = None  # a last.pt to go on from, schedule and all
@@ -134,16 +130,3 @@ def train(
         network_attempts=result["network_attempts"],
         torch_threads=result["torch_threads"],
     )
-
-
-@task(name="train-detector", cache_policy=NO_CACHE)
-def train_task(conf: dict, data_yaml: str, out_dir: str) -> dict:
-    """Prefect task: one training run; returns where its weights and ONNX model are."""
-    result = train(DetectorTrainConfig(**conf), Path(data_yaml), Path(out_dir))
-    return {
-        "weights": str(result.weights),
-        "onnx": str(result.onnx),
-        "metrics": result.metrics,
-        "network_attempts": result.network_attempts,
-        "torch_threads": result.torch_threads,
-    }

@@ -1,6 +1,10 @@
-"""One distance-network variant made and released: trained on a training-set artifact,
-scored on its held-out pairs, written as ONNX with its card and scores, registered for its rig,
-and made current only if it beats the current one on the same split (the promotion gate)."""
+"""The Prefect tasks of the training flows: a detector training run, a detector's scores,
+and one distance-network variant made and released.
+
+None is cached: each writes model files, scores and registry rows rather than artifacts,
+and a new run is a new model. A distance network is made current only if it beats the
+current one on the same held-out split (the promotion gate).
+"""
 
 from __future__ import annotations
 
@@ -10,13 +14,36 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
+from rovervision.distance_net import DistanceNetwork
 from storage import ModelRegistry, open_store
+from training.eval_detector import coco_images, evaluate_model, json_safe, synth_images
+from training.train_detector import DetectorTrainConfig, train
+
+
+@task(name="train-detector", cache_policy=NO_CACHE)
+def train_detector_run(conf: dict, data_yaml: str, out_dir: str) -> dict:
+    """Prefect task: one training run; returns where its weights and ONNX model are."""
+    result = train(DetectorTrainConfig(**conf), Path(data_yaml), Path(out_dir))
+    return {
+        "weights": str(result.weights),
+        "onnx": str(result.onnx),
+        "metrics": result.metrics,
+        "network_attempts": result.network_attempts,
+        "torch_threads": result.torch_threads,
+    }
+
+
+@task(name="eval-detector", cache_policy=NO_CACHE)
+def evaluate_detector(model: str, source: str, kind: str) -> dict:
+    """Prefect task: score a trained model on a COCO split folder or a synthetic drop's test sites."""
+    images = coco_images(Path(source)) if kind == "coco" else synth_images(Path(source))
+    return json_safe({**evaluate_model(Path(model), images), "data": source})
 
 
 @task(name="train-ann", cache_policy=NO_CACHE)
-def train_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
+def train_ann_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
     """Train one variant, score it on the test split, write ONNX and card, register it."""
-    from rovervision.distance_net import DistanceNetwork
+    # torch is imported only when a network is trained
     from training.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
 
     store = open_store(store_uri)

@@ -1,0 +1,190 @@
+"""The contract every pipeline stage follows, written once.
+
+A stage module holds its config (a frozen dataclass whose fields are part of the artifact
+key), `key(conf, inputs, store)` (the key of its output artifact), `run(conf, inputs,
+store, progress)` (reads its inputs, calls the core chunk by chunk, writes and commits, and
+returns at once when its output is already committed) and one line, `stage = Stage(...)`,
+that makes its Prefect task here:
+
+- the task's cache key is the output's artifact key, and only once that artifact is
+  committed: until then it is unique to the task run, so Prefect never serves a result the
+  store does not hold (a wiped store recomputes; a wiped PREFECT_HOME recomputes nothing,
+  since each run() finds its artifact and returns);
+- retries on I/O errors only: bad data is quarantined with a reason, never retried;
+- the result (small JSON: references and counts) is persisted.
+
+Inputs are named: artifact references, or the URI of data outside the store (a drop, a
+synthetic drop's truth folder). Every stage returns a `StageResult`, so a flow reads as a
+list of stages, each taking the outputs of those before it by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, get_type_hints
+
+from prefect import task
+
+from schemas import ArtifactRef
+from storage import ArtifactStore, open_store
+from tasks.progress import report_progress
+
+IO_ERRORS = (OSError, ConnectionError, TimeoutError)
+
+Inputs = Mapping[str, "ArtifactRef | str | None"]
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a stage made: its artifacts by name, counts of its outcomes, and whether the
+    artifacts were already committed (nothing was written)."""
+
+    outputs: dict[str, ArtifactRef]
+    counts: dict[str, int] = field(default_factory=dict)
+    reused: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON: what a Prefect task returns and persists."""
+        return {
+            "outputs": {name: ref.to_dict() for name, ref in self.outputs.items()},
+            "counts": dict(self.counts),
+            "reused": self.reused,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> StageResult:
+        outputs = {name: ArtifactRef.from_dict(ref) for name, ref in data["outputs"].items()}
+        return cls(outputs, dict(data["counts"]), bool(data["reused"]))
+
+
+class StageRun(Protocol):
+    def __call__(
+        self, conf: Any, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    ) -> StageResult: ...
+
+
+class StageKey(Protocol):
+    def __call__(self, conf: Any, inputs: Inputs, store: ArtifactStore) -> str: ...
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """The config `dataclasses.asdict` gave, nested configs included (Prefect parameters are
+    JSON, so configs cross into a task as dicts)."""
+    hints = get_type_hints(cls)
+    values = {}
+    for item in dataclasses.fields(cls):
+        if item.name not in data:
+            continue
+        value = data[item.name]
+        kind = hints[item.name]
+        if dataclasses.is_dataclass(kind) and isinstance(value, Mapping):
+            value = config_from_dict(kind, value)
+        values[item.name] = value
+    unknown = set(data) - {item.name for item in dataclasses.fields(cls)}
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field(s) {', '.join(sorted(unknown))}")
+    return cls(**values)
+
+
+def _inputs_from_json(data: Mapping[str, Any]) -> dict[str, ArtifactRef | str | None]:
+    return {
+        name: ArtifactRef.from_dict(value) if isinstance(value, Mapping) else value
+        for name, value in data.items()
+    }
+
+
+def _inputs_to_json(inputs: Inputs) -> dict[str, Any]:
+    return {
+        name: value.to_dict() if isinstance(value, ArtifactRef) else value
+        for name, value in inputs.items()
+    }
+
+
+def committed_cache_key(context, artifact: str, key: str, store_uri: str) -> str:
+    """`artifact`'s `key` in `store_uri` if committed there, else a key of this run alone."""
+    if open_store(store_uri).exists(artifact, key):
+        return f"{artifact}-{hashlib.sha256(store_uri.encode()).hexdigest()[:16]}-{key}"
+    return f"{artifact}-pending-{context.task_run.id}"
+
+
+def failed_on_io(task, task_run, state) -> bool:
+    """Prefect retry_condition_fn: True when the failure was an I/O error."""
+    return isinstance(state.result(raise_on_failure=False), IO_ERRORS)
+
+
+class Stage:
+    """One stage of a flow: its Prefect task, and the names of the inputs it takes."""
+
+    def __init__(
+        self,
+        name: str,
+        config: type,
+        inputs: tuple[str, ...],
+        run: StageRun,
+        key: StageKey,
+        *,
+        artifact: str | None = None,
+    ) -> None:
+        self.name = name
+        self.config = config
+        self.inputs = inputs
+        self.run = run
+        self.key = key
+        artifact = artifact or name
+
+        def cache_key(context, parameters: dict) -> str:
+            conf = config_from_dict(config, parameters["conf"])
+            store_uri = parameters["store_uri"]
+            inputs = _inputs_from_json(parameters["inputs"])
+            return committed_cache_key(
+                context, artifact, key(conf, inputs, open_store(store_uri)), store_uri
+            )
+
+        def body(conf: dict, inputs: dict, store_uri: str) -> dict:
+            result = run(
+                config_from_dict(config, conf),
+                _inputs_from_json(inputs),
+                open_store(store_uri),
+                report_progress(name),
+            )
+            return result.to_dict()
+
+        body.__name__ = body.__qualname__ = name.replace("-", "_")
+        body.__doc__ = run.__doc__
+        self.task = task(
+            name=name,
+            cache_key_fn=cache_key,
+            persist_result=True,
+            retries=2,
+            retry_delay_seconds=[2, 10],
+            retry_condition_fn=failed_on_io,
+        )(body)
+
+    def __call__(self, conf: Any, available: Mapping[str, Any], store_uri: str) -> StageResult:
+        """Run the task (in a flow) on the inputs it names, taken from `available`."""
+        missing = [name for name in self.inputs if name not in available]
+        if missing:
+            raise KeyError(f"stage {self.name} needs {', '.join(missing)}, which no stage made")
+        inputs = {name: available[name] for name in self.inputs}
+        done = self.task(dataclasses.asdict(conf), _inputs_to_json(inputs), store_uri)
+        return StageResult.from_dict(done)
+
+
+def run_stages(
+    stages: list[tuple[Stage, Any]], available: Mapping[str, Any], store_uri: str
+) -> tuple[dict[str, Any], dict[str, int], list[StageResult]]:
+    """Run `stages` in order, each on what the ones before made; returns every artifact by
+    name (with the given inputs), the counts of all their outcomes, and each result."""
+    made: dict[str, Any] = dict(available)
+    counts: dict[str, int] = {}
+    results = []
+    for stage, conf in stages:
+        result = stage(conf, made, store_uri)
+        made.update(result.outputs)
+        counts.update(result.counts)
+        results.append(result)
+    return made, counts, results

@@ -1,0 +1,98 @@
+"""The stage contract (tasks/_stage.py): configs cross into tasks as JSON and come back whole,
+results keep their references, a stage names the inputs it lacks, and the layering holds."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import asdict, dataclass, field
+
+import pytest
+
+from rovervision.detect import DetectorConfig
+from rovervision.match import MatchConfig
+from rovervision.training_set import LabelConfig
+from schemas import ArtifactRef
+from tasks import detect, enhance, ingest, match, training_set, triangulate
+from tasks._stage import Stage, StageResult, config_from_dict, failed_on_io
+
+STAGES = (ingest, enhance, detect, match, triangulate, training_set)
+
+
+@pytest.mark.parametrize("module", STAGES, ids=lambda m: m.__name__)
+def test_every_stage_is_a_stage_with_a_config_key_and_run(module):
+    assert isinstance(module.stage, Stage)
+    assert module.stage.run is module.run and module.stage.key is module.key
+    assert module.stage.task.name == module.STAGE
+    conf = module.stage.config()
+    assert config_from_dict(module.stage.config, asdict(conf)) == conf
+
+
+def test_nested_core_configs_come_back_as_configs():
+    conf = detect.DetectConfig(model="m.onnx", detector=DetectorConfig(score_threshold=0.1))
+    back = config_from_dict(detect.DetectConfig, asdict(conf))
+    assert back == conf and isinstance(back.detector, DetectorConfig)
+    conf = match.MatchStageConfig(match=MatchConfig(min_matches=6), chunk_pairs=3)
+    assert config_from_dict(match.MatchStageConfig, asdict(conf)).match.min_matches == 6
+    conf = training_set.TrainingSetConfig(label=LabelConfig(grid=8))
+    assert config_from_dict(training_set.TrainingSetConfig, asdict(conf)).label.grid == 8
+
+
+def test_a_config_with_a_field_it_does_not_have_is_refused():
+    with pytest.raises(TypeError, match="no field.*colour"):
+        config_from_dict(enhance.EnhanceConfig, {"clip_limit": 2.0, "colour": "red"})
+
+
+def test_stage_configs_hold_the_core_configs_instead_of_copying_them():
+    assert detect.DetectConfig().detector.score_threshold == DetectorConfig().score_threshold
+    assert match.MatchStageConfig().match == MatchConfig()
+    assert training_set.TrainingSetConfig().label == LabelConfig()
+
+
+def test_the_key_params_are_the_flat_fields_artifact_keys_were_made_from():
+    """Keys of stores written before the configs were nested must not change."""
+    assert match.MatchStageConfig().key_params() == {**asdict(MatchConfig()), "chunk_pairs": 16}
+    params = training_set.TrainingSetConfig().key_params(None)
+    assert params == {**asdict(LabelConfig()), "chunk_pairs": 8, "truth": None}
+    params = detect.DetectConfig().key_params("abc")
+    assert "threads" not in params and params["model_sha256"] == "abc"
+    assert params["score_threshold"] == 0.25 and params["chunk_pairs"] == 16
+
+
+def test_a_result_survives_the_json_a_task_returns():
+    ref = ArtifactRef("enhance", "k" * 32, "enhanced", 1, 6)
+    result = StageResult({"enhanced": ref}, {"images_enhanced": 6}, reused=True)
+    assert StageResult.from_dict(result.to_dict()) == result
+
+
+def test_a_stage_names_the_inputs_no_stage_made():
+    with pytest.raises(KeyError, match="match needs enhanced, detections"):
+        match.stage(match.MatchStageConfig(), {"pairs": None}, "unused-store")
+
+
+@dataclass
+class _State:
+    value: object = field(default=None)
+
+    def result(self, raise_on_failure: bool = False):
+        return self.value
+
+
+def test_only_io_errors_are_retried():
+    assert failed_on_io(None, None, _State(OSError("disk")))
+    assert failed_on_io(None, None, _State(TimeoutError()))
+    assert not failed_on_io(None, None, _State(ValueError("bad label")))
+
+
+def test_the_core_imports_no_pipeline_storage_or_ground_tooling():
+    """rovervision/ is what would fly: numpy, OpenCV and onnxruntime, nothing of the pipeline."""
+    code = (
+        "import sys, pkgutil, importlib, rovervision\n"
+        "for m in pkgutil.walk_packages(rovervision.__path__, 'rovervision.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "banned = ('prefect', 'pyarrow', 'storage', 'schemas', 'tasks', 'flows', 'synth',\n"
+        "          'training', 'open3d', 'torch')\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & set(banned)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
