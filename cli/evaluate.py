@@ -1,30 +1,18 @@
-"""`rover-vision eval-detector`: score a detector model on labelled real or synthetic images."""
+"""`rover-vision eval-detector` and `eval-distances`: score the models on labelled images."""
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-console = Console()
+from cli.common import SCORE_NAMES, console, fail, prefect_defaults, score_cell
+from rovervision.detect import DetectorConfig
 
-# the four scores of every evaluation JSON, by key, with the names they are printed under
-SCORE_NAMES = {
-    "map50": "mAP50",
-    "map50_95": "mAP50-95",
-    "precision": "precision",
-    "recall": "recall",
-}
-
-
-def score_cell(value: float | None) -> str:
-    """A score to three places; "-" where there is none (NaN, or null from a JSON)."""
-    return "-" if value is None or math.isnan(value) else f"{value:.3f}"
+_DETECTOR = DetectorConfig()
 
 
 def print_scores(scores: dict, title: str) -> None:
@@ -88,21 +76,23 @@ def eval_detector(
     ] = None,
     score_threshold: Annotated[
         float, typer.Option(help="Operating threshold for precision, recall and overlays.")
-    ] = 0.25,
-    iou: Annotated[
-        float | None, typer.Option(help="Class-wise NMS overlap (default: the pipeline's).")
+    ] = _DETECTOR.score_threshold,
+    iou: Annotated[float, typer.Option(help="Class-wise NMS overlap.")] = _DETECTOR.iou_threshold,
+    threads: Annotated[
+        int | None, typer.Option(help="onnxruntime threads (default: the detect stage's).")
     ] = None,
-    threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = 2,
 ) -> None:
     """Score a detector: mAP50, mAP50-95, precision and recall, overall and per class."""
-    from rovervision.detect import NMS_IOU
     from rovervision.shipped import DETECTOR, shipped_model
     from training.eval_detector import coco_images, evaluate_model, json_safe, synth_images
 
     if (coco is None) == (not synth):
-        console.print("[red]error:[/red] give exactly one of --coco DIR and --synth DIR")
-        raise typer.Exit(2)
+        fail("give exactly one of --coco DIR and --synth DIR")
     try:
+        if threads is None:
+            from tasks.detect import DetectConfig
+
+            threads = DetectConfig().detector.threads
         model_path = model or shipped_model(DETECTOR)
         images = coco_images(coco) if coco else [i for d in synth for i in synth_images(d, split)]
         with console.status(f"detecting in {len(images)} images"):
@@ -110,16 +100,82 @@ def eval_detector(
                 model_path,
                 images,
                 score_threshold=score_threshold,
-                iou_threshold=NMS_IOU if iou is None else iou,
+                iou_threshold=iou,
                 threads=threads,
                 overlay=overlay,
             )
     except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+        fail(str(err))
     data = str(coco) if coco else " + ".join(map(str, synth))
     scores = {**scores, "model": model_path.name, "data": data, "split": split}
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(scores), indent=2, allow_nan=False) + "\n")
     print_scores(scores, f"{model_path.name} on {data}")
     console.print(f"scores: {json_out}" + (f"  overlays: {overlay}" if overlay else ""))
+
+
+def eval_distances(
+    drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
+    truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
+    store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
+    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    plots: Annotated[
+        Path | None, typer.Option(help="Folder for the PNG plots (default: beside the JSON).")
+    ] = None,
+    ann: Annotated[
+        Path | None, typer.Option(help="The paper network (default: the shipped one).")
+    ] = None,
+    pinn: Annotated[
+        Path | None, typer.Option(help="The physics-informed one (default: the shipped one).")
+    ] = None,
+    pairs: Annotated[
+        str,
+        typer.Option(
+            help="Held-out pairs: 'test' (the drop's test split) or 'all' (a drop the networks never saw)."
+        ),
+    ] = "test",
+) -> None:
+    """Score CAHV and both networks on a synthetic drop's held-out pairs (1-10 m)."""
+    from rovervision.shipped import shipped_model
+
+    prefect_defaults()
+    from flows.nightly import nightly
+    from flows.training_set import training_set
+    from schemas import ArtifactRef
+    from storage import open_store
+    from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
+    from training.eval_distances import evaluate
+
+    if pairs not in ("test", "all"):
+        fail(f"--pairs is test or all, not {pairs!r}")
+    try:
+        networks = {
+            "ann": ann or shipped_model("distance-paper.onnx"),
+            "pinn": pinn or shipped_model("distance-physics.onnx"),
+        }
+        with console.status(f"running the nightly and training-set flows on {drop}"):
+            night = nightly(drop=drop, store=store)
+            built = training_set(drop=drop, store=store, truth=str(truth))
+        summary, arrays = evaluate(
+            open_store(store),
+            ArtifactRef.from_dict(built["training_set"]),
+            ArtifactRef.from_dict(night["objects"]),
+            ArtifactRef.from_dict(night["matches"]),
+            truth,
+            networks,
+            ("test",) if pairs == "test" else ("train", "val", "test"),
+        )
+    except (FileNotFoundError, LookupError, ValueError) as err:
+        fail(str(err))
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(summary, indent=2) + "\n")
+    folder = plots or json_out.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    drawn = [plot_true_vs_predicted(arrays, folder), plot_error_by_distance(arrays, folder)]
+    table = Table(title=f"distances on the held-out pairs of {drop}, 1-10 m")
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for name, value in summary.items():
+        table.add_row(name, str(value if not isinstance(value, float) else f"{value:.4f}"))
+    console.print(table)
+    console.print(f"scores: {json_out}; plots: {', '.join(str(p) for p in drawn)}")

@@ -1,4 +1,8 @@
-"""Entry point of the `rover-vision` console script."""
+"""Entry point of the `rover-vision` console script: the command groups, and stop signals.
+
+Each command lives in its group's module (run, data, train, evaluate, store, camera), which
+imports its heavy dependencies (Prefect, the flows, Open3D, torch) only when it runs.
+"""
 
 from __future__ import annotations
 
@@ -8,25 +12,26 @@ from types import FrameType
 
 import typer
 
-from cli import camera, distances, evaluate, nightly, perceive, store, synth, train
+from cli import camera, data, evaluate, run, store, train
 
 app = typer.Typer(
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects and their distances).",
     no_args_is_help=True,
 )
-app.add_typer(camera.app, name="camera")
+# a command's help panel names the module it is written in (store and camera are their own)
+app.command("demo", rich_help_panel="run")(run.demo)
+app.command("nightly", rich_help_panel="run")(run.nightly)
+app.command("perceive", rich_help_panel="run")(run.perceive)
+app.command("synth", rich_help_panel="data")(data.synth)
+app.command("convert-coco", rich_help_panel="data")(data.convert_coco)
+app.command("build-training-set", rich_help_panel="data")(data.build_training_set)
+app.command("train-detector", rich_help_panel="train")(train.train_detector)
+app.command("quantize-detector", rich_help_panel="train")(train.quantize_detector)
+app.command("train-ann", rich_help_panel="train")(train.train_ann)
+app.command("eval-detector", rich_help_panel="evaluate")(evaluate.eval_detector)
+app.command("eval-distances", rich_help_panel="evaluate")(evaluate.eval_distances)
 app.add_typer(store.app, name="store")
-app.command("synth")(synth.synth)
-app.command("nightly")(nightly.nightly)
-app.command("demo")(nightly.demo)
-app.command("train-detector")(train.train_detector)
-app.command("convert-coco")(train.convert_coco)
-app.command("quantize-detector")(train.quantize_detector)
-app.command("eval-detector")(evaluate.eval_detector)
-app.command("perceive")(perceive.perceive)
-app.command("build-training-set")(distances.build_training_set)
-app.command("train-ann")(distances.train_ann)
-app.command("eval-distances")(distances.eval_distances)
+app.add_typer(camera.app, name="camera")
 
 
 @app.command()

@@ -8,15 +8,14 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import pyarrow.compute as pc
-import pyarrow.fs as pafs
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from storage import ArtifactStore, IntegrityError, ModelRegistry, open_store, read_quarantine
+if TYPE_CHECKING:
+    from storage import ArtifactStore
 
 app = typer.Typer(
     help="Look inside an artifact store (a folder or s3://bucket/prefix).", no_args_is_help=True
@@ -29,7 +28,12 @@ StoreArgument = Annotated[str, typer.Argument(help="The store: a folder or s3://
 @contextmanager
 def _reading(uri: str) -> Iterator[ArtifactStore]:
     """The store at `uri`, which must exist; whatever fails in opening or reading it (a bad
-    URI, unreachable S3, a schema this code does not read) ends the command with its message."""
+    URI, unreachable S3, a schema this code does not read) ends the command with its message.
+    pyarrow and the store load here, when a command runs, not for `--help`."""
+    import pyarrow.fs as pafs
+
+    from storage import IntegrityError, open_store
+
     try:
         store = open_store(uri)
         if store.filesystem.get_file_info(store.root).type == pafs.FileType.NotFound:
@@ -70,6 +74,10 @@ def catalog(
 @app.command("quarantine")
 def quarantine(store: StoreArgument) -> None:
     """List quarantined items with their stage, code and message."""
+    import pyarrow.compute as pc
+
+    from storage import read_quarantine
+
     with _reading(store) as opened:
         rows = read_quarantine(opened)
     counts = pc.value_counts(rows.column("code")).to_pylist() if rows.num_rows else []
@@ -94,6 +102,8 @@ def models(
     store: StoreArgument, rig: Annotated[str | None, typer.Option(help="Only this rig id.")] = None
 ) -> None:
     """List registered models: name, sha256, rig, size, metrics."""
+    from storage import ModelRegistry
+
     with _reading(store) as opened:
         infos = ModelRegistry(opened).list_models(rig)
     table = Table(title=f"{len(infos)} registered models in {store}")

@@ -1,4 +1,4 @@
-"""`rover-vision train-detector`: train YOLO11n on a YOLO dataset and export it to ONNX."""
+"""`rover-vision train-detector`, `quantize-detector` and `train-ann`: build the shipped models."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
+from rich.table import Table
 
-from cli.evaluate import SCORE_NAMES, score_cell
-from cli.extras import require_train_extra
+from cli.common import SCORE_NAMES, console, fail, prefect_defaults, require_train_extra, score_cell
+from training.train_detector import DetectorTrainConfig
 
-console = Console()
+_TRAIN = DetectorTrainConfig()
 
 
 def train_detector(
@@ -20,11 +20,17 @@ def train_detector(
         Path, typer.Option(help="A YOLO data.yaml (synthetic export, converted Chang'e, or both).")
     ],
     out: Annotated[Path, typer.Option(help="Folder for the run, its weights and the ONNX export.")],
-    epochs: Annotated[int, typer.Option(help="Most epochs (early stopping may end sooner).")] = 100,
-    hours: Annotated[float | None, typer.Option(help="Stop after this much training time.")] = None,
-    imgsz: Annotated[int, typer.Option(help="Input size.")] = 480,
-    batch: Annotated[int, typer.Option(help="Batch size.")] = 16,
-    patience: Annotated[int, typer.Option(help="Epochs without improvement before stopping.")] = 15,
+    epochs: Annotated[
+        int, typer.Option(help="Most epochs (early stopping may end sooner).")
+    ] = _TRAIN.epochs,
+    hours: Annotated[
+        float | None, typer.Option(help="Stop after this much training time.")
+    ] = _TRAIN.hours,
+    imgsz: Annotated[int, typer.Option(help="Input size.")] = _TRAIN.imgsz,
+    batch: Annotated[int, typer.Option(help="Batch size.")] = _TRAIN.batch,
+    patience: Annotated[
+        int, typer.Option(help="Epochs without improvement before stopping.")
+    ] = _TRAIN.patience,
     resume: Annotated[Path | None, typer.Option(help="A last.pt to go on from.")] = None,
     init_weights: Annotated[
         Path | None,
@@ -32,53 +38,49 @@ def train_detector(
     ] = None,
     lr0: Annotated[
         float, typer.Option(help="Starting learning rate (less when going on from our own).")
-    ] = 0.001,
+    ] = _TRAIN.lr0,
     warmup_epochs: Annotated[
         float, typer.Option(help="Epochs of learning-rate warm-up (less when going on).")
-    ] = 3.0,
+    ] = _TRAIN.warmup_epochs,
     warmup_bias_lr: Annotated[
         float, typer.Option(help="Bias learning rate the warm-up starts from.")
-    ] = 0.1,
+    ] = _TRAIN.warmup_bias_lr,
     close_mosaic: Annotated[
         int, typer.Option(help="Last epochs without mosaic (counted from the expected epochs).")
-    ] = 10,
+    ] = _TRAIN.close_mosaic,
     degrees: Annotated[
         float,
         typer.Option(
             help="Rotate training images by up to this much (boxes grow: flat ones most)."
         ),
-    ] = 0.0,
+    ] = _TRAIN.degrees,
     scale: Annotated[
         float,
         typer.Option(
             help="Zoom training images by a factor within 1 +- this (small things vanish)."
         ),
-    ] = 0.6,
+    ] = _TRAIN.scale,
     eval_synth: Annotated[
         Path | None, typer.Option(help="Score the export on this synth drop's held-out sites.")
     ] = None,
-    device: Annotated[str, typer.Option(help='"cpu", or a GPU index such as "0".')] = "cpu",
+    device: Annotated[str, typer.Option(help='"cpu", or a GPU index such as "0".')] = _TRAIN.device,
     eval_coco: Annotated[
         Path | None, typer.Option(help="Score the export on this COCO split folder.")
     ] = None,
 ) -> None:
     """Train the detector (no downloaded weights), offline, on every core, then score it."""
-    from cli.nightly import prefect_defaults
     from training.eval_detector import coco_images, synth_images
-    from training.train_detector import DetectorTrainConfig
 
     require_train_extra("train-detector", "ultralytics", "torch", "onnx")
     if not data.is_file():
-        console.print(f"[red]error:[/red] {data}: no such data.yaml")
-        raise typer.Exit(2)
+        fail(f"{data}: no such data.yaml")
     try:  # before hours of training, not after
         if eval_synth:
             synth_images(eval_synth)
         if eval_coco:
             coco_images(eval_coco)
     except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+        fail(str(err))
     conf = DetectorTrainConfig(
         epochs=epochs,
         hours=hours,
@@ -108,35 +110,13 @@ def train_detector(
                 eval_coco=str(eval_coco) if eval_coco else None,
             )
         except RuntimeError as err:
-            console.print(f"[red]error:[/red] {err}")
-            raise typer.Exit(1) from None
+            fail(str(err), code=1)
     console.print(f"weights: {result['weights']}\nonnx:    {result['onnx']}")
     for name, value in sorted(result["metrics"].items()):
         console.print(f"  {name}: {value:.4f}")
     for name, scores in result["scores"].items():
         figures = ", ".join(f"{label} {score_cell(scores[k])}" for k, label in SCORE_NAMES.items())
         console.print(f"{name}: {figures}")
-
-
-def convert_coco(
-    coco: Annotated[
-        Path, typer.Option(help="A COCO export with train/, valid/ and test/ folders.")
-    ],
-    out: Annotated[Path, typer.Option(help="Where to write the grey YOLO dataset.")],
-) -> None:
-    """Convert labelled lunar images (COCO) into a grey YOLO dataset with the detector's classes."""
-    from training.detector_dataset import DROPPED, convert_coco
-
-    try:
-        report = convert_coco(coco, out)
-    except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
-    for split, count in report.images.items():
-        boxes = ", ".join(f"{n} {c}" for c, n in report.boxes.get(split, {}).items())
-        console.print(f"{split}: {count} images; {boxes}")
-    console.print(f"dropped: {report.dropped} ({', '.join(DROPPED)} are areas, not objects)")
-    console.print(f"data: {out / 'data.yaml'}")
 
 
 def quantize_detector(
@@ -158,10 +138,53 @@ def quantize_detector(
     try:
         report = quantize(model, images, out, count=count, seed=seed)
     except (OSError, ValueError) as err:  # a missing or unwritable file, bad input
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+        fail(str(err))
     console.print(
         f"{out}: {report.size_bytes / 1e6:.1f} MB, sha256 {report.out_sha256[:12]}, from "
         f"{report.source_sha256[:12]}, calibrated on {report.calibration_images} images, "
         f"{report.float_nodes} head nodes kept float"
     )
+
+
+def train_ann(
+    store: Annotated[str, typer.Option(help="The store holding the training set.")],
+    out: Annotated[
+        Path,
+        typer.Option(
+            help="Where to write the ONNX models and cards (models/ replaces the shipped ones)."
+        ),
+    ],
+    training_set: Annotated[
+        str | None, typer.Option(help="The training set's artifact key (default: the newest).")
+    ] = None,
+    variant: Annotated[
+        list[str] | None, typer.Option(help="paper and/or physics (default: both).")
+    ] = None,
+) -> None:
+    """Train the distance network (both variants), score it, write ONNX + card, register it."""
+    require_train_extra("train-ann", "torch", "onnx")
+    prefect_defaults()
+    from flows.train_ann import train_networks
+
+    variants = tuple(variant or ("paper", "physics"))
+    try:
+        with console.status(f"training {', '.join(variants)} on {store}"):
+            result = train_networks(
+                store=store, training_set=training_set, out=str(out), variants=variants
+            )
+    except (LookupError, ValueError, TypeError) as err:
+        fail(str(err))
+    table = Table(title="distance networks, test split, 1-10 m")
+    for column in ("variant", "vs CAHV median", "IQR", "vs truth median", "sha256", "current"):
+        table.add_column(column, justify="left" if column == "variant" else "right")
+    for name, trained in result.items():
+        v, t = trained["scores"]["vs_cahv"], trained["scores"]["vs_truth"]
+        table.add_row(
+            name,
+            f"{v['median_cm']:.4f} cm",
+            f"{v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm",
+            f"{t['median_cm']:.4f} cm",
+            trained["sha256"][:16],
+            "promoted" if trained["promoted"] else "kept the current one",
+        )
+    console.print(table)

@@ -163,7 +163,7 @@ def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flo
 def test_a_command_missing_the_train_extra_says_how_to_install_it(capsys):
     import typer
 
-    from cli.extras import require_train_extra
+    from cli.common import require_train_extra
 
     require_train_extra("train-ann", "json")  # installed: nothing happens
     with pytest.raises(typer.Exit) as ended:
@@ -175,7 +175,7 @@ def test_a_command_missing_the_train_extra_says_how_to_install_it(capsys):
 
 
 def test_nightly_progress_bars_name_what_they_count():
-    from cli.nightly import progress_label
+    from cli.run import progress_label
 
     assert progress_label("ingest") == "ingest: labels"
     assert [progress_label(s) for s in ("enhance", "detect")] == ["enhance: pairs", "detect: pairs"]
@@ -194,3 +194,99 @@ def test_train_detector_defaults_are_the_training_configs():
     assert {name: options[name].default for name in shared} == {
         name: getattr(conf, name) for name in shared
     }
+
+
+def _defaults(command) -> dict:
+    import inspect
+
+    return {name: p.default for name, p in inspect.signature(command).parameters.items()}
+
+
+def test_run_defaults_are_the_pipeline_configs():
+    from cli.run import nightly, perceive
+    from rovervision.archive.pairing import DEFAULT_WINDOW_S
+    from rovervision.detect import DetectorConfig
+
+    assert _defaults(nightly)["pair_window_s"] == DEFAULT_WINDOW_S
+    assert _defaults(perceive)["threads"] == DetectorConfig().threads  # the onboard detector's
+    shown = runner.invoke(app, ["nightly", "--help"], terminal_width=200)
+    assert f"[default: {DEFAULT_WINDOW_S}]" in shown.output
+
+
+def test_demo_pairs_with_the_pipeline_window(tmp_path, monkeypatch):
+    import cli.run
+    from rovervision.archive.pairing import DEFAULT_WINDOW_S
+
+    (tmp_path / "drop" / "nav").mkdir(parents=True)
+    (tmp_path / "drop" / "nav" / "bundle.xml").write_text("")  # an existing drop: no rendering
+    seen = {}
+
+    def run_nightly(drop, store, pair_window_s):
+        seen["pair_window_s"] = pair_window_s
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(cli.run, "run_nightly", run_nightly)
+    result = runner.invoke(app, ["demo", "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "stop here" in result.output
+    assert seen == {"pair_window_s": DEFAULT_WINDOW_S}
+
+
+def test_synth_defaults_are_the_synth_options():
+    from dataclasses import fields
+
+    from cli.data import synth
+    from synth.generate import SynthOptions
+
+    options, defaults = SynthOptions(), _defaults(synth)
+    shared = [f.name for f in fields(SynthOptions) if f.name in defaults]
+    assert shared == ["sites", "frames", "seed", "size", "rig", "supersample", "preview"]
+    assert {name: defaults[name] for name in shared} == {
+        name: getattr(options, name) for name in shared
+    }
+
+
+def test_eval_detector_defaults_are_the_detect_stage(tmp_path, monkeypatch):
+    import training.eval_detector
+    from cli.evaluate import eval_detector
+    from rovervision.detect import DetectorConfig
+    from tasks.detect import DetectConfig
+
+    defaults = _defaults(eval_detector)
+    assert defaults["score_threshold"] == DetectorConfig().score_threshold
+    assert defaults["iou"] == DetectorConfig().iou_threshold
+    seen = []
+
+    def evaluate_model(model, images, *, threads, **kwargs):
+        seen.append(threads)
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(training.eval_detector, "coco_images", lambda folder: [])
+    monkeypatch.setattr(training.eval_detector, "evaluate_model", evaluate_model)
+    args = ["eval-detector", "--coco", str(tmp_path), "--json", str(tmp_path / "x.json")]
+    assert runner.invoke(app, args).exit_code == 2
+    assert runner.invoke(app, [*args, "--threads", "5"]).exit_code == 2
+    assert seen == [DetectConfig().detector.threads, 5]
+
+
+def test_help_imports_no_heavy_dependency():
+    """`rover-vision --help` and each command's help answer at once: Prefect, the flows, Open3D
+    (synth.generate) and torch load only when a command that needs them runs."""
+    heavy = ("prefect", "flows", "open3d", "synth.generate", "torch", "ultralytics")
+    probe = (
+        "import sys\n"
+        "import cli.main\n"
+        "for args in (['--help'], ['synth', '--help'], ['train-detector', '--help']):\n"
+        "    try:\n"
+        "        cli.main.app(args, prog_name='rover-vision')\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {heavy!r} or m in {heavy!r}))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert result.stdout.strip().splitlines()[-1] == "[]"

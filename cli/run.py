@@ -1,30 +1,19 @@
-"""`rover-vision nightly` and `rover-vision demo`: run the nightly flow on a drop."""
+"""`rover-vision nightly`, `demo` and `perceive`: the pipeline on a drop, or onboard on a pair."""
 
 from __future__ import annotations
 
-import os
-import tempfile
+import json
+import math
+from dataclasses import asdict
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-console = Console()
-
-
-def prefect_defaults() -> None:
-    """Quiet, offline, local Prefect unless the user configured one."""
-    home = Path(tempfile.gettempdir()) / "rover-vision-prefect"
-    os.environ.setdefault("PREFECT_HOME", str(home))
-    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
-    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "90")
-    os.environ.setdefault(
-        "PREFECT_LOCAL_STORAGE_PATH", str(Path(os.environ["PREFECT_HOME"]) / "results")
-    )
+from cli.common import console, fail, prefect_defaults, progress_bars
+from rovervision.archive.pairing import DEFAULT_WINDOW_S
+from rovervision.detect import DetectorConfig
 
 
 def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | None = None) -> dict:
@@ -33,13 +22,7 @@ def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | Non
     from flows.nightly import nightly
     from tasks.progress import add_listener, remove_listener
 
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-    )
-    with Progress(*columns, console=console, transient=True) as progress:
+    with progress_bars() as progress:
         bars: dict[str, int] = {"flow": progress.add_task("starting the nightly flow", total=None)}
 
         def listen(stage: str, done: int, total: int) -> None:
@@ -154,7 +137,7 @@ def nightly(
     ],
     pair_window_s: Annotated[
         float, typer.Option(help="Longest left-to-right delay of a stereo pair, seconds.")
-    ] = 120.0,
+    ] = DEFAULT_WINDOW_S,
     detector: Annotated[
         Path | None, typer.Option(help="A detector ONNX model (default: the shipped one).")
     ] = None,
@@ -186,7 +169,7 @@ def demo(
         f"drop:  {drop / 'nav'}  (truth in {drop / 'truth'}, preview {drop / 'preview.png'})"
     )
     try:
-        result = run_nightly(str(drop), str(store), 120.0)
+        result = run_nightly(str(drop), str(store), DEFAULT_WINDOW_S)
     except Exception as err:  # noqa: BLE001 - as in nightly
         console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
         raise typer.Exit(1) from None
@@ -194,3 +177,103 @@ def demo(
     print_detections(result, str(store))
     print_objects(result, str(store))
     console.print(f"inspect: rover-vision store catalog {store}")
+
+
+def _grey_image(path: Path):
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        fail(f"{path}: not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def perceive(
+    left: Annotated[Path, typer.Argument(help="Left NavCam image (PNG).")],
+    right: Annotated[Path, typer.Argument(help="Right NavCam image (PNG).")],
+    rig: Annotated[
+        tuple[Path, Path], typer.Option(help="Left and right camera model files (CAHV family).")
+    ],
+    units: Annotated[str, typer.Option(help="Length unit of the model files: m or mm.")] = "m",
+    detector: Annotated[
+        Path | None,
+        typer.Option(help="Detector ONNX model (default: the shipped int8 flight build)."),
+    ] = None,
+    threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = DetectorConfig().threads,
+    method: Annotated[
+        str,
+        typer.Option(help="auto (the shipped network for this rig, else CAHV), cahv or ann."),
+    ] = "auto",
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Detect the objects of one pair and measure their distances (no Prefect, no store)."""
+    from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch, read_model
+    from rovervision.detect import Detector
+    from rovervision.distance_net import shipped_network
+    from rovervision.perceive import perceive_pair
+    from rovervision.shipped import DETECTOR_FLIGHT, shipped_model
+
+    try:
+        models = [read_model(path, units=units) for path in rig]  # type: ignore[arg-type]
+        stereo = StereoRig(*models)
+        model = Detector(
+            detector or shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=threads)
+        )
+    except (CameraModelError, ValueError, FileNotFoundError) as err:
+        fail(str(err))
+    images = [_grey_image(left), _grey_image(right)]
+    for path, image, camera in zip((left, right), images, models, strict=True):
+        problem = image_size_mismatch(camera, (image.shape[1], image.shape[0]))
+        if problem:
+            fail(f"{path}: {problem}")
+    network = shipped_network(stereo.rig_id) if method != "cahv" else None
+    if method not in ("auto", "cahv", "ann") or (method == "ann" and network is None):
+        fail(f"method {method!r}: no network for this rig, or unknown")
+    result = perceive_pair(images[0], images[1], stereo, model, network)
+    if as_json:
+        rows = [
+            {
+                k: (None if isinstance(v, float) and math.isnan(v) else v)
+                for k, v in asdict(o).items()
+            }
+            for o in result.objects
+        ]
+        out = {"objects": rows, "rejected": result.rejected, "milliseconds": result.milliseconds}
+        typer.echo(json.dumps(out, indent=2))
+        return
+    table = Table(title=f"{left.name}: {len(result.objects)} objects (rig frame, metres)")
+    for column in (
+        "#",
+        "class",
+        "score",
+        "range m",
+        "IQR m",
+        "X",
+        "Y",
+        "Z",
+        "kp",
+        "miss mm",
+        "method",
+    ):
+        table.add_column(column, justify="left" if column == "class" else "right")
+    for k, o in enumerate(sorted(result.objects, key=lambda o: o.range_m), 1):
+        table.add_row(
+            str(k),
+            o.cls,
+            f"{o.score:.2f}",
+            f"{o.range_m:.3f}",
+            f"{o.range_q25_m:.2f}-{o.range_q75_m:.2f}",
+            f"{o.x_m:.2f}",
+            f"{o.y_m:.2f}",
+            f"{o.z_m:.2f}",
+            str(o.n_keypoints),
+            "-" if math.isnan(o.miss_m) else f"{o.miss_m * 1e3:.1f}",
+            o.method + (" (beyond training)" if o.beyond_training else ""),
+        )
+    console.print(table)
+    dropped = ", ".join(f"{n} {r.replace('_', ' ')}" for r, n in result.rejected.items() if n)
+    detections = sum(map(len, result.detections))
+    console.print(f"detections {detections} (left + right); dropped: {dropped or 'none'}")
+    console.print(
+        "ms: " + ", ".join(f"{stage} {ms:.0f}" for stage, ms in result.milliseconds.items())
+    )
