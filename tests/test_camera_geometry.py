@@ -182,6 +182,26 @@ def test_resampling_the_isro_pair_makes_rows_epipolar():
             assert rect_left[yl, xl] > 100 and rect_right[yr, xr] > 100
 
 
+def test_a_margin_widens_the_aligned_views_at_the_same_scale():
+    left, right = isro_rig()
+    plain = linearize_pair(left, right, image_size=(512, 512))
+    wide = linearize_pair(left, right, image_size=(512, 512), margin=0.1)
+    pad = 51
+    for narrow, wider in ((plain.left, wide.left), (plain.right, wide.right)):
+        assert wider.model.image_size == (512 + 2 * pad, 512 + 2 * pad)
+        np.testing.assert_allclose(wider.model.hs, narrow.model.hs)
+        # the plain view is the wide one's centre, pixel for pixel
+        np.testing.assert_allclose(
+            wider.source_map[pad : pad + 512, pad : pad + 512], narrow.source_map, atol=1e-3
+        )
+    points = left.center + np.array([[6.0, 0.5, -0.8], [3.0, -1.0, -1.0]])
+    rows = [m.model.project(points)[:, 1] for m in (wide.left, wide.right)]
+    np.testing.assert_allclose(rows[0], rows[1], atol=1e-9)  # still epipolar
+    seen = wide.left.source_map
+    corners = seen[[0, 0, -1, -1], [0, -1, 0, -1]]
+    assert np.all(np.any((corners < 0) | (corners > 1023), axis=1))  # beyond the image
+
+
 def test_linearize_needs_an_image_size_and_a_baseline():
     left, right = stereo_cahv()
     from dataclasses import replace

@@ -136,12 +136,17 @@ def linearize_pair(
     *,
     image_size: tuple[int, int] | None = None,
     range_m: float = 10.0,
+    margin: float = 0.0,
 ) -> EpipolarPair:
     """Epipolar-aligned CAHV models for a stereo pair, with the grids to resample to them.
 
     Both look along the mean of the two axes made perpendicular to the baseline, with
     rows along the baseline; the scale is the larger of the two cameras' (so neither
     output shows anything its original did not see). image_size defaults to the left's.
+    `margin` widens both outputs by that share of their size on every side at the same
+    scale, so that they hold the originals' edges too (where the two cameras are turned
+    apart, the edges of one lie outside the other's aligned view); what no original pixel
+    covers resamples to black.
     """
     out_size = image_size or _input_size(left)
     baseline = right.center - left.center
@@ -159,8 +164,13 @@ def linearize_pair(
         _fov_scales(left, z_axis, x_axis, y_axis, out_size),
         _fov_scales(right, z_axis, x_axis, y_axis, out_size),
     )
+    pad = (round(margin * out_size[0]), round(margin * out_size[1]))
+    wide = (out_size[0] + 2 * pad[0], out_size[1] + 2 * pad[1])
     aligned = [
-        _aligned_cahv(m.center, z_axis, x_axis, y_axis, scales, out_size) for m in (left, right)
+        _aligned_cahv(m.center, z_axis, x_axis, y_axis, scales, out_size).shifted(
+            -pad[0], -pad[1], image_size=wide
+        )
+        for m in (left, right)
     ]
     return EpipolarPair(
         LinearizedCamera(aligned[0], _source_map(aligned[0], left, range_m)),

@@ -1,0 +1,157 @@
+"""Dense depth: stereo range against the renderer's truth, the sky, the metric alignment of a
+monocular map, fusion and the scores."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from rovervision.camera import StereoRig, read_model
+from rovervision.depth import MONO, NONE, STEREO, RangeMap
+from rovervision.depth.align import (
+    AlignConfig,
+    align,
+    anchors_from_points,
+    anchors_from_ranges,
+    fit_inverse_depth,
+)
+from rovervision.depth.fuse import fuse
+from rovervision.depth.metrics import depth_scores, scale_shift_invariant
+from rovervision.depth.sky import sky_mask
+from rovervision.depth.stereo import StereoConfig, StereoDepth
+from rovervision.enhance import clahe
+from synth.generate import SynthOptions, generate
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """Two rendered 512x512 pairs of the Pragyan rig, enhanced, with their true ranges."""
+    root = tmp_path_factory.mktemp("depth")
+    generate(root, SynthOptions(sites=1, frames=2, seed=21, size=(512, 512)))
+    calibration = root / "nav" / "calibration"
+    rig = StereoRig(
+        read_model(calibration / "ch3_nav_left_cahv.txt", units="mm"),
+        read_model(calibration / "ch3_nav_right_cahv.txt", units="mm"),
+    )
+    out = []
+    lefts = sorted(root.glob("nav/data/calibrated/*/*_ncl_*.png"))
+    rights = sorted(root.glob("nav/data/calibrated/*/*_ncr_*.png"))  # each after its left
+    for left, right in zip(lefts, rights, strict=True):
+        images = [
+            clahe(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), 2.0, (8, 8)) for p in (left, right)
+        ]
+        with np.load(root / "truth" / "frames" / f"{left.stem}.npz") as truth:
+            out.append((images[0], images[1], truth["range"]))
+    return rig, out
+
+
+def test_stereo_ranges_are_true_within_a_percent_where_given(frames):
+    rig, pairs = frames
+    stereo = StereoDepth(rig)
+    for left, right, truth in pairs:
+        found = stereo.range_map(left, right)
+        assert found.range_m.shape == truth.shape and found.range_m.dtype == np.float32
+        scores = depth_scores(found.range_m, truth, (1.0, 10.0))
+        assert scores["abs_rel"] < 0.015, scores
+        assert scores["completeness"] > 0.4, scores
+        assert set(np.unique(found.source)) <= {NONE, STEREO}
+        assert np.array_equal(found.source == STEREO, found.valid)
+        near, far = (found.valid & (truth < 2)), (found.valid & (truth > 5))
+        assert np.median(found.error_m[far]) > 4 * np.median(found.error_m[near])
+
+
+def test_the_sky_gets_no_range(frames):
+    rig, pairs = frames
+    left, right, truth = pairs[0]
+    sky = sky_mask(left)
+    assert sky.mean() > 0.05 and np.isfinite(truth[sky]).mean() < 0.002, np.isfinite(truth[sky]).mean()
+    assert not StereoDepth(rig).range_map(left, right).valid[sky].any()
+
+
+def test_dark_shadows_below_the_horizon_are_not_sky():
+    image = np.full((100, 100), 120, np.uint8)
+    image[:20] = 0  # sky
+    image[50:70, 30:60] = 0  # a hard shadow on the ground
+    sky = sky_mask(image)
+    assert sky[:18].all() and not sky[50:70, 30:60].any()
+
+
+def test_a_finer_matching_scale_is_no_worse(frames):
+    rig, pairs = frames
+    left, right, truth = pairs[0]
+    coarse = depth_scores(StereoDepth(rig).range_map(left, right).range_m, truth, (1.0, 10.0))
+    fine = StereoDepth(rig, StereoConfig(scale=1.0)).range_map(left, right).range_m
+    assert depth_scores(fine, truth, (1.0, 10.0))["abs_rel"] <= coarse["abs_rel"] * 1.2
+
+
+def _relative_of(truth: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """A monocular-like map of the truth: an affine function of its inverse axial depth."""
+    width, height = rig.left.image_size
+    xs, ys = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    _, rays = rig.left.unproject(np.stack([xs.ravel(), ys.ravel()], 1))
+    axial = truth * (rays @ rig.left.unit_axis).reshape(height, width)
+    return (3.0 / axial + 0.2).astype(np.float32)
+
+
+def test_alignment_recovers_metric_range_from_few_noisy_anchors(frames):
+    rig, pairs = frames
+    left, _, truth = pairs[0]
+    relative = _relative_of(truth, rig)
+    rng = np.random.default_rng(0)
+    valid = np.flatnonzero(np.isfinite(truth) & (truth < 10))
+    picked = rng.choice(valid, 400, replace=False)
+    width = truth.shape[1]
+    pixels = np.stack([picked % width, picked // width], 1).astype(float)
+    ranges = truth.ravel()[picked] * (1 + rng.normal(0, 0.003, 400))
+    ranges[:80] *= rng.uniform(1.5, 3.0, 80)  # a fifth of the anchors are wrong
+    aligned, fit = align(
+        relative, rig.left, anchors_from_points(rig.left, pixels, ranges), MONO, left
+    )
+    assert fit.ok and fit.n_points == 400 and 300 <= fit.n_inliers <= 330
+    assert depth_scores(aligned.range_m, truth, (1.0, 10.0))["abs_rel"] < 0.01
+    assert not aligned.valid[sky_mask(left)].any()
+    assert set(np.unique(aligned.source)) <= {NONE, MONO}
+
+
+def test_a_fit_without_support_is_flagged_not_used(frames):
+    rig, pairs = frames
+    left, _, truth = pairs[0]
+    relative = _relative_of(truth, rig)
+    rng = np.random.default_rng(1)
+    flat = np.flatnonzero(np.isfinite(truth))[:5000]
+    noise = (flat, rng.uniform(0.05, 1.0, len(flat)))  # anchors that agree with nothing
+    aligned, fit = align(relative, rig.left, noise, MONO, left)
+    assert not fit.ok and fit.reason and not aligned.valid.any()
+    few = anchors_from_ranges(rig.left, np.where(np.isfinite(truth), truth, np.nan)[:1, :10])
+    assert not fit_inverse_depth(relative.ravel()[few[0]], few[1], AlignConfig()).ok
+
+
+def test_fusion_keeps_sure_stereo_and_fills_the_rest_from_mono():
+    shape = (4, 4)
+    stereo_range = np.full(shape, np.nan, np.float32)
+    stereo_range[0] = 5.0
+    stereo_error = np.full(shape, 0.01, np.float32)
+    stereo_error[0, 0] = 1.0  # unsure: the mono value wins there
+    stereo = RangeMap.from_layers(stereo_range, stereo_error, STEREO)
+    mono_range = np.full(shape, 6.0, np.float32)
+    mono_range[3, 3] = np.nan
+    mono = RangeMap.from_layers(mono_range, np.full(shape, 0.3), MONO)
+    fused = fuse(stereo, mono)
+    assert fused.source[0, 1] == STEREO and fused.range_m[0, 1] == 5.0
+    assert fused.source[0, 0] == MONO and fused.range_m[0, 0] == 6.0
+    assert fused.source[2, 2] == MONO and fused.source[3, 3] == NONE
+    assert not np.isfinite(fused.range_m[3, 3])
+    assert fuse(stereo, None) is stereo
+
+
+def test_scores():
+    truth = np.array([[1.0, 2.0, 4.0, np.nan]], np.float32)
+    predicted = np.array([[1.1, 2.0, np.nan, 3.0]], np.float32)
+    scores = depth_scores(predicted, truth, (1.0, 10.0))
+    assert scores["abs_rel"] == pytest.approx(0.05)
+    assert scores["completeness"] == pytest.approx(2 / 3) and scores["n"] == 2
+    assert scores["delta1"] == 1.0 and scores["rmse_m"] == pytest.approx(np.sqrt(0.005))
+    relative = 2.0 / truth + 1.0
+    best = scale_shift_invariant(relative, truth, (1.0, 10.0))
+    np.testing.assert_allclose(best[0, :3], truth[0, :3], rtol=1e-5)
