@@ -179,3 +179,62 @@ def eval_distances(
         table.add_row(name, str(value if not isinstance(value, float) else f"{value:.4f}"))
     console.print(table)
     console.print(f"scores: {json_out}; plots: {', '.join(str(p) for p in drawn)}")
+
+
+def eval_depth(
+    drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
+    truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
+    store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
+    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    method: Annotated[str, typer.Option(help="fused, stereo or mono (as `depth`).")] = "fused",
+    mono: Annotated[
+        str | None,
+        typer.Option(help="The monocular source: depth-anything (needs --mono-weights)."),
+    ] = None,
+    mono_weights: Annotated[
+        Path | None, typer.Option(help="A local Depth Anything V2 folder (Hugging Face layout).")
+    ] = None,
+) -> None:
+    """Score the depth stage's maps against a synthetic drop's true ranges, 1-10 m and by band;
+    error maps and the error-by-range plot beside the JSON."""
+    if not (truth / "options.json").is_file():
+        fail(f"{truth}: not a synthetic drop's truth folder (no options.json)")
+    prefect_defaults()
+    from flows.depth import depth_maps
+    from schemas import ArtifactRef
+    from storage import open_store
+    from training.eval_depth import evaluate, plot_error_by_range
+    from training.eval_detector import json_safe
+
+    weights = str(mono_weights) if mono_weights else None
+    try:
+        with console.status(f"running the depth flow on {drop}"):
+            made = depth_maps(
+                drop=drop, store=store, method=method, mono=mono, mono_weights=weights
+            )
+        folder = json_out.parent
+        summary = evaluate(
+            open_store(store), ArtifactRef.from_dict(made["depth"]), truth, folder / "depth-errors"
+        )
+    except (FileNotFoundError, LookupError, ValueError) as err:
+        fail(str(err))
+    json_out.parent.mkdir(parents=True, exist_ok=True)
+    json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+    plot = plot_error_by_range(summary, folder / "depth_error_by_range.png")
+    table = Table(title=f"depth of {summary['n_frames']} frames of {drop}, 1-10 m and by band")
+    for column in ("band m", "map", "AbsRel", "RMSE m", "delta<1.25", "completeness"):
+        table.add_column(column, justify="left" if column in ("band m", "map") else "right")
+    for name, scores in summary["maps"].items():
+        for label, entry in [("1-10", scores["main"])] + [
+            (f"{b['band_m'][0]:g}-{b['band_m'][1]:g}", b) for b in scores["bands"]
+        ]:
+            table.add_row(
+                label,
+                name,
+                score_cell(entry["abs_rel"]),
+                score_cell(entry["rmse_m"]),
+                score_cell(entry["delta1"]),
+                score_cell(entry["completeness"]),
+            )
+    console.print(table)
+    console.print(f"scores: {json_out}; error maps: {folder / 'depth-errors'}; plot: {plot}")

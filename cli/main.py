@@ -22,6 +22,7 @@ app = typer.Typer(
 app.command("demo", rich_help_panel="run")(run.demo)
 app.command("nightly", rich_help_panel="run")(run.nightly)
 app.command("perceive", rich_help_panel="run")(run.perceive)
+app.command("depth", rich_help_panel="run")(run.depth)
 app.command("synth", rich_help_panel="data")(data.synth)
 app.command("convert-coco", rich_help_panel="data")(data.convert_coco)
 app.command("build-training-set", rich_help_panel="data")(data.build_training_set)
@@ -30,6 +31,7 @@ app.command("quantize-detector", rich_help_panel="train")(train.quantize_detecto
 app.command("train-ann", rich_help_panel="train")(train.train_ann)
 app.command("eval-detector", rich_help_panel="evaluate")(evaluate.eval_detector)
 app.command("eval-distances", rich_help_panel="evaluate")(evaluate.eval_distances)
+app.command("eval-depth", rich_help_panel="evaluate")(evaluate.eval_depth)
 app.add_typer(store.app, name="store")
 app.add_typer(camera.app, name="camera")
 

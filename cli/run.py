@@ -17,13 +17,21 @@ from rovervision.detect import DetectorConfig
 
 
 def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | None = None) -> dict:
-    """Run the flow with a progress bar; returns its result (raises if the run failed)."""
+    """Run the nightly flow with a progress bar; returns its result (raises if it failed)."""
     prefect_defaults()
     from flows.nightly import nightly
+
+    return with_progress(
+        "nightly", nightly, drop=drop, store=store, pair_window_s=pair_window_s, detector=detector
+    )
+
+
+def with_progress(name: str, flow, **parameters) -> dict:
+    """Run `flow` with a bar per stage; returns its result (raises if the run failed)."""
     from tasks.progress import add_listener, remove_listener
 
     with progress_bars() as progress:
-        bars: dict[str, int] = {"flow": progress.add_task("starting the nightly flow", total=None)}
+        bars: dict[str, int] = {"flow": progress.add_task(f"starting the {name} flow", total=None)}
 
         def listen(stage: str, done: int, total: int) -> None:
             if stage not in bars:
@@ -32,7 +40,7 @@ def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | Non
 
         add_listener(listen)
         try:
-            return nightly(drop=drop, store=store, pair_window_s=pair_window_s, detector=detector)
+            return flow(**parameters)
         finally:
             remove_listener(listen)
 
@@ -177,6 +185,113 @@ def demo(
     print_detections(result, str(store))
     print_objects(result, str(store))
     console.print(f"inspect: rover-vision store catalog {store}")
+
+
+def depth(
+    drop: Annotated[
+        str,
+        typer.Argument(help="The drop: a folder or s3:// prefix that holds nav/ (or nav/ itself)."),
+    ],
+    store: Annotated[
+        str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
+    ],
+    method: Annotated[
+        str,
+        typer.Option(
+            help="fused (stereo, and the monocular map where stereo is unsure), stereo or mono."
+        ),
+    ] = "fused",
+    mono: Annotated[
+        str | None,
+        typer.Option(help="The monocular source: depth-anything (needs --mono-weights)."),
+    ] = None,
+    mono_weights: Annotated[
+        Path | None,
+        typer.Option(
+            help="A local Depth Anything V2 folder (Hugging Face layout); nothing is downloaded."
+        ),
+    ] = None,
+    previews: Annotated[
+        Path | None,
+        typer.Option(
+            help="Folder for preview PNGs (default: STORE/../depth-previews for a local store; none on S3)."
+        ),
+    ] = None,
+) -> None:
+    """Dense range maps of a drop's left frames: ingest, enhance, detect, match (found in the
+    store when the nightly flow ran) and depth, with a preview PNG per frame."""
+    from tasks.depth import DepthConfig
+
+    try:
+        DepthConfig(
+            method=method, mono=mono, mono_weights=str(mono_weights) if mono_weights else None
+        )
+    except ValueError as err:
+        fail(str(err))
+    if mono_weights is not None and not mono_weights.is_dir():
+        fail(f"{mono_weights}: no such folder (--mono-weights)")
+    prefect_defaults()
+    from flows.depth import depth_maps
+
+    try:
+        result = with_progress(
+            "depth",
+            depth_maps,
+            drop=drop,
+            store=store,
+            method=method,
+            mono=mono,
+            mono_weights=str(mono_weights) if mono_weights else None,
+        )
+    except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
+        console.print(f"[red]depth run failed:[/red] {type(err).__name__}: {err}")
+        raise typer.Exit(1) from None
+    folder = previews
+    if folder is None and "://" not in store:
+        folder = Path(store).parent / "depth-previews"
+    print_depth(result, store, folder)
+
+
+def print_depth(result: dict, store: str, previews: Path | None) -> None:
+    """The maps made, a row per frame and map, and the previews written."""
+    import cv2
+
+    from rovervision.depth import RangeMap
+    from rovervision.depth.preview import preview
+    from schemas import ArtifactRef
+    from storage import open_store
+    from tasks.depth import read_map
+    from tasks.stage_inputs import decode_image
+
+    opened = open_store(store)
+    rows = opened.read_table(ArtifactRef.from_dict(result["depth"])).to_pylist()
+    table = Table(title=f"depth maps ({len(rows)}), store {store}")
+    for column in ("frame", "map", "with range", "alignment"):
+        table.add_column(column, justify="right" if column == "with range" else "left")
+    for row in rows:
+        fit = ""
+        if row["align_ok"] is not None:
+            fit = "ok" if row["align_ok"] else f"flagged: {row['align_reason']}"
+            if row["align_residual"] is not None:
+                fit += f" ({row['align_inliers']}/{row['align_points']} points, residual {row['align_residual']:.3f})"
+        table.add_row(row["product_id"], row["map"], f"{row['valid_share']:.1%}", fit)
+    console.print(table)
+    if previews is None:
+        return
+    previews.mkdir(parents=True, exist_ok=True)
+    images = {
+        r["product_id"]: r
+        for r in opened.read_table(ArtifactRef.from_dict(result["enhanced"])).to_pylist()
+        if r["side"] == "left"
+    }
+    for row in rows:
+        if row["map"] != "fused" or row["product_id"] not in images:
+            continue
+        depth_map = RangeMap(read_map(row), read_map(row, "error_m"), read_map(row, "source"))
+        path = previews / f"{row['product_id']}.png"
+        if not cv2.imwrite(str(path), preview(decode_image(images[row["product_id"]]), depth_map)):
+            fail(f"{path}: could not write the preview", 1)
+    console.print(f"previews: {previews}")
 
 
 def _grey_image(path: Path):

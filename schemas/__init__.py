@@ -3,6 +3,7 @@
 Importing this package registers every schema, so any reader knows them all.
 """
 
+from schemas.depth import DEPTH
 from schemas.detections import DETECTIONS
 from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
@@ -15,6 +16,7 @@ from schemas.refs import ArtifactRef
 from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
 
 __all__ = [
+    "DEPTH",
     "DETECTIONS",
     "ENHANCED",
     "MANIFEST",

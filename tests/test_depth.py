@@ -65,7 +65,9 @@ def test_the_sky_gets_no_range(frames):
     rig, pairs = frames
     left, right, truth = pairs[0]
     sky = sky_mask(left)
-    assert sky.mean() > 0.05 and np.isfinite(truth[sky]).mean() < 0.002, np.isfinite(truth[sky]).mean()
+    assert sky.mean() > 0.05 and np.isfinite(truth[sky]).mean() < 0.002, np.isfinite(
+        truth[sky]
+    ).mean()
     assert not StereoDepth(rig).range_map(left, right).valid[sky].any()
 
 

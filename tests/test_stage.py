@@ -13,10 +13,10 @@ from rovervision.detect import DetectorConfig
 from rovervision.match import MatchConfig
 from rovervision.training_set import LabelConfig
 from schemas import ArtifactRef
-from tasks import detect, enhance, ingest, match, training_set, triangulate
+from tasks import depth, detect, enhance, ingest, match, training_set, triangulate
 from tasks._stage import Stage, StageResult, config_from_dict, failed_on_io
 
-STAGES = (ingest, enhance, detect, match, triangulate, training_set)
+STAGES = (ingest, enhance, detect, match, triangulate, training_set, depth)
 
 
 @pytest.mark.parametrize("module", STAGES, ids=lambda m: m.__name__)

@@ -1,14 +1,16 @@
 """Stereo range: OpenCV's semi-global matching on the epipolar-aligned pair, back on the left
 image's own pixels.
 
-The pair is resampled once per rig onto two aligned CAHV models (`linearize_pair`) at half
-the frame's size: SGBM's cost grows with width x height x disparities, and at half size the
-near field's disparity (about 250 px at 0.7 m on Pragyan's 0.24 m baseline) fits a 256 search
-while the far field keeps a precision of 1/16 px at half size. SGBM's own left-right check
-(disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; its parabola fit
-gives the sub-pixel disparity. The disparity map, which is affine in the image for a plane,
-is interpolated onto the original left pixels, and each pixel's point comes from
-triangulating the two aligned rays, so its range is along that pixel's own ray.
+SGBM's cost grows with width x height x disparities, and the near field needs a wide search
+(about 280 px at 0.7 m on Pragyan's 0.24 m baseline at 1024 px) that the far field, a few
+tens of pixels, does not. So the pair is matched twice, each time resampled onto two aligned
+CAHV models (`linearize_pair`): at half size over the whole range, and at full size over
+the far range only, whose finer pixels the far field's small disparities need; a row of the
+frame takes the full-size ranges where the half-size ones show it holds nothing nearer.
+SGBM's own left-right check (disp12MaxDiff), uniqueness test and speckle filter drop unsure
+matches, and its parabola fit gives the sub-pixel disparity. Each disparity map, affine in
+the image for a plane, is interpolated onto the original left pixels, and each pixel's
+point comes from triangulating the two aligned rays, so its range is along its own ray.
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ _FIXED_POINT = 16  # OpenCV's disparities are integers in 1/16 px
 class StereoConfig:
     """Matching parameters (all enter the depth stage's key)."""
 
-    scale: float = 0.5  # the matching resolution, as a share of the frame's
+    scale: float = 0.5  # the whole range is matched at this share of the frame's size
+    min_range_m: float = 0.7  # the nearest range searched: sets that search's width
+    fine_min_range_m: float | None = 6.0  # the far range matched at full size (None: not)
     margin: float = 0.06  # the aligned views widened by this share a side (linearize_pair)
-    min_range_m: float = 0.7  # the nearest range searched: sets the disparity range
     block_px: int = 5  # SGBM block at the matching resolution
     uniqueness: int = 10  # percent by which the best cost must beat the second
     lr_max_diff_px: int = 1  # left-right consistency, px at the matching resolution
@@ -48,49 +51,42 @@ class StereoConfig:
     max_range_m: float = 80.0  # beyond this a disparity of a few px says little
 
 
-class StereoDepth:
-    """Range maps of the left images of one rig's pairs (the rig's grids are made once)."""
+class _Matching:
+    """One matching of the pair: the aligned views at one size, over one range of disparity."""
 
-    def __init__(self, rig: StereoRig, conf: StereoConfig | None = None) -> None:
-        self.rig = rig
-        self.conf = conf or StereoConfig()
-        size = rig.left.image_size
-        if size is None:
-            raise ValueError("stereo depth needs the left model's image size")
-        self.size = size
-        self.match_size = (
-            max(16, round(size[0] * self.conf.scale)),
-            max(16, round(size[1] * self.conf.scale)),
-        )
+    def __init__(self, stereo: StereoDepth, scale: float, min_range_m: float) -> None:
+        self.stereo, self.conf, self.rig = stereo, stereo.conf, stereo.rig
+        width, height = stereo.size
+        self.match_size = (max(16, round(width * scale)), max(16, round(height * scale)))
+        self.shrink = self.match_size[0] / width
+        self.min_range_m = min_range_m
 
     @cached_property
-    def _aligned(self) -> EpipolarPair:
+    def pair(self) -> EpipolarPair:
         return linearize_pair(
             self.rig.left, self.rig.right, image_size=self.match_size, margin=self.conf.margin
         )
 
-    @cached_property
-    def _back(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For each original left pixel: where it lies in the aligned left image, and its own
-        ray (origin, unit direction)."""
-        pair = self._aligned
-        width, height = self.size
-        xs, ys = np.meshgrid(
-            np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
-        )
-        origins, directions = self.rig.left.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
-        at = pair.left.model.project(origins + 10.0 * directions)
-        grid = np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
-        return grid, origins, directions
+    @property
+    def focal_px(self) -> float:
+        """The aligned models' horizontal focal length in matching pixels."""
+        return self.pair.left.model.hs
 
     @cached_property
-    def _matcher(self) -> cv2.StereoSGBM:
-        widest = self.focal_px * self.rig.baseline / self.conf.min_range_m
-        disparities = _FIXED_POINT * math.ceil(widest / _FIXED_POINT)
+    def back(self) -> np.ndarray:
+        """For each original left pixel, where it lies in the aligned left image."""
+        origins, directions = self.stereo.rays
+        at = self.pair.left.model.project(origins + 10.0 * directions)
+        width, height = self.stereo.size
+        return np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
+
+    @cached_property
+    def matcher(self) -> cv2.StereoSGBM:
+        widest = self.focal_px * self.rig.baseline / self.min_range_m
         block = self.conf.block_px
         return cv2.StereoSGBM.create(
             minDisparity=0,
-            numDisparities=disparities,
+            numDisparities=_FIXED_POINT * math.ceil(widest / _FIXED_POINT),
             blockSize=block,
             P1=8 * block * block,
             P2=32 * block * block,
@@ -101,39 +97,12 @@ class StereoDepth:
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
         )
 
-    @property
-    def focal_px(self) -> float:
-        """The aligned models' horizontal focal length in matching pixels."""
-        return self._aligned.left.model.hs
-
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Disparity (matching px, float32) on the aligned left image; NaN where unmatched."""
-        pair = self._aligned
-        shrink = self.match_size[0] / self.size[0]
-        images = []
-        for image, camera in ((left, pair.left), (right, pair.right)):
-            image = _grey8(image)
-            if shrink < 1:  # blur to the matching resolution before sampling it
-                sigma = 0.5 / shrink
-                image = cv2.GaussianBlur(image, (0, 0), sigma)
-            images.append(camera.resample(image))
-        # SGBM leaves the first numDisparities columns unmatched; a far point there is seen
-        # by both cameras, so the images are widened on the left by that much first
-        pad = self._matcher.getNumDisparities()
-        wide = [cv2.copyMakeBorder(im, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for im in images]
-        raw = self._matcher.compute(wide[0], wide[1])[:, pad:].astype(np.float32) / _FIXED_POINT
-        raw[raw <= 0] = np.nan
-        return _drop_edges(self._seen_by_both(raw), self.conf.edge_px, self.conf.edge_ratio)
-
     @cached_property
-    def _covered(self) -> tuple[np.ndarray, np.ndarray]:
+    def covered(self) -> tuple[np.ndarray, np.ndarray]:
         """Where each aligned view holds its original image, a block away from its edge."""
         kernel = np.ones((self.conf.block_px + 2, self.conf.block_px + 2), np.uint8)
         masks = []
-        for camera, model in (
-            (self._aligned.left, self.rig.left),
-            (self._aligned.right, self.rig.right),
-        ):
+        for camera, model in ((self.pair.left, self.rig.left), (self.pair.right, self.rig.right)):
             grid = camera.source_map
             width, height = model.image_size
             inside = (grid[..., 0] >= 0) & (grid[..., 1] >= 0)
@@ -141,10 +110,26 @@ class StereoDepth:
             masks.append(cv2.erode(inside.astype(np.uint8), kernel) > 0)
         return masks[0], masks[1]
 
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Disparity (matching px, float32) on the aligned left image; NaN where unmatched."""
+        images = []
+        for image, camera in ((left, self.pair.left), (right, self.pair.right)):
+            image = _grey8(image)
+            if self.shrink < 1:  # blur to the matching resolution before sampling it
+                image = cv2.GaussianBlur(image, (0, 0), 0.5 / self.shrink)
+            images.append(camera.resample(image))
+        # SGBM leaves the first numDisparities columns unmatched; a far point there is seen
+        # by both cameras, so the images are widened on the left by that much first
+        pad = self.matcher.getNumDisparities()
+        wide = [cv2.copyMakeBorder(im, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for im in images]
+        raw = self.matcher.compute(wide[0], wide[1])[:, pad:].astype(np.float32) / _FIXED_POINT
+        raw[raw <= 0] = np.nan
+        return _drop_edges(self._seen_by_both(raw), self.conf.edge_px, self.conf.edge_ratio)
+
     def _seen_by_both(self, disparity: np.ndarray) -> np.ndarray:
         """Matches whose blocks lie inside both originals: a block on the edge of the black
         that surrounds an aligned view matches the other view's edge, at a false disparity."""
-        left, right = self._covered
+        left, right = self.covered
         ys, xs = np.nonzero(np.isfinite(disparity) & left)
         at = np.rint(xs - disparity[ys, xs]).astype(np.int64)
         ok = (at >= 0) & (at < disparity.shape[1])
@@ -153,28 +138,60 @@ class StereoDepth:
         kept[ys[ok], xs[ok]] = disparity[ys[ok], xs[ok]]
         return kept
 
-    def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
-        """The left image's range map from the pair (enhanced or raw grey images)."""
-        disparity = self.disparity(left, right)
-        grid, origins, directions = self._back
-        near = _interpolate(disparity, grid, self.conf.max_gap_ratio)
-        pair = self._aligned
+    def ranges(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Range along each original left pixel's ray (NaN: none), and its error band."""
+        near = _interpolate(self.disparity(left, right), self.back, self.conf.max_gap_ratio)
         flat = near.ravel()
         keep = np.isfinite(flat)
-        at = grid.reshape(-1, 2)[keep].astype(np.float64)
-        o_left, d_left = pair.left.model.unproject(at)
-        o_right, d_right = pair.right.model.unproject(
-            at - np.stack([flat[keep], 0 * flat[keep]], 1)
-        )
+        at = self.back.reshape(-1, 2)[keep].astype(np.float64)
+        o_left, d_left = self.pair.left.model.unproject(at)
+        shifted = at - np.stack([flat[keep], np.zeros(keep.sum())], 1)
+        o_right, d_right = self.pair.right.model.unproject(shifted)
         points, _ = triangulate_rays(o_left, d_left, o_right, d_right)
+        origins, directions = self.stereo.rays
         ranges = np.full(flat.shape, np.nan)
-        along = np.einsum("ij,ij->i", points - origins[keep], directions[keep])
-        ranges[keep] = along
+        ranges[keep] = np.einsum("ij,ij->i", points - origins[keep], directions[keep])
         ranges = ranges.reshape(near.shape)
         ranges[(ranges <= 0) | (ranges > self.conf.max_range_m)] = np.nan
+        band = ranges**2 * self.conf.sigma_px / (self.focal_px * self.rig.baseline)
+        return ranges, band
+
+
+class StereoDepth:
+    """Range maps of the left images of one rig's pairs (the rig's grids are made once)."""
+
+    def __init__(self, rig: StereoRig, conf: StereoConfig | None = None) -> None:
+        self.rig = rig
+        self.conf = conf or StereoConfig()
+        if rig.left.image_size is None:
+            raise ValueError("stereo depth needs the left model's image size")
+        self.size = rig.left.image_size
+        self.whole = _Matching(self, self.conf.scale, self.conf.min_range_m)
+        fine = self.conf.fine_min_range_m
+        self.far = None if fine is None or self.conf.scale >= 1 else _Matching(self, 1.0, fine)
+
+    @cached_property
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each original left pixel's own ray: origins and unit directions (row-major)."""
+        width, height = self.size
+        xs, ys = np.meshgrid(
+            np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
+        )
+        return self.rig.left.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
+
+    def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
+        """The left image's range map from the pair (enhanced or raw grey images)."""
+        ranges, band = self.whole.ranges(left, right)
+        if self.far is not None:
+            far, far_band = self.far.ranges(left, right)
+            # a row takes the far matching where the whole one holds nothing nearer in it
+            with np.errstate(invalid="ignore"):
+                nearest = np.nanmin(np.where(np.isfinite(ranges), ranges, np.inf), axis=1)
+                rows = (nearest >= self.far.min_range_m)[:, None]
+                take = rows & np.isfinite(far) & (far >= self.far.min_range_m)
+            ranges, band = np.where(take, far, ranges), np.where(take, far_band, band)
         ranges[sky_mask(left)] = np.nan
-        sigma_range = ranges**2 * self.conf.sigma_px / (self.focal_px * self.rig.baseline)
-        return RangeMap.from_layers(ranges, sigma_range, STEREO)
+        return RangeMap.from_layers(ranges, band, STEREO)
 
 
 def _grey8(image: np.ndarray) -> np.ndarray:

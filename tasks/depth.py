@@ -1,0 +1,222 @@
+"""Stage depth: a dense range map of every pair's left frame, from stereo and, where a
+monocular model is given, its map aligned to metric and fused with the stereo one.
+
+Reads the pairs (for each pair's own camera models), the enhanced images pair by pair and
+the matched keypoints (CAHV-triangulated: metric anchors for the monocular alignment beside
+the confident stereo pixels), and writes one `depth` artifact, chunk by chunk of pairs: per
+frame the fused map and the map of each source. The monocular model enters the key by its
+sha256, not its path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import pyarrow as pa
+
+from rovervision.camera import StereoRig
+from rovervision.camera.triangulate import triangulate
+from rovervision.depth import RangeMap
+from rovervision.depth.align import (
+    AlignConfig,
+    Alignment,
+    align,
+    anchors_from_points,
+    anchors_from_ranges,
+)
+from rovervision.depth.fuse import fuse
+from rovervision.depth.maps import DEPTH_ANYTHING, SOURCE_NAMES
+from rovervision.depth.stereo import StereoConfig, StereoDepth
+from schemas import DEPTH, ArtifactRef, artifact_key
+from storage import IMAGE_PARTITIONS, ArtifactStore
+from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
+
+STAGE = "depth"
+STAGE_VERSION = 1
+INPUTS = ("pairs", "enhanced", "matches")
+METHODS = ("fused", "stereo", "mono")
+MONO_SOURCES = ("depth-anything",)
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """What makes the maps (all in the key but the weights' path and the threads)."""
+
+    method: str = "fused"  # fused, stereo, or mono (the monocular map alone, aligned)
+    mono: str | None = None  # the monocular source: None or "depth-anything"
+    mono_weights: str | None = None  # its local weights folder (Hugging Face layout)
+    stereo: StereoConfig = field(default_factory=StereoConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    max_stereo_error: float = 0.02  # stereo pixels surer than this share of range are kept
+    threads: int = 2
+    chunk_pairs: int = 4
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown depth method {self.method!r} (known: {', '.join(METHODS)})")
+        if self.mono is not None and self.mono not in MONO_SOURCES:
+            known = ", ".join(MONO_SOURCES)
+            raise ValueError(f"unknown monocular source {self.mono!r} (known: {known})")
+        if self.method == "mono" and self.mono is None:
+            raise ValueError("the mono method needs a monocular source (--mono)")
+        if self.mono is not None and not self.mono_weights:
+            raise ValueError(f"the {self.mono} source needs its weights folder (--mono-weights)")
+
+    def key_params(self, mono_sha256: str | None) -> dict:
+        params = asdict(self)
+        del params["mono_weights"], params["threads"]
+        return {**params, "mono_sha256": mono_sha256}
+
+
+def _mono_model(conf: DepthConfig):
+    """The monocular model named by `conf` (None when there is none)."""
+    if conf.mono is None:
+        return None
+    from rovervision.depth.depth_anything import DepthAnything
+
+    return DepthAnything(conf.mono_weights, threads=conf.threads)
+
+
+def key(conf: DepthConfig, inputs: Inputs, store: ArtifactStore) -> str:
+    """The depth artifact key: the config, the monocular model's bytes and the inputs."""
+    model = _mono_model(conf)
+    params = conf.key_params(model.sha256 if model else None)
+    return artifact_key(STAGE, STAGE_VERSION, params, [inputs[name].key for name in INPUTS])
+
+
+def _result(depth: ArtifactRef, *, reused: bool) -> StageResult:
+    return StageResult({"depth": depth}, {"depth_maps": depth.rows}, reused)
+
+
+def _keypoint_anchors(rows: list[dict], rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) of the left image and CAHV ranges (N,) of a pair's matched keypoints."""
+    if not rows:
+        return np.empty((0, 2)), np.empty(0)
+    left = np.array([[r["x_left"], r["y_left"]] for r in rows], float)
+    right = np.array([[r["x_right"], r["y_right"]] for r in rows], float)
+    points, _ = triangulate(rig.left, rig.right, left, right)
+    ranges = np.linalg.norm(points - rig.left.center, axis=1)
+    keep = np.isfinite(ranges)
+    return left[keep], ranges[keep]
+
+
+def _row(
+    carried: dict, name: str, depth: RangeMap, relative=None, fit: Alignment | None = None
+) -> dict:
+    height, width = depth.range_m.shape
+    row = {
+        **carried,
+        "map": name,
+        "width": width,
+        "height": height,
+        "range_m": depth.range_m.astype("<f4").tobytes(),
+        "error_m": depth.error_m.astype("<f4").tobytes(),
+        "source": depth.source.astype(np.uint8).tobytes(),
+        "relative": None if relative is None else relative.astype("<f4").tobytes(),
+        "valid_share": float(depth.valid.mean()),
+    }
+    if fit is not None:
+        row.update(
+            align_ok=fit.ok,
+            align_scale=None if np.isnan(fit.scale) else fit.scale,
+            align_shift=None if np.isnan(fit.shift) else fit.shift,
+            align_points=fit.n_points,
+            align_inliers=fit.n_inliers,
+            align_residual=None if np.isnan(fit.median_residual) else fit.median_residual,
+            align_reason=fit.reason,
+        )
+    return row
+
+
+def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
+    left, right = (decode_image(image) for image in pair)
+    carried = {
+        "pair_id": pair[0]["pair_id"],
+        "product_id": pair[0]["product_id"],
+        "version": pair[0]["version"],
+        "model_sha256": model.sha256 if model else None,
+        **{name: pair[0][name] for name in IMAGE_PARTITIONS},
+    }
+    stereo_map = stereo.range_map(left, right)
+    rows = [_row(carried, "stereo", stereo_map)]
+    mono_map = None
+    if model is not None:
+        relative = model.predict(left)
+        if model.metric:  # metres of axial depth: aligned all the same, in inverse depth
+            with np.errstate(divide="ignore"):
+                relative = np.where(relative > 0, 1.0 / relative, np.nan).astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            sure = stereo_map.error_m <= conf.max_stereo_error * stereo_map.range_m
+        stereo_flat, stereo_inverse = anchors_from_ranges(rig.left, stereo_map.range_m, sure)
+        key_flat, key_inverse = anchors_from_points(rig.left, *keypoints)
+        anchors = (
+            np.concatenate([key_flat, stereo_flat]),
+            np.concatenate([key_inverse, stereo_inverse]),
+        )
+        mono_map, fit = align(relative, rig.left, anchors, DEPTH_ANYTHING, left, conf.align)
+        rows.append(_row(carried, SOURCE_NAMES[DEPTH_ANYTHING], mono_map, relative, fit))
+    if conf.method == "stereo":
+        fused = stereo_map
+    elif conf.method == "mono":
+        fused = mono_map
+    else:
+        fused = fuse(stereo_map, mono_map, conf.max_stereo_error)
+    rows.insert(0, _row(carried, "fused", fused))
+    return rows
+
+
+def run(
+    conf: DepthConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+) -> StageResult:
+    """The range maps of the pairs' left frames; returns at once if made before."""
+    pairs, enhanced, matches = (inputs[name] for name in INPUTS)
+    model = _mono_model(conf)
+    params = conf.key_params(model.sha256 if model else None)
+    depth_key = artifact_key(
+        STAGE, STAGE_VERSION, params, [r.key for r in (pairs, enhanced, matches)]
+    )
+    if store.exists(STAGE, depth_key):
+        return _result(store.ref(STAGE, depth_key), reused=True)
+    rigs = pair_rigs(store, pairs)
+    by_pair: dict[str, list[dict]] = {}
+    for row in store.read_table(matches).to_pylist():
+        by_pair.setdefault(row["pair_id"], []).append(row)
+    stereo_by_rig: dict[StereoRig, StereoDepth] = {}
+    total = store.manifest(enhanced).rows // 2
+    with store.writer(
+        STAGE,
+        DEPTH,
+        stage_version=STAGE_VERSION,
+        params=params,
+        inputs=[pairs, enhanced, matches],
+        partition_by=IMAGE_PARTITIONS,
+    ) as out:
+        rows: list[dict] = []
+        done = 0
+        for pair in pairs_of(store, enhanced):
+            rig = rigs.get(pair[0]["pair_id"])
+            if len(pair) == 2 and rig is not None:
+                stereo = stereo_by_rig.setdefault(rig, StereoDepth(rig, conf.stereo))
+                keypoints = _keypoint_anchors(by_pair.get(pair[0]["pair_id"], []), rig)
+                rows += _frame_rows(conf, pair, rig, stereo, model, keypoints)
+            done += 1
+            if done % conf.chunk_pairs == 0:
+                out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))
+                rows = []
+                if progress:
+                    progress(done, total)
+        out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))
+        if progress:
+            progress(done, total)
+    return _result(out.ref, reused=False)
+
+
+def read_map(row: dict, layer: str = "range_m") -> np.ndarray:
+    """One layer of a depth row as an (H, W) array."""
+    dtype = np.uint8 if layer == "source" else np.dtype("<f4")
+    return np.frombuffer(row[layer], dtype).reshape(row["height"], row["width"])
+
+
+stage = Stage(STAGE, DepthConfig, INPUTS, run, key)

@@ -1,0 +1,147 @@
+"""The depth stage on an ingested synthetic drop: maps per frame, the key, a monocular source
+aligned to the stereo and keypoint anchors, and the commands `depth` and `eval-depth`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from prefect.testing.utilities import prefect_test_harness
+from typer.testing import CliRunner
+
+from cli.main import app
+from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO
+from rovervision.depth.metrics import depth_scores
+from storage import open_store
+from synth.generate import SynthOptions, generate
+from tasks import depth, detect, enhance, ingest, match
+from training.eval_depth import truth_range
+
+
+@pytest.fixture(scope="module")
+def drop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("depth-drop")
+    generate(root, SynthOptions(sites=1, frames=2, seed=23, size=(512, 512)))
+    return root
+
+
+@pytest.fixture()
+def staged(drop, tmp_path):
+    store = open_store(str(tmp_path / "store"))
+    made = {"drop": str(drop)}
+    for module, conf in (
+        (ingest, ingest.IngestConfig()),
+        (enhance, enhance.EnhanceConfig()),
+        (detect, detect.DetectConfig()),
+        (match, match.MatchStageConfig()),
+    ):
+        made |= module.run(conf, made, store).outputs
+    return store, {name: made[name] for name in depth.INPUTS}
+
+
+def test_every_left_frame_gets_a_fused_and_a_stereo_map(drop, staged):
+    store, inputs = staged
+    result = depth.run(depth.DepthConfig(), inputs, store)
+    ref = result.outputs["depth"]
+    rows = store.read_table(ref).to_pylist()
+    assert result.counts == {"depth_maps": 4} and {r["map"] for r in rows} == {"fused", "stereo"}
+    for row in rows:
+        ranges = depth.read_map(row)
+        assert ranges.shape == (512, 512) and row["relative"] is None
+        source = depth.read_map(row, "source")
+        assert set(np.unique(source)) <= {NONE, STEREO}
+        assert row["valid_share"] == pytest.approx(np.isfinite(ranges).mean())
+        scores = depth_scores(ranges, truth_range(drop / "truth", row["product_id"]), (1, 10))
+        assert scores["abs_rel"] < 0.015 and scores["completeness"] > 0.4
+    assert depth.run(depth.DepthConfig(), inputs, store).reused  # done before
+    stereo = depth.run(depth.DepthConfig(method="stereo"), inputs, store).outputs["depth"]
+    assert stereo.key != ref.key  # the method is in the key
+
+
+def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
+    pytest.importorskip("transformers")
+    from depth_anything_models import save_tiny_model
+
+    store, inputs = staged
+    weights = save_tiny_model(tmp_path / "da", metric=False)
+    conf = depth.DepthConfig(mono="depth-anything", mono_weights=str(weights))
+    rows = store.read_table(depth.run(conf, inputs, store).outputs["depth"]).to_pylist()
+    mono = [r for r in rows if r["map"] == "depth-anything"]
+    assert len(mono) == 2 and all(r["relative"] is not None for r in mono)
+    for row in mono:  # random weights fit nothing: the fit is reported, flagged or not
+        assert row["align_points"] > 1000 and row["align_ok"] is not None
+        assert row["align_ok"] or row["align_reason"]
+        assert row["model_sha256"] and len(row["model_sha256"]) == 64
+    fused = [r for r in rows if r["map"] == "fused"]
+    for row in fused:
+        assert set(np.unique(depth.read_map(row, "source"))) <= {NONE, STEREO, DEPTH_ANYTHING}
+    key = depth.key(conf, inputs, store)
+    other = save_tiny_model(tmp_path / "da2", metric=False, seed=1)
+    assert (
+        depth.key(depth.DepthConfig(mono="depth-anything", mono_weights=str(other)), inputs, store)
+        != key
+    )
+    copy = tmp_path / "da-copy"
+    copy.mkdir()
+    for path in weights.iterdir():
+        (copy / path.name).write_bytes(path.read_bytes())
+    moved = depth.DepthConfig(mono="depth-anything", mono_weights=str(copy))
+    assert depth.key(moved, inputs, store) == key  # the bytes, not the folder
+
+
+def test_configs_that_cannot_work_are_refused():
+    with pytest.raises(ValueError, match="unknown depth method"):
+        depth.DepthConfig(method="lidar")
+    with pytest.raises(ValueError, match="needs a monocular source"):
+        depth.DepthConfig(method="mono")
+    with pytest.raises(ValueError, match="weights folder"):
+        depth.DepthConfig(mono="depth-anything")
+
+
+@pytest.mark.slow
+def test_depth_and_eval_depth_commands(drop, tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    store, out = tmp_path / "store", tmp_path / "eval"
+    with prefect_test_harness(server_startup_timeout=90):
+        made = CliRunner().invoke(app, ["depth", str(drop), "--store", str(store)])
+        assert made.exit_code == 0, made.output
+        scored = CliRunner().invoke(
+            app,
+            [
+                "eval-depth",
+                "--drop",
+                str(drop),
+                "--truth",
+                str(drop / "truth"),
+                "--store",
+                str(store),
+                "--json",
+                str(out / "depth.json"),
+            ],
+        )
+        assert scored.exit_code == 0, scored.output
+    previews = sorted((tmp_path / "depth-previews").glob("*.png"))
+    assert len(previews) == 2
+    summary = json.loads((out / "depth.json").read_text())
+    assert summary["n_frames"] == 2 and summary["stereo_abs_rel"] < 0.015
+    assert summary["fused_abs_rel"] == summary["stereo_abs_rel"]  # no monocular source given
+    assert summary["mono_abs_rel"] is None and 0.4 < summary["fused_completeness"] <= 1
+    assert [b["band_m"] for b in summary["bands"]] == [[1, 2], [2, 5], [5, 10], [10, 30]]
+    assert (out / "depth_error_by_range.png").is_file()
+    assert len(list((out / "depth-errors").glob("*.png"))) == 4
+    wrong = CliRunner().invoke(
+        app,
+        [
+            "eval-depth",
+            "--drop",
+            str(drop),
+            "--truth",
+            str(tmp_path),
+            "--store",
+            str(store),
+            "--json",
+            str(out / "x.json"),
+        ],
+    )
+    assert wrong.exit_code == 2 and "options.json" in wrong.output
