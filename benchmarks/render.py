@@ -4,7 +4,7 @@ Renders a drop (default: 2 sites x 5 pairs, the ISRO rig) and prints, per site, 
 time to build the site (terrain, objects, ray-casting BVH) and each pair's time (two
 renders, sensor, PNG, truth maps, object truth), then the totals.
 
-    python benchmarks/synth.py [--sites 2] [--frames 5] [--size 1024 1024] [--rig isro]
+    python benchmarks/render.py [--sites 2] [--frames 5] [--size 1024 1024] [--rig isro]
 """
 
 from __future__ import annotations
