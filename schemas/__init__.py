@@ -5,6 +5,7 @@ Importing this package registers every schema, so any reader knows them all.
 
 from schemas.depth import DEPTH
 from schemas.detections import DETECTIONS
+from schemas.drop_files import DROP_FILES
 from schemas.enhanced import ENHANCED
 from schemas.keys import artifact_key, canonical_json
 from schemas.manifest import MANIFEST, FileEntry, Manifest
@@ -18,6 +19,7 @@ from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, 
 __all__ = [
     "DEPTH",
     "DETECTIONS",
+    "DROP_FILES",
     "ENHANCED",
     "MANIFEST",
     "MATCHES",

@@ -6,11 +6,13 @@ import posixpath
 from collections.abc import Iterable
 
 from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
+from rovervision.archive.accounting import is_data
 from rovervision.archive.records import DropFiles, ProductError, ProductRecord
 from rovervision.camera import CameraModel
 
-DATA_PREFIX = "nav/data/"
-LABEL_SUFFIXES = (".xml", ".lbl", m2020.METADATA_SUFFIX.lower(), ".cahv", ".cahvor", ".cahvore")
+# .json: Mars 2020 records, flattened (-metadata.json) or the raw-image feed's own
+LABEL_SUFFIXES = (".xml", ".lbl", ".json", ".cahv", ".cahvor", ".cahvore")
+UNKNOWN_LABEL = "unknown_label"
 IMAGE_SUFFIXES = (".png", ".img")
 _OTHER_READERS = (
     (m2020.accepts, m2020.read_m2020),
@@ -21,8 +23,8 @@ _OTHER_READERS = (
 
 def label_paths(listing: Iterable[str]) -> list[str]:
     """The labels of a drop's data: PDS4 .xml, PDS3 .LBL (and .IMG with an attached label and no
-    .LBL beside it), Mars 2020 metadata JSON, camera-model sidecars."""
-    paths = sorted(p for p in listing if p.startswith(DATA_PREFIX))
+    .LBL beside it), Mars 2020 JSON, camera-model sidecars."""
+    paths = sorted(p for p in listing if is_data(p))
     detached = {posixpath.splitext(p)[0].lower() for p in paths if p.lower().endswith(".lbl")}
 
     def is_label(path: str) -> bool:
@@ -35,7 +37,7 @@ def label_paths(listing: Iterable[str]) -> list[str]:
 
 def is_image(path: str) -> bool:
     """Whether a data file is an image, which some label must describe."""
-    return path.startswith(DATA_PREFIX) and path.lower().endswith(IMAGE_SUFFIXES)
+    return is_data(path) and path.lower().endswith(IMAGE_SUFFIXES)
 
 
 def read_product(
@@ -49,4 +51,4 @@ def read_product(
     for accepts, read in _OTHER_READERS:
         if accepts(path, head):
             return read(path, files)
-    raise ProductError("unknown_label", f"{path}: no reader knows this label")
+    raise ProductError(UNKNOWN_LABEL, f"{path}: no reader knows this label")
