@@ -1,7 +1,9 @@
-"""An archive drop to read: a local folder or an s3:// prefix that holds `nav/` or is `nav/`.
+"""An archive drop to read: whatever local folder or s3:// prefix the user points at.
 
-Paths inside a drop are relative to the folder that holds `nav/` (so they start with
-``nav/``), whichever of the two the caller named.
+A PRADAN bundle is read as its `nav/` folder, whether the caller named `nav/` or the folder
+holding it (beside which a synthetic drop keeps its truth), and its paths start with
+``nav/``. Any other folder (a flat folder of products, a PDS3 volume, sub-folders to any
+depth) is read whole, its paths relative to it.
 """
 
 from __future__ import annotations
@@ -60,12 +62,15 @@ def read_uri(uri: str) -> bytes:
 
 
 def open_drop(uri: str, **s3_options: Any) -> Drop:
-    """List the drop at `uri` (the folder holding nav/, or nav/ itself)."""
+    """List the drop at `uri` (see the module doc for what is listed)."""
     filesystem, root, location = open_location(uri, **s3_options)
     root = root.rstrip("/")
     if root.rsplit("/", 1)[-1] == "nav":
         root, location = root.rsplit("/", 1)[0], location.rstrip("/").rsplit("/", 1)[0]
-    selector = pafs.FileSelector(f"{root}/nav", recursive=True, allow_not_found=True)
+    top = root
+    if filesystem.get_file_info(f"{root}/nav").type == pafs.FileType.Directory:
+        top = f"{root}/nav"
+    selector = pafs.FileSelector(top, recursive=True, allow_not_found=True)
     listing, modified = {}, {}
     for info in filesystem.get_file_info(selector):
         if info.type == pafs.FileType.File:
@@ -76,6 +81,7 @@ def open_drop(uri: str, **s3_options: Any) -> Drop:
                 raise ValueError(f"{location}: the drop holds more than {MAX_FILES:,} files")
     if not listing:
         raise FileNotFoundError(
-            f"{location}: no nav/ folder with files (a drop is the folder that holds nav/, or nav/)"
+            f"{location}: no files (a drop is a folder or s3:// prefix of products: a PRADAN "
+            "bundle, a flat folder, a PDS3 volume)"
         )
     return Drop(filesystem, root, location, listing, modified)

@@ -12,17 +12,18 @@ duplicates, it).
 from __future__ import annotations
 
 import hashlib
-import posixpath
 from dataclasses import asdict, dataclass
 
 import pyarrow as pa
 
-from rovervision.archive import pds4_ch3
+from rovervision.archive import accounting, pds4_ch3
+from rovervision.archive.accounting import stem
 from rovervision.archive.pairing import DEFAULT_WINDOW_S, make_pairs
 from rovervision.archive.readers import is_image, label_paths, read_product
-from rovervision.archive.records import ProductError, ProductRecord
+from rovervision.archive.records import NotAProduct, ProductError, ProductRecord
 from rovervision.camera import CameraModel, StereoRig, format_model
 from schemas import (
+    DROP_FILES,
     PAIRS,
     PRODUCTS,
     QUARANTINE,
@@ -76,13 +77,6 @@ def _products_key(conf: IngestConfig, drop: Drop) -> str:
 def key(conf: IngestConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The products artifact key of ingesting the drop (its listing's digest) with `conf`."""
     return _products_key(conf, open_drop(inputs["drop"]))
-
-
-def _stem(path: str) -> str:
-    """A file's path without its suffix (and without Mars 2020's "-metadata.json")."""
-    if path.lower().endswith("-metadata.json"):
-        return path[: -len("-metadata.json")]
-    return posixpath.splitext(path)[0]
 
 
 def _model_id(record: ProductRecord, rig_id: str | None) -> str | None:
@@ -201,36 +195,52 @@ def run(
     new_records: list[ProductRecord] = []
     labels = label_paths(drop.listing)
     claimed: set[str] = set()  # images and label stems some label accounts for
+    ingested: set[str] = set()  # files of products recorded now
+    unchanged: set[str] = set()  # files of products delivered before, unchanged
+    refused: dict[str, str] = {}  # files of refused products -> the refusal's code
+    not_products: dict[str, str] = {}  # files a reader looked at and found no product in
     for index, label_path in enumerate(labels):
         if progress:
             progress(index + 1, len(labels))
         files = _RecordingFiles(drop)
-        claimed.add(_stem(label_path))
         try:
             record = read_product(label_path, files, models, problems)
+        except NotAProduct as other:
+            not_products[label_path] = other.reason
+            continue
         except ProductError as error:
+            claimed.add(stem(label_path))
+            refused[label_path] = error.code
             _quarantine(entries, label_path, error, drop)
             continue
-        claimed.add(record.image_path)
+        claimed.update((stem(label_path), record.image_path))
         shas = tuple(
             hashlib.sha256(files.read(p)).hexdigest()
             for p in (record.image_path, record.label_path)
         )
+        read = {record.image_path, record.label_path, *files.read_bytes}
         previous = known.get(record.product_id)
         if previous is not None and (previous["sha256_image"], previous["sha256_label"]) == shas:
-            continue  # delivered before, unchanged
+            unchanged |= read  # delivered before, unchanged
+            continue
+        ingested |= read
         version = 1 if previous is None else previous["version"] + 1
         status = "new" if previous is None else "redelivered"
         rows.append(_product_row(record, drop, shas, _model_id(record, rig_id), version, status))
         new_records.append(record)
+    refused_stems = {stem(label): code for label, code in refused.items()}
     for path in sorted(drop.listing):
-        if is_image(path) and path not in claimed and _stem(path) not in claimed:
+        if is_image(path) and path not in claimed and stem(path) not in claimed:
+            refused[path] = "missing_file"
             _quarantine(
                 entries,
                 path,
                 ProductError("missing_file", f"{path}: no label describes this image"),
                 drop,
             )
+        elif is_image(path) and stem(path) in refused_stems and path not in refused:
+            refused[path] = refused_stems[stem(path)]  # the image of a refused label
+    accounts = accounting.account(drop.listing, ingested, unchanged, refused, not_products)
 
     versions = {row["product_id"]: row["version"] for row in rows}
     # earlier products that can pair now: the unpaired, and the partners of re-delivered ones
@@ -265,6 +275,7 @@ def run(
 
     if entries:
         _write_quarantine(store, quarantine_path, entries)
+    store.put_file(_files_path(products_key), _files_table(drop, accounts), DROP_FILES)
     with store.writer(
         "pairs",
         PAIRS,
@@ -335,6 +346,18 @@ def _write_quarantine(store: ArtifactStore, path: str, entries: list[QuarantineE
     store.put_file(path, entries_to_table(entries), QUARANTINE)
 
 
+def _files_path(products_key: str) -> str:
+    return f"drop_files/{STAGE}/{products_key}.parquet"
+
+
+def _files_table(drop: Drop, accounts: dict[str, tuple[str, str]]) -> pa.Table:
+    rows = [
+        {"path": drop.uri_of(path), "outcome": outcome, "reason": reason}
+        for path, (outcome, reason) in sorted(accounts.items())
+    ]
+    return pa.Table.from_pylist(rows, schema=DROP_FILES.schema)
+
+
 def _summary(
     store: ArtifactStore, products_key: str, pairs_key: str, quarantine_path: str, *, reused: bool
 ) -> StageResult:
@@ -345,6 +368,12 @@ def _summary(
     for status in ("new", "redelivered"):
         counts[f"products_{status}"] = table.count(status)
     counts["pairs"] = pairs.rows
+    if store.file_exists(_files_path(products_key)):
+        files = store.read_file(_files_path(products_key), DROP_FILES.name).to_pylist()
+        counts |= accounting.counts({r["path"]: (r["outcome"], r["reason"]) for r in files})
+        counts["products_known"] = len(
+            {stem(r["path"]) for r in files if r["outcome"] == accounting.KNOWN}
+        )
     if store.file_exists(quarantine_path):
         for code in store.read_file(quarantine_path, QUARANTINE.name).column("code").to_pylist():
             counts[f"quarantined_{code}"] = counts.get(f"quarantined_{code}", 0) + 1

@@ -1,11 +1,52 @@
-"""Mars 2020 raw images: the NASA raw-image feed's ``<image>-metadata.json`` beside its PNG.
+"""Mars 2020 raw images from NASA's raw-image feed: a JSON record beside its PNG, in two layouts.
+
+The layouts, and which file is the image:
+
+- flattened: ``<image>-metadata.json``, as mars-raw-utils writes it, describes ``<image>.png``;
+- nested: the feed's own per-image record, ``<image>.json`` (any ``*.json`` that is not a
+  ``-metadata.json``), describes ``<image>.png``.
+
+The layout is told by the content (a ``camera`` or ``extended`` key makes a record nested, so
+a ``-metadata.json`` holding the feed's record is read as nested), the image by the record's
+file name, never by a name or URL inside the JSON. Upper-case ``.JSON``/``.PNG`` names work too.
+
+Where each field is read from, flattened | nested:
+
+- instrument and camera: ``instrument`` | ``camera.instrument``, a NavCam or HazCam name with
+  exactly one LEFT or RIGHT token (NAVCAM_LEFT, FRONT_HAZCAM_RIGHT_A): instrument ``navcam`` or
+  ``hazcam``, camera ``left`` or ``right``;
+- model: ``camera_model_component_list`` | ``camera.camera_model_component_list``, the string
+  "C;A;H;V[;O;R[;E;T;P]]" in metres, checked against ``camera_model_type`` |
+  ``camera.camera_model_type`` where given (CAHV, CAHVOR, CAHVORE);
+- declared width and height: ``dimension`` | ``extended.dimension``, the string "(w,h)";
+- start_time: ``date_taken_utc`` | ``date_taken_utc`` ("2024-09-25T23:29:17.666", UTC);
+- named in the model_size_mismatch message only: ``subframe_rect`` and ``scale_factor`` |
+  ``extended.subframeRect`` and ``extended.scaleFactor``;
+- product_id: the PNG's stem; width and height: the PNG's own (which must equal the declared
+  dimension); bit_depth 8, mission ``m2020``, processing ``raw``;
+- station and mobility_id: None in both layouts, so pairing groups a mission's NavCam (or
+  HazCam) images together and pairs a left with the right taken at or just after its time (a
+  real NavCam pair has the same ``date_taken_utc``);
+- not read: ``imageid``, ``sol``, ``site``, ``drive``, ``sclk``, ``attitude``, ``xyz``, mast
+  azimuth and elevation, ``camera_vector`` and ``camera_position`` (they repeat the model's A and
+  C), ``filter_name``, ``image_files``/``link`` (URLs), ``caption``, ``credit``, ``title``,
+  ``date_taken_mars``, ``date_received``, ``sample_type``; mars-raw-utils' own flags
+  (``decompand``, ``debayer``...).
 
 The feed's numbers are not reliable (notes/camera-models.md, pitfalls 3 and 4): the sol-670
 NavCam record says 1288x968 at scale 1 while its CAHVORE model is in full-resolution
 (5120-wide) pixels. So the model is taken exactly as written and checked against the
-PNG's real size, read from its header; ``subframe_rect`` and ``scale_factor`` never
+PNG's real size, read from its header; the subframe rectangle and scale factor never
 move or rescale it (nothing establishes how the ground system applied them) and only
-appear in the refusal's message, to show what the feed claims.
+appear in the refusal's message, to show what the feed claims. The browse PNGs are 8-bit
+RGB (or grey); RGB is turned grey with OpenCV's luminance weights.
+
+Which files are records (``accepts``, from the first 4096 bytes): a ``*-metadata.json`` that
+opens a JSON object; a ``*.json`` whose head is a JSON object with the top-level key
+``imageid`` and one of ``camera``, ``extended``, ``image_files`` (the feed's record). The head
+is walked key by key, so a record longer than the head, or broken after those keys, still
+counts (and a broken one is then refused with its reason). Other JSON (a README.json, a
+checksum list, an array, a feed page listing records under ``images``) is not a record.
 """
 
 from __future__ import annotations
@@ -13,6 +54,7 @@ from __future__ import annotations
 import json
 import posixpath
 import re
+from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
@@ -31,16 +73,97 @@ from rovervision.camera import (
 )
 
 METADATA_SUFFIX = "-metadata.json"
+JSON_SUFFIX = ".json"
 MAX_METADATA_BYTES = 1024 * 1024
 MAX_PNG_BYTES = 4 * MAX_IMAGE_PIXELS  # more than any 8-bit RGB PNG of the largest allowed size
+FEED_KEYS = frozenset({"camera", "extended", "image_files"})  # with "imageid": a feed record
+NESTED_KEYS = ("camera", "extended")  # a record with either is in the nested layout
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # an empty IEND chunk, as every PNG ends
 _DIMENSION = re.compile(r"\(\s*(\d{1,9})\s*,\s*(\d{1,9})\s*\)")
+_SPACE = re.compile(r"[ \t\n\r]*")
 _GREY, _RGB = 0, 2  # PNG colour types
 
 
+@dataclass(frozen=True)
+class Layout:
+    """Where a layout keeps each field the reader uses, as a path of keys."""
+
+    name: str
+    instrument: tuple[str, ...]
+    components: tuple[str, ...]
+    model_type: tuple[str, ...]
+    dimension: tuple[str, ...]
+    subframe: tuple[str, ...]
+    scale: tuple[str, ...]
+    time: tuple[str, ...]
+
+
+FLATTENED = Layout(
+    name="flattened",
+    instrument=("instrument",),
+    components=("camera_model_component_list",),
+    model_type=("camera_model_type",),
+    dimension=("dimension",),
+    subframe=("subframe_rect",),
+    scale=("scale_factor",),
+    time=("date_taken_utc",),
+)
+NESTED = Layout(
+    name="nested",
+    instrument=("camera", "instrument"),
+    components=("camera", "camera_model_component_list"),
+    model_type=("camera", "camera_model_type"),
+    dimension=("extended", "dimension"),
+    subframe=("extended", "subframeRect"),
+    scale=("extended", "scaleFactor"),
+    time=("date_taken_utc",),
+)
+
+
 def accepts(label_path: str, head: bytes) -> bool:
-    """A ``*-metadata.json`` file that opens a JSON object."""
-    return label_path.endswith(METADATA_SUFFIX) and head.lstrip()[:1] == b"{"
+    """A ``*-metadata.json`` that opens a JSON object, or a ``*.json`` whose head is the
+    feed's record: a JSON object with ``imageid`` and one of `FEED_KEYS` at its top level."""
+    lower = label_path.lower()
+    if lower.endswith(METADATA_SUFFIX):
+        return _without_bom(head).lstrip()[:1] == b"{"
+    if lower.endswith(JSON_SUFFIX):
+        keys = top_level_keys(head)
+        return "imageid" in keys and not keys.isdisjoint(FEED_KEYS)
+    return False
+
+
+def top_level_keys(head: bytes) -> set[str]:
+    """The keys of the JSON object that `head` opens, as far as the head reads: a key counts
+    once its colon is read, even if its value runs past the head's end or is broken.
+    Nothing nested counts; a head that opens no object has none."""
+    text = _without_bom(head).decode("utf-8", errors="ignore")  # a cut last character goes
+    decoder = json.JSONDecoder()
+    keys: set[str] = set()
+    at = _SPACE.match(text).end()
+    if text[at : at + 1] != "{":
+        return keys
+    at += 1
+    while True:
+        at = _SPACE.match(text, at).end()
+        if text[at : at + 1] != '"':
+            return keys
+        try:
+            key, at = decoder.raw_decode(text, at)
+        except ValueError:
+            return keys
+        at = _SPACE.match(text, at).end()
+        if text[at : at + 1] != ":":
+            return keys
+        keys.add(key)
+        at = _SPACE.match(text, at + 1).end()
+        try:
+            _, at = decoder.raw_decode(text, at)
+        except (ValueError, RecursionError):
+            return keys
+        at = _SPACE.match(text, at).end()
+        if text[at : at + 1] != ",":
+            return keys
+        at += 1
 
 
 def read_m2020(label_path: str, files: DropFiles) -> ProductRecord:
@@ -51,15 +174,15 @@ def read_m2020(label_path: str, files: DropFiles) -> ProductRecord:
 def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.ndarray]:
     """The record and the image as 8-bit grey (an RGB PNG as its luminance, as OpenCV weighs it)."""
     label_path = resolve("", label_path, label_path)
-    if not label_path.endswith(METADATA_SUFFIX):
-        raise ProductError("malformed_label", f"{label_path}: not a *{METADATA_SUFFIX} file")
+    stem = _stem(label_path)
     meta = _metadata(files, label_path)
-    instrument, camera = _instrument(meta, label_path)
-    start_time = _start_time(meta, label_path)
-    width, height = _dimension(meta, label_path)
-    model = _model(meta, (width, height), label_path)
-    # The PNG's name is the metadata's own, never a name the JSON gives (its "link" is a URL).
-    image_path = resolve("", label_path[: -len(METADATA_SUFFIX)] + ".png", label_path)
+    layout = NESTED if any(key in meta for key in NESTED_KEYS) else FLATTENED
+    instrument, camera = _instrument(meta, layout, label_path)
+    start_time = _start_time(meta, layout, label_path)
+    width, height = _dimension(meta, layout, label_path)
+    model = _model(meta, layout, (width, height), label_path)
+    # The PNG's name is the record's own, never a name the JSON gives (its links are URLs).
+    image_path = _image_path(files, stem, label_path)
     data = read_bounded(files, image_path, MAX_PNG_BYTES, "declared_too_large")
     png_width, png_height, depth, colour = png_header(data, image_path)
     check_declared_size(png_width, png_height, image_path)
@@ -67,7 +190,7 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
         raise ProductError(
             "shape_mismatch",
             f"{image_path}: the PNG is {png_width}x{png_height}, "
-            f"the metadata's dimension is {width}x{height}",
+            f"the record's {_dotted(layout.dimension)} is {width}x{height}",
         )
     if depth != 8 or colour not in (_GREY, _RGB):
         raise ProductError(
@@ -79,9 +202,9 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
     if reason is not None:
         raise ProductError(
             "model_size_mismatch",
-            f"{label_path}: {reason} (the feed claims subframe_rect "
-            f"{shown(meta.get('subframe_rect'))} and scale_factor "
-            f"{shown(meta.get('scale_factor'))})",
+            f"{label_path}: {reason} (the feed claims {_dotted(layout.subframe)} "
+            f"{shown(_optional(meta, layout.subframe))} and {_dotted(layout.scale)} "
+            f"{shown(_optional(meta, layout.scale))})",
         )
     image = _decode(data, image_path, colour, (width, height))
     record = ProductRecord(
@@ -101,71 +224,128 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
     return record, image
 
 
+def _without_bom(data: bytes) -> bytes:
+    return data[3:] if data.startswith(b"\xef\xbb\xbf") else data
+
+
+def _stem(label_path: str) -> str:
+    """The path of the record without its suffix: its image is this stem plus .png."""
+    lower = label_path.lower()
+    for suffix in (METADATA_SUFFIX, JSON_SUFFIX):
+        if lower.endswith(suffix) and len(posixpath.basename(lower)) > len(suffix):
+            return label_path[: -len(suffix)]
+    raise ProductError(
+        "malformed_label", f"{label_path}: not a *{METADATA_SUFFIX} or *{JSON_SUFFIX} file"
+    )
+
+
+def _image_path(files: DropFiles, stem: str, label_path: str) -> str:
+    """``<stem>.png``, or ``<stem>.PNG`` where only that one is in the drop."""
+    path = resolve("", stem + ".png", label_path)
+    upper = resolve("", stem + ".PNG", label_path)
+    return upper if not files.exists(path) and files.exists(upper) else path
+
+
 def _metadata(files: DropFiles, path: str) -> dict[str, Any]:
     data = read_bounded(files, path, MAX_METADATA_BYTES, "malformed_label")
     try:
-        meta = json.loads(data.decode("utf-8"))
+        meta = json.loads(data.decode("utf-8-sig"))
     except (UnicodeDecodeError, ValueError, RecursionError) as err:
-        raise ProductError("malformed_label", f"{path}: not JSON: {err}") from None
+        raise ProductError("malformed_label", f"{path}: not JSON: {str(err)[:200]}") from None
     if not isinstance(meta, dict):
-        raise ProductError("malformed_label", f"{path}: the metadata is not a JSON object")
+        raise ProductError(
+            "malformed_label", f"{path}: the metadata is not a JSON object (a {_kind(meta)})"
+        )
     return meta
 
 
-def _field(meta: dict[str, Any], key: str, path: str) -> Any:
-    if key not in meta:
-        raise ProductError("malformed_label", f"{path}: {key} is missing")
-    return meta[key]
+def _kind(value: Any) -> str:
+    return {list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(value), "number"
+    )
 
 
-def _instrument(meta: dict[str, Any], path: str) -> tuple[str, str]:
+def _dotted(keys: tuple[str, ...]) -> str:
+    return ".".join(keys)
+
+
+def _field(meta: dict[str, Any], keys: tuple[str, ...], path: str) -> Any:
+    """The value at `keys`, refused as malformed where it or an object above it is missing."""
+    value: Any = meta
+    for depth, key in enumerate(keys):
+        if not isinstance(value, dict):
+            raise ProductError(
+                "malformed_label",
+                f"{path}: {_dotted(keys[:depth])} is not a JSON object (a {_kind(value)})",
+            )
+        if key not in value:
+            raise ProductError(
+                "malformed_label", f"{path}: {_dotted(keys[: depth + 1])} is missing"
+            )
+        value = value[key]
+    return value
+
+
+def _optional(meta: dict[str, Any], keys: tuple[str, ...]) -> Any:
+    """The value at `keys`, or None where anything on the way is missing or no object."""
+    value: Any = meta
+    for key in keys:
+        if not isinstance(value, dict):
+            return None
+        value = value.get(key)
+    return value
+
+
+def _instrument(meta: dict[str, Any], layout: Layout, path: str) -> tuple[str, str]:
     """(navcam or hazcam, left or right) from e.g. NAVCAM_LEFT or FRONT_HAZCAM_RIGHT_A."""
-    value = _field(meta, "instrument", path)
+    value = _field(meta, layout.instrument, path)
     tokens = value.upper().split("_") if isinstance(value, str) else []
     family = "navcam" if "NAVCAM" in tokens else "hazcam" if "HAZCAM" in tokens else None
     sides = [t.lower() for t in tokens if t in ("LEFT", "RIGHT")]
     if family is None or len(sides) != 1:
         raise ProductError(
             "malformed_label",
-            f"{path}: instrument {shown(value)} is no left or right NavCam or HazCam",
+            f"{path}: {_dotted(layout.instrument)} {shown(value)} "
+            "is no left or right NavCam or HazCam",
         )
     return family, sides[0]
 
 
-def _start_time(meta: dict[str, Any], path: str) -> datetime:
-    value = _field(meta, "date_taken_utc", path)
+def _start_time(meta: dict[str, Any], layout: Layout, path: str) -> datetime:
+    value = _field(meta, layout.time, path)
     try:
         return parse_utc(value if isinstance(value, str) else repr(value))
     except ValueError as err:
-        raise ProductError("bad_time", f"{path}: date_taken_utc: {err}") from None
+        raise ProductError("bad_time", f"{path}: {_dotted(layout.time)}: {err}") from None
 
 
-def _dimension(meta: dict[str, Any], path: str) -> tuple[int, int]:
+def _dimension(meta: dict[str, Any], layout: Layout, path: str) -> tuple[int, int]:
     """The declared (width, height), "(1288,968)" as the feed writes it, bounded at once."""
-    value = _field(meta, "dimension", path)
+    value = _field(meta, layout.dimension, path)
     match = _DIMENSION.fullmatch(value.strip()) if isinstance(value, str) else None
     if match is None:
         raise ProductError(
-            "malformed_label", f"{path}: dimension {shown(value)} is not '(width,height)'"
+            "malformed_label",
+            f"{path}: {_dotted(layout.dimension)} {shown(value)} is not '(width,height)'",
         )
     width, height = int(match.group(1)), int(match.group(2))
     check_declared_size(width, height, path)
     return width, height
 
 
-def _model(meta: dict[str, Any], size: tuple[int, int], path: str) -> CameraModel:
-    components = _field(meta, "camera_model_component_list", path)
+def _model(meta: dict[str, Any], layout: Layout, size: tuple[int, int], path: str) -> CameraModel:
+    components = _field(meta, layout.components, path)
     if not isinstance(components, str):
-        raise ProductError("malformed_label", f"{path}: camera_model_component_list is no string")
+        raise ProductError("malformed_label", f"{path}: {_dotted(layout.components)} is no string")
     try:
         model = parse_component_list(components, units="m", image_size=size, source=path)
     except CameraModelError as err:
         raise ProductError(model_error_code(err), str(err)[:300]) from None
-    kind = meta.get("camera_model_type")
+    kind = _optional(meta, layout.model_type)
     if kind is not None and kind != type(model).__name__:
         raise ProductError(
             "malformed_label",
-            f"{path}: camera_model_type {shown(kind)}, "
+            f"{path}: {_dotted(layout.model_type)} {shown(kind)}, "
             f"but the component list is a {type(model).__name__}",
         )
     return model

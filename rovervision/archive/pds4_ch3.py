@@ -16,7 +16,7 @@ import defusedxml.ElementTree as SafeET
 from defusedxml import DefusedXmlException
 
 from rovervision.archive.images import check_declared_size, decode_png, resolve
-from rovervision.archive.records import DropFiles, ProductError, ProductRecord
+from rovervision.archive.records import DropFiles, NotAProduct, ProductError, ProductRecord
 from rovervision.camera import CameraModel, CameraModelError, image_size_mismatch, parse_model
 
 MAX_LABEL_BYTES = 1_000_000
@@ -31,6 +31,11 @@ CAMERA_CODES = {
 BIT_DEPTHS = {"UnsignedByte": 8, "UnsignedMSB2": 16, "UnsignedLSB2": 16}
 CALIBRATION = "nav/calibration"
 _RIG_FILE = re.compile(r"^ch3_nav_(left|right)_(cahv|cahvor|cahvore)\.txt$")
+
+
+def is_rig_file(path: str) -> bool:
+    """Whether a file is named as one of the NavCam rig's camera model files."""
+    return _RIG_FILE.match(posixpath.basename(path)) is not None
 
 
 def accepts(label_path: str, head: bytes) -> bool:
@@ -124,15 +129,22 @@ def parse_time(text: str, path: str) -> datetime:
 def read_rig(
     files: DropFiles, listing: list[str]
 ) -> tuple[dict[str, CameraModel], dict[str, ProductError]]:
-    """The rig's model per camera from nav/calibration/, and why a camera has none."""
+    """The rig's model per camera and why a camera has none: the bundle's nav/calibration/
+    files, or in a drop of another layout the one pair of such files it holds anywhere."""
     models: dict[str, CameraModel] = {}
     problems: dict[str, ProductError] = {}
-    found = {}
+    found: dict[str, str] = {}
+    anywhere: dict[str, list[str]] = {}
     for path in listing:
         directory, name = posixpath.split(path)
         match = _RIG_FILE.match(name)
-        if directory == CALIBRATION and match:
+        if match and directory == CALIBRATION:
             found[match.group(1)] = path
+        elif match:
+            anywhere.setdefault(match.group(1), []).append(path)
+    for camera, paths in anywhere.items():
+        if camera not in found and len(paths) == 1:
+            found[camera] = paths[0]
     for camera in ("left", "right"):
         path = found.get(camera)
         if path is None:
@@ -157,7 +169,15 @@ def read_ch3(
     """The checked record of one product (rig models per camera, and why a camera has none)."""
     label = files.read(label_path)
     root = parse_xml(label, label_path)
-    if _local(root.tag) != "Product_Observational":
+    kind = _local(root.tag)
+    if kind.startswith("Product_") and kind != "Product_Observational":
+        reason = (
+            "calibration"
+            if is_rig_file(label_path) or "calibration" in label_path
+            else "bundle_file"
+        )
+        raise NotAProduct(reason, f"{label_path}: a {kind} label, not an observation")
+    if kind != "Product_Observational":
         raise ProductError(
             "malformed_label",
             f"{label_path}: root is {_local(root.tag)}, not Product_Observational",

@@ -7,7 +7,7 @@ from collections.abc import Iterable
 
 from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
 from rovervision.archive.accounting import is_data
-from rovervision.archive.records import DropFiles, ProductError, ProductRecord
+from rovervision.archive.records import DropFiles, NotAProduct, ProductError, ProductRecord
 from rovervision.camera import CameraModel
 
 # .json: Mars 2020 records, flattened (-metadata.json) or the raw-image feed's own
@@ -44,11 +44,14 @@ def read_product(
     path: str, files: DropFiles, rig: dict[str, CameraModel], rig_problems: dict[str, ProductError]
 ) -> ProductRecord:
     """The checked record of the product a label describes; `rig` is the drop's
-    Chandrayaan-3 rig (from nav/calibration/) and why a camera has no model."""
+    Chandrayaan-3 rig (from nav/calibration/) and why a camera has no model. NotAProduct
+    when the file is a label or JSON of something else."""
     if path.lower().endswith(".xml"):
         return pds4_ch3.read_ch3(path, files, rig, rig_problems)
     head = files.read(path)[:4096]
     for accepts, read in _OTHER_READERS:
         if accepts(path, head):
             return read(path, files)
+    if path.lower().endswith(".json"):  # JSON of another kind, not a label
+        raise NotAProduct("not_a_product", f"{path}: no reader knows this JSON")
     raise ProductError(UNKNOWN_LABEL, f"{path}: no reader knows this label")

@@ -28,7 +28,25 @@ QUARANTINE_CODES = {
     "ambiguous_pair": "more than one partner fits",
 }
 
+# Every reason a file of a drop is ignored (drop accounting: rovervision/archive/accounting.py).
+IGNORED_REASONS = {
+    "calibration": "a rig model file or its label: read as the rig, not a product",
+    "bundle_file": "a bundle's or collection's own label, document or table",
+    "not_a_product": "no reader knows it and no label names it (a README, a checksum list)",
+}
+
 MAX_IMAGE_PIXELS = 64 * 1024 * 1024  # the bound on a declared image size, before any allocation
+
+
+class NotAProduct(Exception):
+    """A file a reader recognised as something other than a product: ignored, not refused.
+    `reason` is one of IGNORED_REASONS."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        if reason not in IGNORED_REASONS:
+            raise ValueError(f"unknown reason to ignore a file {reason!r}")
+        super().__init__(message)
+        self.reason = reason
 
 
 class ProductError(Exception):
