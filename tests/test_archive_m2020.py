@@ -1,14 +1,17 @@
-"""The Mars 2020 raw-image reader, on the two real NavCam records and on every refusal.
+"""The Mars 2020 raw-image reader, on the real NavCam records and on every refusal.
 
+Two layouts: the flattened ``-metadata.json`` of mars-raw-utils (two real records, sols 670
+and 731, not a pair) and the feed's own nested ``.json`` (a real left/right pair, sol 1280).
 The JSON copies are in tests/data/realdata/; the real PNGs stay in the shared real-data
 folder, so the tests that need them skip where it is absent and the others use a
-generated PNG of the real size (1288 x 968, 8-bit RGB like the real ones).
+generated PNG of the real size (1288 x 968 or 1280 x 960, 8-bit RGB like the real ones).
 """
 
 from __future__ import annotations
 
 import functools
 import json
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -25,8 +28,16 @@ from archive_helpers import (
     refused,
 )
 
-from rovervision.archive.m2020 import MAX_METADATA_BYTES, accepts, load_m2020, read_m2020
-from rovervision.archive.records import ProductRecord
+from rovervision.archive.m2020 import (
+    MAX_METADATA_BYTES,
+    METADATA_SUFFIX,
+    accepts,
+    load_m2020,
+    read_m2020,
+)
+from rovervision.archive.pairing import make_pairs
+from rovervision.archive.readers import read_product
+from rovervision.archive.records import NotAProduct, ProductError, ProductRecord
 from rovervision.camera import CAHVORE, parse_component_list
 
 NLF = "NLF_0670_0726421423_362ECM_N0320604NCAM08111_01_095J01"
@@ -275,3 +286,460 @@ def test_the_real_metadata_copies_match_the_shared_ones():
 )
 def test_accepts(name, head, expected):
     assert accepts(name, head) is expected
+
+
+# The feed's own nested record (``<image>.json``), on the real sol-1280 NavCam pair.
+
+PAIR_LEFT = "NLF_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
+PAIR_RIGHT = "NRF_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
+PAIR_PNGS = SHARED_REALDATA / "m2020_raw_api_pair"
+PAIR_TIME = datetime(2024, 9, 25, 23, 29, 17, 666000, timezone.utc)
+
+
+def real_nested(name: str) -> dict:
+    return json.loads((REALDATA_COPIES / f"{name}.json").read_text())
+
+
+def write_nested(
+    root: Path, name: str, meta: dict | bytes, png: bytes | None, suffix: str = ".json"
+) -> tuple[FolderDrop, str]:
+    """A drop with `name` + `suffix` (a dict as JSON, or raw bytes) and `name`.png."""
+    folder = root / FOLDER
+    folder.mkdir(parents=True, exist_ok=True)
+    raw = meta if isinstance(meta, bytes) else json.dumps(meta, indent=2).encode()
+    (folder / f"{name}{suffix}").write_bytes(raw)
+    if png is not None:
+        (folder / f"{name}.png").write_bytes(png)
+    return FolderDrop(root), f"{FOLDER}/{name}{suffix}"
+
+
+def pair_png() -> bytes:
+    return rgb_png(1280, 960)[0]
+
+
+def edited(meta: dict, keys: tuple[str, ...], value: object = None) -> dict:
+    """A deep copy of `meta` with the value at `keys` replaced, or removed where `value` is None."""
+    meta = json.loads(json.dumps(meta))
+    parent = meta
+    for key in keys[:-1]:
+        parent = parent[key]
+    if value is None:
+        del parent[keys[-1]]
+    else:
+        parent[keys[-1]] = value
+    return meta
+
+
+def _numbers(text: str) -> list[float]:
+    return [float(x) for x in text.strip("()").split(",")]
+
+
+def flatten(nested: dict) -> dict:
+    """The flattened record mars-raw-utils writes for a feed record (its field names and types)."""
+    camera, extended = nested["camera"], nested["extended"]
+    return {
+        "link": nested["image_files"]["full_res"],
+        "credit": nested["credit"],
+        "sol": nested["sol"],
+        "imageid": nested["imageid"],
+        "caption": nested["caption"],
+        "date_taken_utc": nested["date_taken_utc"],
+        "date_taken_mars": nested["date_taken_mars"],
+        "subframe_rect": _numbers(extended["subframeRect"]),
+        "scale_factor": int(extended["scaleFactor"]),
+        "instrument": camera["instrument"],
+        "filter_name": camera["filter_name"],
+        "camera_vector": _numbers(camera["camera_vector"]),
+        "mast_az": float(extended["mastAz"]),
+        "mast_el": float(extended["mastEl"]),
+        "sclk": float(extended["sclk"]),
+        "date_received": nested["date_received"],
+        "sample_type": nested["sample_type"],
+        "dimension": extended["dimension"],
+        "camera_position": camera["camera_position"],
+        "xyz": extended["xyz"],
+        "camera_model_type": camera["camera_model_type"],
+        "site": nested["site"],
+        "drive": int(nested["drive"]),
+        "camera_model_component_list": camera["camera_model_component_list"],
+        **dict.fromkeys(("decompand", "debayer", "flatfield", "radiometric", "inpaint"), False),
+    }
+
+
+def nest(flat: dict) -> dict:
+    """The feed's nested record of a flattened one (strings where the feed writes strings)."""
+
+    def tuple_text(values: list[float]) -> str:
+        return "(" + ",".join(f"{v:g}" for v in values) + ")"
+
+    return {
+        "extended": {
+            "mastAz": str(flat["mast_az"]),
+            "mastEl": str(flat["mast_el"]),
+            "sclk": str(flat["sclk"]),
+            "scaleFactor": str(flat["scale_factor"]),
+            "xyz": flat["xyz"],
+            "subframeRect": tuple_text(flat["subframe_rect"]),
+            "dimension": flat["dimension"],
+        },
+        "sol": flat["sol"],
+        "image_files": {"full_res": flat["link"]},
+        "imageid": flat["imageid"],
+        "camera": {
+            "filter_name": flat["filter_name"],
+            "camera_vector": tuple_text(flat["camera_vector"]),
+            "camera_model_component_list": flat["camera_model_component_list"],
+            "camera_position": flat["camera_position"],
+            "instrument": flat["instrument"],
+            "camera_model_type": flat["camera_model_type"],
+        },
+        "caption": flat["caption"],
+        "date_taken_utc": flat["date_taken_utc"],
+        "site": flat["site"],
+        "drive": str(flat["drive"]),
+    }
+
+
+def test_the_real_nested_pair_with_generated_pngs(tmp_path):
+    png, rgb = rgb_png(1280, 960)
+    records = {}
+    for name in (PAIR_LEFT, PAIR_RIGHT):
+        meta = real_nested(name)
+        drop, label = write_nested(tmp_path, name, meta, png)
+        record, image = load_m2020(label, drop)
+        model = parse_component_list(
+            meta["camera"]["camera_model_component_list"], units="m", image_size=(1280, 960)
+        )
+        assert record == ProductRecord(
+            product_id=name,
+            mission="m2020",
+            instrument="navcam",
+            camera="left" if name == PAIR_LEFT else "right",
+            processing="raw",
+            start_time=PAIR_TIME,
+            width=1280,
+            height=960,
+            bit_depth=8,
+            image_path=f"{FOLDER}/{name}.png",
+            label_path=label,
+            model=model,
+        )
+        assert isinstance(record.model, CAHVORE)
+        # the models are in the binned PNG's own pixels: principal point near its centre
+        assert record.model.hc == pytest.approx(646, abs=3)
+        assert record.model.vc == pytest.approx(486, abs=2)
+        np.testing.assert_array_equal(image, cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY))
+        assert read_m2020(label, drop) == record
+        records[name] = record
+    left, right = records[PAIR_LEFT], records[PAIR_RIGHT]
+    pairs, unpaired = make_pairs([right, left])
+    assert unpaired == [] and [(p.left, p.right) for p in pairs] == [(left, right)]
+    assert pairs[0].delay_s == 0.0
+    baseline = np.linalg.norm(np.subtract(right.model.c, left.model.c))
+    assert baseline == pytest.approx(0.4244, abs=1e-4)
+
+
+def test_the_real_nested_pair_with_its_real_pngs(tmp_path):
+    records = []
+    for name in (PAIR_LEFT, PAIR_RIGHT):
+        path = PAIR_PNGS / f"{name}.png"
+        if not path.is_file():
+            pytest.skip(f"the real PNG {path.name} is not on this machine")
+        drop, label = write_nested(tmp_path, name, real_nested(name), path.read_bytes())
+        record, image = load_m2020(label, drop)
+        assert (record.width, record.height) == (1280, 960)
+        assert image.dtype == np.uint8 and image.shape == (960, 1280) and 0 < image.mean() < 255
+        records.append(record)
+    pairs, unpaired = make_pairs(records)
+    assert len(pairs) == 1 and unpaired == []
+    assert (pairs[0].left.product_id, pairs[0].right.product_id) == (PAIR_LEFT, PAIR_RIGHT)
+
+
+def test_the_real_nested_copies_match_the_shared_ones():
+    for name in (PAIR_LEFT, PAIR_RIGHT):
+        shared = PAIR_PNGS / f"{name}.json"
+        if not shared.is_file():
+            pytest.skip("the shared real-data folder is not on this machine")
+        assert shared.read_bytes() == (REALDATA_COPIES / f"{name}.json").read_bytes()
+
+
+@pytest.mark.parametrize(
+    ("name", "nested", "flat", "size"),
+    [
+        (PAIR_LEFT, real_nested(PAIR_LEFT), flatten(real_nested(PAIR_LEFT)), (1280, 960)),
+        (PAIR_RIGHT, real_nested(PAIR_RIGHT), flatten(real_nested(PAIR_RIGHT)), (1280, 960)),
+        (NRF, nest(real_meta(NRF)), real_meta(NRF), (1288, 968)),
+    ],
+    ids=["sol1280-left", "sol1280-right", "sol731-right"],
+)
+def test_nested_and_flattened_forms_give_the_same_record(tmp_path, name, nested, flat, size):
+    png = rgb_png(*size)[0]
+    drop, nested_label = write_nested(tmp_path, name, nested, png)
+    _, flat_label = write(tmp_path, name, flat, png)
+    from_nested, nested_image = load_m2020(nested_label, drop)
+    from_flat, flat_image = load_m2020(flat_label, drop)
+    assert from_nested.label_path == nested_label and from_flat.label_path == flat_label
+    assert replace(from_nested, label_path=flat_label) == from_flat
+    np.testing.assert_array_equal(nested_image, flat_image)
+
+
+def test_the_flattened_pair_pairs_as_the_nested_one(tmp_path):
+    png = pair_png()
+    nested, flat = [], []
+    for name in (PAIR_LEFT, PAIR_RIGHT):
+        drop, label = write_nested(tmp_path, name, real_nested(name), png)
+        nested.append(read_m2020(label, drop))
+        drop, label = write(tmp_path, name, flatten(real_nested(name)), png)
+        flat.append(read_m2020(label, drop))
+    ids = [
+        [(p.left.product_id, p.right.product_id) for p in make_pairs(r)[0]] for r in (nested, flat)
+    ]
+    assert ids[0] == ids[1] == [(PAIR_LEFT, PAIR_RIGHT)]
+
+
+def test_the_nested_sol_670_record_is_refused_as_the_flattened_one(tmp_path):
+    drop, label = write_nested(tmp_path, NLF, nest(real_meta(NLF)), rgb_png()[0])
+    err = refused("model_size_mismatch", label, read_m2020, label, drop)
+    assert "principal point (2594.8, 1942.6)" in err.message
+    assert "extended.subframeRect '(1,1,1288,968)'" in err.message
+    assert "extended.scaleFactor '1'" in err.message
+
+
+def test_a_nested_record_named_metadata_json_is_read_as_nested(tmp_path):
+    drop, label = write_nested(
+        tmp_path, PAIR_LEFT, real_nested(PAIR_LEFT), pair_png(), METADATA_SUFFIX
+    )
+    record = read_m2020(label, drop)
+    assert (record.product_id, record.camera, record.start_time) == (PAIR_LEFT, "left", PAIR_TIME)
+
+
+def test_upper_case_names(tmp_path):
+    folder = tmp_path / FOLDER
+    folder.mkdir(parents=True)
+    (folder / f"{PAIR_LEFT}.JSON").write_text(json.dumps(real_nested(PAIR_LEFT)))
+    (folder / f"{PAIR_LEFT}.PNG").write_bytes(pair_png())
+    label = f"{FOLDER}/{PAIR_LEFT}.JSON"
+    assert accepts(label, (folder / f"{PAIR_LEFT}.JSON").read_bytes()[:4096])
+    record = read_m2020(label, FolderDrop(tmp_path))
+    assert record.image_path == f"{FOLDER}/{PAIR_LEFT}.PNG" and record.product_id == PAIR_LEFT
+
+
+def test_read_product_chooses_this_reader_for_a_nested_record(tmp_path):
+    drop, label = write_nested(tmp_path, PAIR_RIGHT, real_nested(PAIR_RIGHT), pair_png())
+    record = read_product(label, drop, {}, {})
+    assert (record.mission, record.camera, record.product_id) == ("m2020", "right", PAIR_RIGHT)
+
+
+@pytest.mark.parametrize(
+    ("name", "raw"),
+    [
+        ("README.json", b'{"title": "Mars 2020 NavCam pair", "files": ["a.png", "a.json"]}'),
+        ("checksums.json", b'[["9f86d081884c7d65", "NLF_1280.png"]]'),
+    ],
+)
+def test_read_product_says_other_json_is_not_a_product(tmp_path, name, raw):
+    (tmp_path / name).write_bytes(raw)
+    with pytest.raises(NotAProduct) as info:
+        read_product(name, FolderDrop(tmp_path), {}, {})
+    assert info.value.reason == "not_a_product"
+
+
+def test_read_product_refuses_a_broken_feed_record(tmp_path):
+    drop, label = write_nested(tmp_path, PAIR_LEFT, _broken_record(), pair_png())
+    refused("malformed_label", f"{label}: not JSON", read_product, label, drop, {}, {})
+
+
+def _real_bytes(name: str) -> bytes:
+    return (REALDATA_COPIES / f"{name}.json").read_bytes()
+
+
+def _long_record() -> bytes:
+    """The real record, in the feed's key order, with a caption that runs past the head."""
+    meta = real_nested(PAIR_LEFT)
+    meta["caption"] = "x" * 6000
+    return json.dumps(meta, indent=2).encode()
+
+
+def _broken_record() -> bytes:
+    """The real record cut off after its camera object (so no longer JSON)."""
+    text = _real_bytes(PAIR_LEFT)
+    return text[: text.index(b'"caption"')] + b'"caption": '
+
+
+@pytest.mark.parametrize(
+    ("name", "head", "expected"),
+    [
+        (f"{PAIR_LEFT}.json", _real_bytes(PAIR_LEFT), True),
+        (f"a/b/{PAIR_RIGHT}.json", _real_bytes(PAIR_RIGHT), True),
+        (f"{PAIR_LEFT}.json", b"\xef\xbb\xbf" + _real_bytes(PAIR_LEFT), True),
+        (f"{PAIR_LEFT}.json", _long_record()[:4096], True),
+        (f"{PAIR_LEFT}.json", _broken_record(), True),  # read refuses it: malformed_label
+        (f"{PAIR_LEFT}.json", b'{"imageid": "X", "camera": "NAVCAM_LEFT"}', True),
+        (f"{PAIR_LEFT}.json", b'{"imageid": "X", "extended": {"dimension": "(1,1)"}}', True),
+        (f"{PAIR_LEFT}.json", b'{"imageid": "X", "image_files": {}}', True),
+        ("README.json", b'{"title": "Mars 2020 NavCam pair", "files": ["a.png", "a.json"]}', False),
+        ("README.json", b'{\n  "readme": "imageid and camera are the feed\'s keys"\n}', False),
+        (
+            "SHA256SUMS.json",
+            b'{"NLF_1280.png": "9f86d081884c7d65", "NLF_1280.json": "60303ae2"}',
+            False,
+        ),
+        ("checksums.json", b'[["9f86d081884c7d65", "NLF_1280.png"]]', False),
+        (f"{PAIR_LEFT}.json", b"[" + _real_bytes(PAIR_LEFT) + b"]", False),
+        (f"{PAIR_LEFT}.json", b'"NLF_1280"', False),
+        (f"{PAIR_LEFT}.json", b"", False),
+        (f"{PAIR_LEFT}.json", b"\x89PNG\r\n\x1a\n", False),
+        ("page.json", b'{"images": [' + _real_bytes(PAIR_LEFT) + b'], "per_page": 1}', False),
+        ("page.json", (b'{"images": [' + _long_record() * 2)[:4096], False),
+        (
+            "nested.json",
+            b'{"note": {"imageid": "X", "camera": {"instrument": "NAVCAM_LEFT"}}}',
+            False,
+        ),
+        (f"{PAIR_LEFT}.json", json.dumps(flatten(real_nested(PAIR_LEFT))).encode(), False),
+        (f"{PAIR_LEFT}.json", b'{"camera": {}, "extended": {}}', False),
+        (f"{PAIR_LEFT}.png", _real_bytes(PAIR_LEFT), False),
+        (f"{PAIR_LEFT}.json.txt", _real_bytes(PAIR_LEFT), False),
+        (f"{PAIR_LEFT}-metadata.json", _real_bytes(PAIR_LEFT), True),
+        (f"{PAIR_LEFT}.json", b'{"imageid": "X", "camera": ' + b"[" * 4000, True),
+        (f"{PAIR_LEFT}.json", b'{"camera": ' + b"[" * 4000 + b'], "imageid": "X"}', False),
+        (f"{PAIR_LEFT}.json", b'{"imageid": "X",, "camera": {}}', False),
+        (f"{PAIR_LEFT}.json", b"{" + b" " * 4095, False),
+    ],
+)
+def test_accepts_the_feeds_own_records_and_no_other_json(name, head, expected):
+    assert accepts(name, head[:4096]) is expected
+
+
+@pytest.mark.parametrize(
+    ("keys", "value", "code", "why"),
+    [
+        (("camera",), None, "malformed_label", "camera is missing"),
+        (("camera",), "NAVCAM_LEFT", "malformed_label", "camera is not a JSON object (a string)"),
+        (("extended",), None, "malformed_label", "extended is missing"),
+        (("extended",), [1280, 960], "malformed_label", "extended is not a JSON object (a list)"),
+        (("camera", "instrument"), None, "malformed_label", "camera.instrument is missing"),
+        (("camera", "instrument"), "MASTCAM_Z_LEFT", "malformed_label", "MASTCAM_Z_LEFT"),
+        (("camera", "instrument"), "NAVCAM", "malformed_label", "no left or right"),
+        (("camera", "instrument"), 7, "malformed_label", "camera.instrument 7"),
+        (("extended", "dimension"), None, "malformed_label", "extended.dimension is missing"),
+        (("extended", "dimension"), "1280x960", "malformed_label", "extended.dimension '1280x960'"),
+        (("extended", "dimension"), [1280, 960], "malformed_label", "extended.dimension"),
+        (("extended", "dimension"), "(0,960)", "malformed_label", "not positive"),
+        (("extended", "dimension"), "(100000,100000)", "declared_too_large", "100000x100000"),
+        (("extended", "dimension"), "(1280,959)", "shape_mismatch", "1280x959"),
+        (
+            ("camera", "camera_model_component_list"),
+            None,
+            "malformed_label",
+            "camera.camera_model_component_list is missing",
+        ),
+        (("camera", "camera_model_component_list"), [1, 2], "malformed_label", "no string"),
+        (
+            ("camera", "camera_model_component_list"),
+            "(1,2,3);(4,5,6)",
+            "malformed_label",
+            "4, 6 or 9",
+        ),
+        (
+            ("camera", "camera_model_type"),
+            "CAHV",
+            "malformed_label",
+            "camera.camera_model_type 'CAHV'",
+        ),
+        (("date_taken_utc",), None, "malformed_label", "date_taken_utc is missing"),
+        (("date_taken_utc",), "2024-09-25 23:29", "bad_time", "date_taken_utc"),
+        (("date_taken_utc",), 1727306957.666, "bad_time", "date_taken_utc"),
+    ],
+)
+def test_malformed_nested_records(tmp_path, keys, value, code, why):
+    meta = edited(real_nested(PAIR_LEFT), keys, value)
+    drop, label = write_nested(tmp_path, PAIR_LEFT, meta, pair_png())
+    err = refused(code, why, read_m2020, label, drop)
+    assert PAIR_LEFT in err.message
+
+
+@pytest.mark.parametrize(
+    ("index", "bad", "code", "why"),
+    [
+        (0, "(a,b,c)", "malformed_label", ""),
+        (1, "(1,2)", "malformed_label", ""),
+        (5, "(x,0.05,-0.017)", "malformed_label", ""),
+        (7, "two", "malformed_label", ""),
+        (0, "(nan,0.346457,-1.90383)", "bad_camera_model", "not finite"),
+        (6, "(1e999,0,0)", "bad_camera_model", "not finite"),
+        (1, "(0,0,0)", "bad_camera_model", "zero vector"),
+        (8, "0.5", "bad_camera_model", "linearity"),
+    ],
+)
+def test_bad_nested_component_lists(tmp_path, index, bad, code, why):
+    meta = real_nested(PAIR_LEFT)
+    parts = meta["camera"]["camera_model_component_list"].split(";")
+    parts[index] = bad
+    meta["camera"]["camera_model_component_list"] = ";".join(parts)
+    drop, label = write_nested(tmp_path, PAIR_LEFT, meta, pair_png())
+    err = refused(code, why, read_m2020, label, drop)
+    assert label in err.message
+
+
+@pytest.mark.parametrize(
+    ("raw", "why"),
+    [
+        (b"{not json", "not JSON"),
+        (_broken_record(), "not JSON"),
+        (b"[" + _real_bytes(PAIR_LEFT) + b"]", "not a JSON object (a list)"),
+        (b'"NLF_1280"', "not a JSON object (a string)"),
+        (b"null", "not a JSON object (a null)"),
+        (b" " * MAX_METADATA_BYTES + _real_bytes(PAIR_LEFT), "more than the"),
+        (b'{"imageid": ' + b"9" * 5000 + b"}", "not JSON"),
+    ],
+)
+def test_nested_records_that_are_no_json_object(tmp_path, raw, why):
+    drop, label = write_nested(tmp_path, PAIR_LEFT, raw, pair_png())
+    refused("malformed_label", f"{label}: ", read_m2020, label, drop)
+    refused("malformed_label", why, read_m2020, label, drop)
+    assert f"{FOLDER}/{PAIR_LEFT}.png" not in drop.reads
+
+
+def test_a_nested_record_without_its_png(tmp_path):
+    drop, label = write_nested(tmp_path, PAIR_LEFT, real_nested(PAIR_LEFT), None)
+    refused("missing_file", f"{PAIR_LEFT}.png", read_m2020, label, drop)
+
+
+@pytest.mark.parametrize(
+    ("png", "why"),
+    [
+        (rgb_png(960, 1280)[0], "960x1280"),
+        (png_bytes(noise((960, 1280), "u2", 65536)), "16-bit"),
+        (png_bytes(noise((960, 1280, 4))), "colour type 6"),
+    ],
+)
+def test_a_nested_record_beside_a_png_of_another_size_or_type(tmp_path, png, why):
+    drop, label = write_nested(tmp_path, PAIR_LEFT, real_nested(PAIR_LEFT), png)
+    refused("shape_mismatch", why, read_m2020, label, drop)
+
+
+def _paths(value: object, keys: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    if not isinstance(value, dict):
+        return [keys]
+    return ([keys] if keys else []) + [p for k, v in value.items() for p in _paths(v, (*keys, k))]
+
+
+def test_no_edit_of_a_nested_record_gives_a_traceback(tmp_path):
+    """Every field replaced by junk of every JSON type, or removed: a record or a ProductError."""
+    meta = real_nested(PAIR_LEFT)
+    junk = [0, -1, 1e308, True, "", "((", "(1,2)", [], [1, 2, 3], {}, {"a": [None]}, "x" * 1000]
+    png = png_header_only(1280, 960, 8, 2)
+    outcomes = set()
+    for keys in _paths(meta):
+        for value in [None, *junk]:
+            candidate = edited(meta, keys, value)  # None: the field removed
+            drop, label = write_nested(tmp_path, PAIR_LEFT, candidate, png)
+            try:
+                read_m2020(label, drop)
+                outcomes.add("read")
+            except ProductError as err:
+                assert PAIR_LEFT in err.message and "\n" not in err.message, err.message
+                outcomes.add(err.code)
+    # the unread fields change nothing: the header-only PNG is what refuses those records
+    assert {"bad_image", "malformed_label", "bad_time"} <= outcomes
