@@ -1,0 +1,72 @@
+"""Real stereo, checked against what is known of the rover rather than against our own numbers:
+the Mars 2020 NavCam pair of sol 1280, as a user has it (the feed's JSON beside its PNGs in a
+flat folder), through the nightly stages."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rovervision.camera import StereoRig, parse_model
+from rovervision.ground import check_ground
+from storage import open_store
+from tasks import detect, enhance, ingest, match, triangulate
+from tasks.stage_inputs import decode_image
+
+NAME = "_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
+COPIES = Path(__file__).resolve().parent / "data" / "realdata"
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_raw_api_pair"
+CAMERA_HEIGHT_M = 1.89  # the NavCams above the ground under the rover
+BASELINE_M = 0.4244
+
+
+@pytest.fixture(scope="module")
+def staged(tmp_path_factory):
+    if not (SHARED / f"NLF{NAME}.png").is_file():
+        pytest.skip("the real Mars 2020 PNGs are in the project's shared folder, absent here")
+    drop = tmp_path_factory.mktemp("m2020-real")
+    for side in ("NLF", "NRF"):
+        shutil.copy(COPIES / f"{side}{NAME}.json", drop)
+        shutil.copy(SHARED / f"{side}{NAME}.png", drop)
+    store = open_store(str(tmp_path_factory.mktemp("store")))
+    made = {"drop": str(drop)}
+    for module, conf in (
+        (ingest, ingest.IngestConfig()),
+        (enhance, enhance.EnhanceConfig()),
+        (detect, detect.DetectConfig()),
+        (match, match.MatchStageConfig()),
+        (triangulate, triangulate.TriangulateConfig(method="cahv")),
+    ):
+        made |= module.run(conf, made, store).outputs
+    return store, made
+
+
+def test_the_pair_ingests_with_nothing_left_over(staged):
+    store, made = staged
+    assert made["products"].rows == 2 and made["pairs"].rows == 1
+    (pair,) = store.read_table(made["pairs"]).to_pylist()
+    rig = StereoRig(
+        parse_model(pair["left_model"], units="m"), parse_model(pair["right_model"], units="m")
+    )
+    assert rig.baseline == pytest.approx(BASELINE_M, abs=5e-4)
+
+
+def test_the_ground_lies_under_the_rover_and_the_objects_on_it(staged):
+    store, made = staged
+    (pair,) = store.read_table(made["pairs"]).to_pylist()
+    rig = StereoRig(
+        parse_model(pair["left_model"], units="m"), parse_model(pair["right_model"], units="m")
+    )
+    images = sorted(store.read_table(made["enhanced"]).to_pylist(), key=lambda r: r["side"])
+    ground = check_ground(decode_image(images[0]), decode_image(images[1]), rig)
+    assert ground.ok and ground.n_inliers > 300
+    assert ground.camera_height_m == pytest.approx(CAMERA_HEIGHT_M, abs=0.03)
+    assert ground.tilt_deg < 5.0  # the rover frame's x-y plane is its deck
+    objects = store.read_table(made["objects"]).to_pylist()
+    assert objects  # the detector finds few objects in a Mars scene; each must sit on the ground
+    points = np.array([[o["x_m"], o["y_m"], o["z_m"]] for o in objects])
+    heights = ground.height_above(points, rig.left.center)
+    assert np.all((heights > -0.1) & (heights < 1.5)), heights
