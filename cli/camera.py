@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
 
-from rovervision.camera import CAHVORE, CameraModel, CameraModelError, StereoRig, read_model
+if TYPE_CHECKING:  # numpy and the camera models load when a command runs, not for `--help`
+    import numpy as np
+
+    from rovervision.camera import CameraModel
 
 app = typer.Typer(
     help="Inspect CAHV/CAHVOR/CAHVORE camera models and stereo rigs.", no_args_is_help=True
@@ -25,6 +27,8 @@ UnitsOption = Annotated[
 
 
 def _load(path: Path, units: str) -> CameraModel:
+    from rovervision.camera import CameraModelError, read_model
+
     try:
         return read_model(path, units=units)  # type: ignore[arg-type]
     except (CameraModelError, ValueError) as err:
@@ -37,6 +41,10 @@ def _vector(vec: np.ndarray) -> str:
 
 
 def _model_rows(model: CameraModel) -> list[tuple[str, str]]:
+    import numpy as np
+
+    from rovervision.camera import CAHVORE
+
     kind = type(model).__name__
     if isinstance(model, CAHVORE):
         kind += f" type {model.model_type}, linearity {model.linearity:g}"
@@ -79,6 +87,8 @@ def show(model_file: Path, units: UnitsOption) -> None:
 @app.command("rig")
 def rig(left_file: Path, right_file: Path, units: UnitsOption) -> None:
     """Print a stereo rig's baseline, its id and the range resolution it gives."""
+    from rovervision.camera import StereoRig
+
     left, right = _load(left_file, units), _load(right_file, units)
     stereo = StereoRig(left, right)
     focal = (left.hs + right.hs) / 2

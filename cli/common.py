@@ -1,5 +1,6 @@
-"""What several commands share: the console, error exits, Prefect's settings, the `[train]`
-extra check, progress bars and score cells. Cheap to import: `--help` loads it."""
+"""What several commands share: the console, error exits, the `--debug` switch, Prefect's
+settings, the `[train]` extra check, progress bars and score cells. Cheap to import: `--help`
+loads it."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from typing import NoReturn
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 console = Console()
@@ -26,9 +28,36 @@ SCORE_NAMES = {
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    """End the command with `message` (2: bad input; 1: the run itself failed)."""
-    console.print(f"[red]error:[/red] {message}")
+    """End the command with `message` on one line, however long (2: bad input; 1: the run
+    itself failed). `message` is plain text: brackets in a path are not markup."""
+    console.print(f"[red]error:[/red] {escape(message)}", soft_wrap=True)
     raise typer.Exit(code) from None
+
+
+# set for each run by the top-level callback of cli.main from `rover-vision --debug`
+_SWITCHES = {"debug": False}
+
+
+def set_debugging(on: bool) -> None:
+    _SWITCHES["debug"] = on
+
+
+def debugging() -> bool:
+    """Whether `rover-vision --debug` was given: then an unexpected exception goes on with its
+    traceback instead of ending the command with one line (see cli.main)."""
+    return _SWITCHES["debug"]
+
+
+def run_failed(name: str, err: Exception) -> NoReturn:
+    """End a command whose flow run raised `err`: `NAME failed: Type: message`, exit status 1;
+    with --debug, `err` goes on with its traceback. Call it in an `except` block."""
+    if debugging():
+        raise err
+    console.print(
+        f"[red]{escape(name)} failed:[/red] {type(err).__name__}: {escape(str(err))}",
+        soft_wrap=True,
+    )
+    raise typer.Exit(1) from None
 
 
 def prefect_defaults() -> None:

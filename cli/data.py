@@ -1,7 +1,8 @@
 """`rover-vision synth`, `convert-coco` and `build-training-set`: the data the models learn from.
 
-The synth options' defaults are written out, not read from `SynthOptions`: its module imports
-Open3D, which `--help` should not wait for. tests/test_cli.py holds them equal.
+The synth options' defaults and rig kinds are written out, not read from `SynthOptions` and
+synth.rigs: those modules import Open3D, numpy and OpenCV, which `--help` should not wait for.
+tests/test_cli.py holds them equal.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import console, fail, prefect_defaults, progress_bars
+from cli.checks import check_drop, check_input_folder, check_output_folder, check_store
+from cli.common import console, fail, prefect_defaults, progress_bars, run_failed
 from synth.rigs import RIG_KINDS
 
 
@@ -38,6 +40,7 @@ def synth(
     """Render a synthetic NavCam archive drop, laid out as ISRO's, with exact truth beside it."""
     if rig not in RIG_KINDS:
         fail(f"unknown rig {rig!r}; choose one of {', '.join(RIG_KINDS)}")
+    check_output_folder(out, "--out")
     from synth.generate import SynthOptions, generate
 
     try:
@@ -72,6 +75,7 @@ def convert_coco(
     out: Annotated[Path, typer.Option(help="Where to write the grey YOLO dataset.")],
 ) -> None:
     """Convert labelled lunar images (COCO) into a grey YOLO dataset with the detector's classes."""
+    check_output_folder(out, "--out")
     from training.detector_dataset import DROPPED, convert_coco
 
     try:
@@ -86,7 +90,7 @@ def convert_coco(
 
 
 def build_training_set(
-    drop: Annotated[str, typer.Option(help="The drop: a folder or s3:// prefix holding nav/.")],
+    drop: Annotated[str, typer.Option(help="The drop: a folder or s3:// prefix of products.")],
     store: Annotated[str, typer.Option(help="The artifact store: a folder or s3://bucket/prefix.")],
     truth: Annotated[
         Path | None,
@@ -94,6 +98,10 @@ def build_training_set(
     ] = None,
 ) -> None:
     """Label whole-frame keypoints of a drop's pairs by CAHV triangulation, split by pair."""
+    check_drop(drop, "--drop")
+    check_store(store)
+    if truth is not None:
+        check_input_folder(truth, "--truth")
     prefect_defaults()
     from flows.training_set import training_set
 
@@ -101,8 +109,7 @@ def build_training_set(
         with console.status(f"labelling the keypoints of {drop}"):
             result = training_set(drop=drop, store=store, truth=str(truth) if truth else None)
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
-        console.print(f"[red]training set failed:[/red] {type(err).__name__}: {err}")
-        raise typer.Exit(1) from None
+        run_failed("training set", err)
     table = Table(title=f"training set {result['training_set']['key'][:16]}...")
     for column in ("split", "pairs", "keypoints"):
         table.add_column(column, justify="left" if column == "split" else "right")

@@ -9,10 +9,16 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from cli.checks import (
+    check_drop,
+    check_input_file,
+    check_input_folder,
+    check_output_file,
+    check_output_folder,
+    check_store,
+)
 from cli.common import SCORE_NAMES, console, fail, prefect_defaults, score_cell
 from rovervision.detect import DetectorConfig
-
-_DETECTOR = DetectorConfig()
 
 
 def print_scores(scores: dict, title: str) -> None:
@@ -76,8 +82,10 @@ def eval_detector(
     ] = None,
     score_threshold: Annotated[
         float, typer.Option(help="Operating threshold for precision, recall and overlays.")
-    ] = _DETECTOR.score_threshold,
-    iou: Annotated[float, typer.Option(help="Class-wise NMS overlap.")] = _DETECTOR.iou_threshold,
+    ] = DetectorConfig().score_threshold,
+    iou: Annotated[
+        float, typer.Option(help="Class-wise NMS overlap.")
+    ] = DetectorConfig().iou_threshold,
     threads: Annotated[
         int | None, typer.Option(help="onnxruntime threads (default: the detect stage's).")
     ] = None,
@@ -88,6 +96,9 @@ def eval_detector(
 
     if (coco is None) == (not synth):
         fail("give exactly one of --coco DIR and --synth DIR")
+    check_output_file(json_out, "--json")
+    if overlay is not None:
+        check_output_folder(overlay, "--overlay")
     try:
         if threads is None:
             from tasks.detect import DetectConfig
@@ -136,6 +147,17 @@ def eval_distances(
     ] = "test",
 ) -> None:
     """Score CAHV and both networks on a synthetic drop's held-out pairs (1-10 m)."""
+    if pairs not in ("test", "all"):
+        fail(f"--pairs is test or all, not {pairs!r}")
+    check_drop(drop, "--drop")
+    check_input_folder(truth, "--truth")
+    check_store(store)
+    check_output_file(json_out, "--json")
+    if plots is not None:
+        check_output_folder(plots, "--plots")
+    for path, option in ((ann, "--ann"), (pinn, "--pinn")):
+        if path is not None:
+            check_input_file(path, option)
     from rovervision.shipped import shipped_model
 
     prefect_defaults()
@@ -146,8 +168,6 @@ def eval_distances(
     from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
     from training.eval_distances import evaluate
 
-    if pairs not in ("test", "all"):
-        fail(f"--pairs is test or all, not {pairs!r}")
     try:
         networks = {
             "ann": ann or shipped_model("distance-paper.onnx"),
@@ -197,8 +217,11 @@ def eval_depth(
 ) -> None:
     """Score the depth stage's maps against a synthetic drop's true ranges, 1-10 m and by band;
     error maps and the error-by-range plot beside the JSON."""
+    check_drop(drop, "--drop")
     if not (truth / "options.json").is_file():
         fail(f"{truth}: not a synthetic drop's truth folder (no options.json)")
+    check_store(store)
+    check_output_file(json_out, "--json")
     prefect_defaults()
     from flows.depth import depth_maps
     from schemas import ArtifactRef

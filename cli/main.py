@@ -1,7 +1,9 @@
-"""Entry point of the `rover-vision` console script: the command groups, and stop signals.
+"""Entry point of the `rover-vision` console script: the command groups, `--debug`, the one-line
+report of an unexpected error, and stop signals.
 
 Each command lives in its group's module (run, data, train, evaluate, store, camera), which
-imports its heavy dependencies (Prefect, the flows, Open3D, torch) only when it runs.
+imports its heavy dependencies (Prefect, the flows, Open3D, torch) only when it runs. Its
+arguments are checked first (cli.checks), so that a wrong one is told in a fraction of a second.
 """
 
 from __future__ import annotations
@@ -9,15 +11,60 @@ from __future__ import annotations
 import signal
 import sys
 from types import FrameType
+from typing import Annotated, Any
 
 import typer
+from rich.markup import escape
+from typer.core import TyperGroup
 
 from cli import camera, data, evaluate, run, store, train
+from cli.common import console, debugging, set_debugging
+
+
+class Commands(TyperGroup):
+    """The top-level group. Whatever a command raises that typer does not handle itself (its
+    exits, fail() included, usage errors and Ctrl-C are) is unexpected: a bug, or a failure
+    no check foresaw. It ends the command with one line, `error: Type: message`, and exit
+    status 1; with `rover-vision --debug` it goes on, with its traceback. Every command and
+    sub-command runs inside this `main`, so this is the one place that decides."""
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        set_debugging(False)  # until the callback has read the options of this run
+        if not kwargs.get("standalone_mode", True):
+            return super().main(*args, **kwargs)  # the caller handles every exception
+        try:
+            return super().main(*args, **kwargs)
+        except Exception as err:
+            if debugging():
+                raise
+            console.print(
+                f"[red]error:[/red] {type(err).__name__}: {escape(str(err))} "
+                "[dim](rover-vision --debug ... shows the traceback)[/dim]",
+                soft_wrap=True,
+            )
+            sys.exit(1)
+
 
 app = typer.Typer(
+    cls=Commands,
     help="rover-vision: stereo vision for planetary rovers (NavCam archive drops to objects and their distances).",
     no_args_is_help=True,
 )
+
+
+@app.callback()
+def options(
+    debug: Annotated[
+        bool,
+        typer.Option(
+            "--debug", help="Let an unexpected error go on with its traceback (one line without)."
+        ),
+    ] = False,
+) -> None:
+    """The options of every command, given before its name: rover-vision --debug nightly ..."""
+    set_debugging(debug)
+
+
 # a command's help panel names the module it is written in (store and camera are their own)
 app.command("demo", rich_help_panel="run")(run.demo)
 app.command("nightly", rich_help_panel="run")(run.nightly)

@@ -11,9 +11,12 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from cli.common import console, fail, prefect_defaults, progress_bars
+from cli.checks import check_drop, check_input_file, check_output_folder, check_store
+from cli.common import console, fail, prefect_defaults, progress_bars, run_failed
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from rovervision.detect import DetectorConfig
+
+NOTHING_INGESTED = 3  # the exit status of a run whose drop held no product
 
 
 def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | None = None) -> dict:
@@ -59,8 +62,13 @@ def print_summary(result: dict, store: str) -> None:
     table.add_column("outcome")
     table.add_column("count", justify="right")
     for name in (
+        "files_ingested",
+        "files_known",
+        "files_quarantined",
+        "files_ignored",
         "products_new",
         "products_redelivered",
+        "products_known",
         "pairs",
         "images_enhanced",
         "detections",
@@ -68,13 +76,29 @@ def print_summary(result: dict, store: str) -> None:
         "objects",
     ):
         table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
-    for name, count in sorted(counts.items()):
-        if name.startswith("quarantined_"):
-            table.add_row(f"quarantined: {name[len('quarantined_') :]}", str(count))
+    for prefix in ("quarantined_", "ignored_"):
+        for name, count in sorted(counts.items()):
+            if name.startswith(prefix):
+                table.add_row(f"{prefix[:-1]}: {name[len(prefix) :]}", str(count))
     console.print(table)
     console.print(
         f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"
     )
+
+
+def nothing_usable(counts: dict) -> bool:
+    """Whether a drop held no product at all: none new, re-delivered or known from before."""
+    return not any(counts.get(f"products_{s}", 0) for s in ("new", "redelivered", "known"))
+
+
+def warn_nothing_usable(counts: dict, drop: str, store: str) -> None:
+    """Say, impossible to miss, that nothing in the drop was a product, and exit 3."""
+    console.print(
+        f"[bold yellow]warning:[/bold yellow] nothing in {drop} was ingested: "
+        f"{counts.get('files_quarantined', 0)} files quarantined, "
+        f"{counts.get('files_ignored', 0)} ignored (rover-vision store quarantine {store})"
+    )
+    raise typer.Exit(NOTHING_INGESTED)
 
 
 def print_detections(result: dict, store: str, limit: int = 15) -> None:
@@ -138,7 +162,9 @@ def print_objects(result: dict, store: str, limit: int = 15) -> None:
 def nightly(
     drop: Annotated[
         str,
-        typer.Argument(help="The drop: a folder or s3:// prefix that holds nav/ (or nav/ itself)."),
+        typer.Argument(
+            help="The drop: a folder or s3:// prefix (a PRADAN bundle, a flat folder, a PDS3 volume)."
+        ),
     ],
     store: Annotated[
         str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
@@ -152,12 +178,17 @@ def nightly(
 ) -> None:
     """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect,
     match and triangulate (each object's distance)."""
+    check_drop(drop)
+    check_store(store)
+    if detector is not None:
+        check_input_file(detector, "--detector")
     try:
         result = run_nightly(drop, store, pair_window_s, str(detector) if detector else None)
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
-        console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
-        raise typer.Exit(1) from None
+        run_failed("nightly run", err)
     print_summary(result, store)
+    if nothing_usable(result["counts"]):
+        warn_nothing_usable(result["counts"], drop, store)
 
 
 def demo(
@@ -167,9 +198,12 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the generated drop.")] = 0,
 ) -> None:
     """Generate a small synthetic drop and run the nightly flow on it."""
+    drop, store = out / "drop", out / "store"
+    check_output_folder(out, "--out")
+    check_output_folder(drop, "--out")
+    check_store(str(store))
     from synth.generate import SynthOptions, generate
 
-    drop, store = out / "drop", out / "store"
     if not (drop / "nav" / "bundle.xml").exists():
         with console.status("rendering a synthetic drop (1 site, 3 stereo pairs)"):
             generate(drop, SynthOptions(sites=1, frames=3, seed=seed, preview=True))
@@ -179,8 +213,7 @@ def demo(
     try:
         result = run_nightly(str(drop), str(store), DEFAULT_WINDOW_S)
     except Exception as err:  # noqa: BLE001 - as in nightly
-        console.print(f"[red]nightly run failed:[/red] {type(err).__name__}: {err}")
-        raise typer.Exit(1) from None
+        run_failed("nightly run", err)
     print_summary(result, str(store))
     print_detections(result, str(store))
     print_objects(result, str(store))
@@ -190,7 +223,9 @@ def demo(
 def depth(
     drop: Annotated[
         str,
-        typer.Argument(help="The drop: a folder or s3:// prefix that holds nav/ (or nav/ itself)."),
+        typer.Argument(
+            help="The drop: a folder or s3:// prefix (a PRADAN bundle, a flat folder, a PDS3 volume)."
+        ),
     ],
     store: Annotated[
         str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
@@ -220,6 +255,10 @@ def depth(
 ) -> None:
     """Dense range maps of a drop's left frames: ingest, enhance, detect, match (found in the
     store when the nightly flow ran) and depth, with a preview PNG per frame."""
+    check_drop(drop)
+    check_store(store)
+    if previews is not None:
+        check_output_folder(previews, "--previews")
     from tasks.depth import DepthConfig
 
     try:
@@ -244,8 +283,7 @@ def depth(
             mono_weights=str(mono_weights) if mono_weights else None,
         )
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
-        console.print(f"[red]depth run failed:[/red] {type(err).__name__}: {err}")
-        raise typer.Exit(1) from None
+        run_failed("depth run", err)
     folder = previews
     if folder is None and "://" not in store:
         folder = Path(store).parent / "depth-previews"
@@ -323,7 +361,7 @@ def perceive(
 ) -> None:
     """Detect the objects of one pair and measure their distances (no Prefect, no store)."""
     from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch, read_model
-    from rovervision.detect import Detector
+    from rovervision.detect import Detector, DetectorConfig
     from rovervision.distance_net import shipped_network
     from rovervision.perceive import perceive_pair
     from rovervision.shipped import DETECTOR_FLIGHT, shipped_model

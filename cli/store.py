@@ -14,6 +14,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cli.checks import check_store
+from cli.common import fail
+
 if TYPE_CHECKING:
     from storage import ArtifactStore
 
@@ -30,6 +33,7 @@ def _reading(uri: str) -> Iterator[ArtifactStore]:
     """The store at `uri`, which must exist; whatever fails in opening or reading it (a bad
     URI, unreachable S3, a schema this code does not read) ends the command with its message.
     pyarrow and the store load here, when a command runs, not for `--help`."""
+    check_store(uri, must_exist=True)  # a local path at once, before pyarrow loads
     import pyarrow.fs as pafs
 
     from storage import IntegrityError, open_store
@@ -40,8 +44,7 @@ def _reading(uri: str) -> Iterator[ArtifactStore]:
             raise FileNotFoundError(f"{uri}: no store there")
         yield store
     except (ValueError, TypeError, OSError, LookupError, IntegrityError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+        fail(str(err))
 
 
 @app.command("catalog")

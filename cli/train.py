@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from cli.checks import check_output_file, check_output_folder, check_store
 from cli.common import SCORE_NAMES, console, fail, prefect_defaults, require_train_extra, score_cell
 from training.train_detector import DetectorTrainConfig
 
@@ -74,6 +75,7 @@ def train_detector(
     require_train_extra("train-detector", "ultralytics", "torch", "onnx")
     if not data.is_file():
         fail(f"{data}: no such data.yaml")
+    check_output_folder(out, "--out")
     try:  # before hours of training, not after
         if eval_synth:
             synth_images(eval_synth)
@@ -133,6 +135,7 @@ def quantize_detector(
 ) -> None:
     """Build a detector's int8 flight build (onnxruntime static quantization)."""
     require_train_extra("quantize-detector", "onnx")
+    check_output_file(out, "--out")
     from training.quantize_detector import quantize_detector as quantize
 
     try:
@@ -163,6 +166,8 @@ def train_ann(
 ) -> None:
     """Train the distance network (both variants), score it, write ONNX + card, register it."""
     require_train_extra("train-ann", "torch", "onnx")
+    check_store(store, must_exist=True)
+    check_output_folder(out, "--out")
     prefect_defaults()
     from flows.train_ann import train_networks
 

@@ -15,7 +15,7 @@ from tasks._stage import run_stages
 def nightly(
     drop: str, store: str, pair_window_s: float = DEFAULT_WINDOW_S, detector: str | None = None
 ) -> dict:
-    """Ingest `drop` (a folder or s3:// prefix holding nav/) into `store`, enhance its pairs,
+    """Ingest `drop` (a folder or s3:// prefix of products) into `store`, enhance its pairs,
     detect objects (the shipped detector unless `detector` names a model), match them left
     to right and triangulate their distances."""
     stages = [

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -290,3 +293,281 @@ def test_help_imports_no_heavy_dependency():
         cwd=Path(__file__).resolve().parents[1],
     )
     assert result.stdout.strip().splitlines()[-1] == "[]"
+
+
+# wrong arguments are told at once: one line, exit status 2, before Prefect or a flow loads
+
+SCRIPT = Path(sys.executable).parent / "rover-vision"
+
+
+def _wrong_arguments(tmp_path: Path) -> dict[str, tuple[str, str]]:
+    """(drop, store) of each kind of mistake, and the path the message must name."""
+    drop = tmp_path / "drop"
+    (drop / "deep" / "er").mkdir(parents=True)
+    (drop / "deep" / "er" / "a.IMG").write_bytes(b"x")  # no nav/: any folder with a file is a drop
+    (tmp_path / "a-file").write_text("not a folder")
+    (tmp_path / "empty").mkdir()
+    store = str(tmp_path / "store")
+    return {
+        "missing drop": (str(tmp_path / "no-such-drop"), store),
+        "drop is a file": (str(tmp_path / "a-file"), store),
+        "empty drop": (str(tmp_path / "empty"), store),
+        "store is a file": (str(drop), str(tmp_path / "a-file")),
+    }
+
+
+def _one_line_error(output: str, path: str) -> str:
+    lines = output.strip().splitlines()
+    assert len(lines) == 1, output
+    assert lines[0].startswith("error: ") and path in lines[0], output
+    assert "Traceback" not in output
+    return lines[0]
+
+
+@pytest.mark.parametrize("command", ["nightly", "depth"])
+@pytest.mark.parametrize(
+    "mistake", ["missing drop", "drop is a file", "empty drop", "store is a file"]
+)
+def test_a_wrong_drop_or_store_is_one_line_at_once(tmp_path, command, mistake):
+    import time
+
+    drop, store = _wrong_arguments(tmp_path)[mistake]
+    named = store if mistake == "store is a file" else drop
+    started = time.perf_counter()
+    result = subprocess.run(
+        [str(SCRIPT), command, drop, "--store", store],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
+    )
+    took = time.perf_counter() - started
+    print(f"{command}, {mistake}: exit {result.returncode} in {took:.2f} s")
+    assert result.returncode == 2, result.stdout + result.stderr
+    line = _one_line_error(result.stdout + result.stderr, named)
+    assert "; " in line  # what is wrong; what to do
+    assert took < 3, f"{took:.2f} s"  # about 0.3 s; the margin is for a loaded machine
+    assert not (tmp_path / "store").exists()
+
+
+def test_every_command_taking_a_drop_or_store_checks_it_first(tmp_path):
+    """In-process: the checks come before any flow is imported or run."""
+    cases = _wrong_arguments(tmp_path)
+    truth = tmp_path / "truth"
+    truth.mkdir()
+    (truth / "options.json").write_text("{}")
+    json_out = str(tmp_path / "out" / "x.json")
+    for mistake, (drop, store) in cases.items():
+        named = store if mistake == "store is a file" else drop
+        for args in (
+            ["build-training-set", "--drop", drop, "--store", store],
+            ["eval-depth", "--drop", drop, "--truth", str(truth), "--store", store],
+            ["eval-distances", "--drop", drop, "--truth", str(truth), "--store", store],
+        ):
+            result = runner.invoke(app, [*args, "--json", json_out] if "eval" in args[0] else args)
+            assert result.exit_code == 2, (args, result.output)
+            _one_line_error(result.output, named)
+    drop = cases["store is a file"][0]
+    a_file, nowhere = str(tmp_path / "a-file"), str(tmp_path / "no-store")
+    for args, named in (
+        (["store", "catalog", a_file], a_file),
+        (["store", "quarantine", nowhere], nowhere),
+        (["store", "models", f"{a_file}/below"], f"{a_file}/below"),
+        (["train-ann", "--store", nowhere, "--out", str(tmp_path / "run")], nowhere),
+        (["demo", "--out", a_file], a_file),
+        (["nightly", drop, "--store", f"{a_file}/store"], f"{a_file}/store"),
+        (["nightly", "s3://", "--store", str(tmp_path / "store")], "s3://"),
+        (["nightly", drop, "--store", "ftp://host/store"], "ftp://host/store"),
+        (
+            ["eval-distances", "--drop", drop, "--truth", str(truth), "--store", "s3://b/p"]
+            + ["--json", str(tmp_path)],
+            str(tmp_path),
+        ),
+    ):
+        if args[0] == "train-ann" and any(
+            importlib.util.find_spec(name) is None for name in ("torch", "onnx")
+        ):
+            continue  # it asks for the [train] extra first
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        _one_line_error(result.output, named)
+    assert not (tmp_path / "store").exists()
+
+
+def test_checks_pass_what_is_right_and_name_what_is_not(tmp_path):
+    import typer
+
+    from cli import checks
+
+    drop = tmp_path / "drop"
+    (drop / "a" / "b").mkdir(parents=True)
+    (drop / "a" / "b" / "label.xml").write_text("")
+    checks.check_drop(str(drop))
+    checks.check_drop(drop.as_uri())
+    checks.check_drop("s3://bucket/some/drop")  # syntax only: no network
+    checks.check_store(str(tmp_path / "new" / "store"))  # made by the run
+    checks.check_store(str(drop))
+    checks.check_store("s3://bucket")
+    checks.check_output_file(tmp_path / "eval" / "x.json", "--json")
+    (drop / "a" / "loop").symlink_to(drop)  # a walk that follows links must end
+    (tmp_path / "empty" / "sub").mkdir(parents=True)
+    (tmp_path / "empty" / "sub" / "loop").symlink_to(tmp_path / "empty")
+    reading = functools.partial(checks.check_store, must_exist=True)
+    for check, uri in (
+        (checks.check_drop, str(tmp_path / "empty")),  # only folders below, and a link loop
+        (checks.check_drop, "s3:///prefix"),
+        (checks.check_drop, "s3://bucket/drop?endpoint=x"),
+        (checks.check_drop, "file://elsewhere/drop"),
+        (checks.check_drop, ""),
+        (checks.check_store, str(drop / "a" / "b" / "label.xml")),
+        (reading, str(tmp_path / "not-yet")),
+    ):
+        with pytest.raises(typer.Exit) as ended:
+            check(uri)
+        assert ended.value.exit_code == 2
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root reads and writes anything"
+)
+def test_unreadable_drops_and_unwritable_stores_are_named(tmp_path):
+    drop, locked = tmp_path / "drop", tmp_path / "locked"
+    (drop / "nav").mkdir(parents=True)
+    (drop / "nav" / "x.png").write_bytes(b"")
+    locked.mkdir()
+    try:
+        drop.chmod(0o300)  # no read
+        locked.chmod(0o500)  # no write
+        unreadable = runner.invoke(app, ["nightly", str(drop), "--store", str(tmp_path / "s")])
+        assert unreadable.exit_code == 2
+        assert "may not read" in _one_line_error(unreadable.output, str(drop))
+        drop.chmod(0o700)
+        (drop / "nav").chmod(0o000)
+        hidden = runner.invoke(app, ["nightly", str(drop), "--store", str(tmp_path / "s")])
+        assert hidden.exit_code == 2 and "no readable file" in hidden.output
+        (drop / "nav").chmod(0o700)
+        store = str(locked / "store")
+        unwritable = runner.invoke(app, ["nightly", str(drop), "--store", store])
+        assert unwritable.exit_code == 2
+        assert "may not write" in _one_line_error(unwritable.output, store)
+    finally:
+        for folder in (drop / "nav", drop, locked):
+            folder.chmod(0o700)
+
+
+def test_permissions_as_the_checks_see_them(tmp_path, monkeypatch):
+    """The same as the test above, where the tests run as root: os.access and os.scandir
+    answer as for a user without the rights."""
+    from cli import checks
+
+    drop, locked = tmp_path / "drop", tmp_path / "locked"
+    (drop / "nav").mkdir(parents=True)
+    (drop / "nav" / "x.png").write_bytes(b"")
+    locked.mkdir()
+    denied: set[str] = set()
+    access, scandir = os.access, os.scandir
+
+    def no_access(path, mode):
+        return str(path) not in denied and access(path, mode)
+
+    def no_listing(path):
+        if str(path) in denied:
+            raise PermissionError(13, "Permission denied", str(path))
+        return scandir(path)
+
+    monkeypatch.setattr(checks.os, "access", no_access)
+    monkeypatch.setattr(checks.os, "scandir", no_listing)
+    store = str(tmp_path / "s")
+    denied.add(str(drop))
+    unreadable = runner.invoke(app, ["nightly", str(drop), "--store", store])
+    assert unreadable.exit_code == 2
+    assert "may not read" in _one_line_error(unreadable.output, str(drop))
+    denied = {str(drop / "nav"), str(locked)}
+    hidden = runner.invoke(app, ["nightly", str(drop), "--store", store])
+    assert hidden.exit_code == 2
+    assert "no readable file" in _one_line_error(hidden.output, str(drop))
+    denied = {str(locked)}
+    unwritable = runner.invoke(app, ["nightly", str(drop), "--store", str(locked / "store")])
+    assert unwritable.exit_code == 2
+    assert "may not write" in _one_line_error(unwritable.output, str(locked / "store"))
+    existing = runner.invoke(app, ["nightly", str(drop), "--store", str(locked)])
+    assert existing.exit_code == 2 and "may not write" in existing.output
+    unlisted = runner.invoke(app, ["store", "catalog", str(locked)])
+    assert unlisted.exit_code == 2 and "may not read the store" in unlisted.output
+
+
+# an unexpected error: one line and exit status 1, or its traceback with --debug
+
+INDUCED = (
+    "import sys, storage\n"
+    "def broken(uri, **options):\n"
+    "    raise RuntimeError('induced [failure] in the store')\n"
+    "storage.open_store = broken\n"
+    "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
+    "from cli.main import main\n"
+    "main()\n"
+)
+
+
+def test_an_unexpected_error_is_one_line_and_its_traceback_follows_debug(tmp_path):
+    (tmp_path / "store").mkdir()
+    command = [sys.executable, "-c", INDUCED]
+    args = ["store", "catalog", str(tmp_path / "store")]
+    cwd = Path(__file__).resolve().parents[1]
+    plain = subprocess.run(
+        [*command, *args], capture_output=True, text=True, cwd=cwd, timeout=60, check=False
+    )
+    assert plain.returncode == 1
+    line = _one_line_error(plain.stdout + plain.stderr, "RuntimeError")
+    assert line.startswith("error: RuntimeError: induced [failure] in the store")
+    assert "--debug" in line
+    debug = subprocess.run(
+        [*command, "--debug", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=60,
+        check=False,
+    )
+    assert debug.returncode == 1
+    assert "Traceback" in debug.stderr and "induced [failure] in the store" in debug.stderr
+    assert "cli/store.py" in debug.stderr  # where it was raised from
+
+
+def test_a_failed_run_is_one_line_and_debug_shows_its_traceback(tmp_path, monkeypatch):
+    import cli.run
+
+    def run_nightly(*args):
+        raise KeyError("no such product")
+
+    monkeypatch.setattr(cli.run, "run_nightly", run_nightly)
+    drop, _ = _wrong_arguments(tmp_path)["store is a file"]
+    args = ["nightly", drop, "--store", str(tmp_path / "store")]
+    failed = runner.invoke(app, args)
+    assert failed.exit_code == 1
+    assert failed.output.strip() == "nightly run failed: KeyError: 'no such product'"
+    debug = runner.invoke(app, ["--debug", *args])
+    assert debug.exit_code == 1 and isinstance(debug.exception, KeyError)
+    again = runner.invoke(app, args)  # --debug holds for its own run only
+    assert again.exit_code == 1 and not isinstance(again.exception, KeyError)
+
+
+def test_a_wrong_argument_loads_neither_prefect_nor_pyarrow(tmp_path):
+    probe = (
+        "import sys\n"
+        "import cli.main\n"
+        "try:\n"
+        f"    cli.main.app(['nightly', {str(tmp_path / 'none')!r}, '--store', 's'])\n"
+        "except SystemExit as ended:\n"
+        "    print(ended.code)\n"
+        "heavy = ('prefect', 'flows', 'tasks', 'pyarrow', 'storage', 'open3d', 'torch')\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert result.stdout.strip().splitlines()[-2:] == ["2", "[]"]

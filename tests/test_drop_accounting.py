@@ -117,3 +117,26 @@ def test_accounting_counts_each_file_once():
     counts = accounting.counts(accounts)
     assert counts["files_quarantined"] == 2 and counts["files_ingested"] == 1
     assert counts["files_ignored"] == 3 and counts["ignored_calibration"] == 1
+
+
+@pytest.mark.slow
+def test_a_drop_with_nothing_usable_warns_and_exits_3(tmp_path, monkeypatch):
+    from prefect.testing.utilities import prefect_test_harness
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    drop = tmp_path / "drop"
+    drop.mkdir()
+    (drop / "README.txt").write_text("notes")
+    (drop / "lost.png").write_bytes(b"\x89PNG\r\n\x1a\n")
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+    with prefect_test_harness(server_startup_timeout=90):
+        result = CliRunner().invoke(
+            app, ["nightly", str(drop), "--store", str(tmp_path / "store")], terminal_width=200
+        )
+    assert result.exit_code == 3, result.output
+    assert (
+        "warning: nothing in" in result.output and "1 files quarantined, 1 ignored" in result.output
+    )
+    assert "files ignored" in result.output and "ignored: not_a_product" in result.output

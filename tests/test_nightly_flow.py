@@ -82,7 +82,7 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     assert (store / "quarantine").is_dir()
     assert read_quarantine(open_store(str(store))).num_rows >= 1
     missing = CliRunner().invoke(app, ["nightly", str(tmp_path / "nowhere"), "--store", str(store)])
-    assert missing.exit_code == 1 and "nightly run failed" in missing.output
+    assert missing.exit_code == 2 and "nowhere: no such folder" in missing.output
 
 
 def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
