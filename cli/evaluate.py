@@ -261,3 +261,68 @@ def eval_depth(
             )
     console.print(table)
     console.print(f"scores: {json_out}; error maps: {folder / 'depth-errors'}; plot: {plot}")
+
+
+def check_geometry(
+    store: Annotated[str, typer.Option(help="The artifact store the nightly flow wrote.")],
+    pair: Annotated[str | None, typer.Option(help="One pair's id (default: every pair).")] = None,
+) -> None:
+    """Whether each pair's camera models and matches agree with the ground it stands on: the
+    left camera's height above the plane of the pair's keypoints, the plane's tilt from the
+    rig frame's x-y plane, and the heights of the pair's objects above it."""
+    check_store(store, must_exist=True)
+    import numpy as np
+
+    from rovervision.ground import check_ground
+    from storage import open_store
+    from tasks.stage_inputs import decode_image, pair_rigs
+
+    opened = open_store(store)
+    rigs, images, objects = {}, {}, {}
+    for stage, into in (("pairs", None), ("enhance", images), ("triangulate", objects)):
+        for manifest in opened.catalog(stage).to_pylist():
+            ref = opened.ref(stage, manifest["key"])
+            if into is None:
+                rigs |= pair_rigs(opened, ref)
+                continue
+            for row in opened.read_table(ref).to_pylist():
+                if pair in (None, row["pair_id"]):
+                    into.setdefault(row["pair_id"], []).append(row)
+    wanted = [p for p in sorted(images) if rigs.get(p) is not None]
+    if pair is not None and pair not in wanted:
+        fail(f"{store}: no pair {pair!r} with its images and camera models")
+    table = Table(title=f"ground under the pairs of {store}")
+    for column in (
+        "pair",
+        "keypoints",
+        "on plane",
+        "camera height m",
+        "tilt deg",
+        "baseline m",
+        "objects",
+        "object heights m",
+    ):
+        table.add_column(column, justify="left" if column == "pair" else "right")
+    for pair_id in wanted:
+        sides = sorted(images[pair_id], key=lambda r: r["side"])
+        if len(sides) != 2:
+            continue
+        rig = rigs[pair_id]
+        ground = check_ground(decode_image(sides[0]), decode_image(sides[1]), rig)
+        found = objects.get(pair_id, [])
+        heights = "-"
+        if ground.ok and found:
+            points = np.array([[o["x_m"], o["y_m"], o["z_m"]] for o in found])
+            above = ground.height_above(points, rig.left.center)
+            heights = f"{above.min():.2f} to {above.max():.2f}"
+        table.add_row(
+            pair_id,
+            str(ground.n_points),
+            str(ground.n_inliers) if ground.ok else ground.reason,
+            f"{ground.camera_height_m:.3f}",
+            f"{ground.tilt_deg:.1f}",
+            f"{ground.baseline_m:.4f}",
+            str(len(found)),
+            heights,
+        )
+    console.print(table)

@@ -79,6 +79,7 @@ app.command("train-ann", rich_help_panel="train")(train.train_ann)
 app.command("eval-detector", rich_help_panel="evaluate")(evaluate.eval_detector)
 app.command("eval-distances", rich_help_panel="evaluate")(evaluate.eval_distances)
 app.command("eval-depth", rich_help_panel="evaluate")(evaluate.eval_depth)
+app.command("check-geometry", rich_help_panel="evaluate")(evaluate.check_geometry)
 app.add_typer(store.app, name="store")
 app.add_typer(camera.app, name="camera")
 

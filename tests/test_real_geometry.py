@@ -70,3 +70,20 @@ def test_the_ground_lies_under_the_rover_and_the_objects_on_it(staged):
     points = np.array([[o["x_m"], o["y_m"], o["z_m"]] for o in objects])
     heights = ground.height_above(points, rig.left.center)
     assert np.all((heights > -0.1) & (heights < 1.5)), heights
+
+
+def test_check_geometry_tells_the_same_from_the_store(staged):
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    store, _ = staged
+    said = CliRunner().invoke(app, ["check-geometry", "--store", store.uri], terminal_width=250)
+    assert said.exit_code == 0, said.output
+    row = next(line for line in said.output.splitlines() if "NLF_1" in line)
+    cells = [c.strip() for c in row.split("│") if c.strip()]
+    height, tilt, baseline = (float(c) for c in cells[3:6])
+    assert height == pytest.approx(CAMERA_HEIGHT_M, abs=0.03) and tilt < 5.0
+    assert baseline == pytest.approx(BASELINE_M, abs=5e-4)
+    missing = CliRunner().invoke(app, ["check-geometry", "--store", store.uri, "--pair", "no-such"])
+    assert missing.exit_code == 2 and "no pair 'no-such'" in missing.output
