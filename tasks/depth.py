@@ -26,7 +26,7 @@ from rovervision.depth.align import (
     anchors_from_ranges,
 )
 from rovervision.depth.fuse import fuse
-from rovervision.depth.maps import DEPTH_ANYTHING, SOURCE_NAMES
+from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
 from schemas import DEPTH, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
@@ -37,7 +37,8 @@ STAGE = "depth"
 STAGE_VERSION = 1
 INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")
-MONO_SOURCES = ("depth-anything",)
+MONO_SOURCES = ("depth-anything", "mono")
+SOURCE_CODES = {"depth-anything": DEPTH_ANYTHING, "mono": MONO}  # each source's `source` code
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,10 @@ class DepthConfig:
     """What makes the maps (all in the key but the weights' path and the threads)."""
 
     method: str = "fused"  # fused, stereo, or mono (the monocular map alone, aligned)
-    mono: str | None = None  # the monocular source: None or "depth-anything"
-    mono_weights: str | None = None  # its local weights folder (Hugging Face layout)
+    mono: str | None = None  # the monocular source: None, "depth-anything" or "mono"
+    # its weights: depth-anything a local folder (Hugging Face layout, needed); mono an ONNX
+    # file of training/train_mono.py (None: the shipped models/depth-mono.onnx)
+    mono_weights: str | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
     max_stereo_error: float = 0.02  # stereo pixels surer than this share of range are kept
@@ -61,7 +64,7 @@ class DepthConfig:
             raise ValueError(f"unknown monocular source {self.mono!r} (known: {known})")
         if self.method == "mono" and self.mono is None:
             raise ValueError("the mono method needs a monocular source (--mono)")
-        if self.mono is not None and not self.mono_weights:
+        if self.mono == "depth-anything" and not self.mono_weights:
             raise ValueError(f"the {self.mono} source needs its weights folder (--mono-weights)")
 
     def key_params(self, mono_sha256: str | None) -> dict:
@@ -74,6 +77,10 @@ def _mono_model(conf: DepthConfig):
     """The monocular model named by `conf` (None when there is none)."""
     if conf.mono is None:
         return None
+    if conf.mono == "mono":
+        from rovervision.depth.mono_net import MonoNet
+
+        return MonoNet(conf.mono_weights, threads=conf.threads)
     from rovervision.depth.depth_anything import DepthAnything
 
     return DepthAnything(conf.mono_weights, threads=conf.threads)
@@ -155,8 +162,9 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
             np.concatenate([key_flat, stereo_flat]),
             np.concatenate([key_inverse, stereo_inverse]),
         )
-        mono_map, fit = align(relative, rig.left, anchors, DEPTH_ANYTHING, left, conf.align)
-        rows.append(_row(carried, SOURCE_NAMES[DEPTH_ANYTHING], mono_map, relative, fit))
+        code = SOURCE_CODES[conf.mono]
+        mono_map, fit = align(relative, rig.left, anchors, code, left, conf.align)
+        rows.append(_row(carried, SOURCE_NAMES[code], mono_map, relative, fit))
     if conf.method == "stereo":
         fused = stereo_map
     elif conf.method == "mono":

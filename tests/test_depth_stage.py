@@ -90,6 +90,43 @@ def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
     assert depth.key(moved, inputs, store) == key  # the bytes, not the folder
 
 
+def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
+    """The shipped depth-mono.onnx (no weights named): a "mono" row per frame, aligned, and
+    fused maps more complete in 1-10 m than stereo alone."""
+    from rovervision.depth import MONO
+    from rovervision.depth.mono_net import MonoNet
+
+    store, inputs = staged
+    conf = depth.DepthConfig(mono="mono")
+    rows = store.read_table(depth.run(conf, inputs, store).outputs["depth"]).to_pylist()
+    assert {r["map"] for r in rows} == {"fused", "stereo", "mono"}
+    sha = MonoNet().sha256
+    by_map: dict[str, list] = {}
+    for row in rows:
+        by_map.setdefault(row["map"], []).append(row)
+    assert len(by_map["mono"]) == 2
+    for row in by_map["mono"]:
+        assert row["relative"] is not None and depth.read_map(row, "relative").shape == (512, 512)
+        assert row["align_ok"], row["align_reason"]
+        assert row["align_scale"] > 0 and row["model_sha256"] == sha
+        assert set(np.unique(depth.read_map(row, "source"))) <= {NONE, MONO}
+    completeness = {}
+    for name in ("fused", "stereo"):
+        pairs = [
+            (depth.read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]
+        ]
+        predicted = np.concatenate([p.ravel() for p, _ in pairs])
+        true = np.concatenate([t.ravel() for _, t in pairs])
+        completeness[name] = depth_scores(predicted, true, (1, 10))["completeness"]
+        if name == "fused":
+            assert depth_scores(predicted, true, (1, 10))["abs_rel"] < 0.05
+    assert completeness["fused"] > completeness["stereo"]
+    assert conf.key_params(sha)["mono_sha256"] == sha
+    assert depth.key(conf, inputs, store) != depth.key(depth.DepthConfig(), inputs, store)
+    named = depth.DepthConfig(mono="mono", mono_weights=str(MonoNet().path))
+    assert depth.key(named, inputs, store) == depth.key(conf, inputs, store)  # the bytes
+
+
 def test_configs_that_cannot_work_are_refused():
     with pytest.raises(ValueError, match="unknown depth method"):
         depth.DepthConfig(method="lidar")
