@@ -53,6 +53,7 @@ class CahvLeastSquares:
 class ObjectDistance:
     """One row of the objects table: what, where in each image, and how far."""
 
+    match: int  # the object's index among the pair's matched objects (the match table's id)
     left: int
     right: int
     cls: str
@@ -91,25 +92,28 @@ def object_distances(
         np.concatenate([m.px_right for m in matches]),
     )
     per_object_miss = np.split(miss_all, bounds) if miss_all is not None else [None] * len(matches)
-    found = []  # (match, its finite points, their miss distances)
-    for match, points, miss in zip(
-        matches, np.split(points_all, bounds), per_object_miss, strict=True
+    found = []  # (index, match, its finite points, their miss distances)
+    for index, (match, points, miss) in enumerate(
+        zip(matches, np.split(points_all, bounds), per_object_miss, strict=True)
     ):
         finite = np.all(np.isfinite(points), axis=1)
         if finite.any():
-            found.append((match, points[finite], miss[finite] if miss is not None else None))
+            found.append((index, match, points[finite], miss[finite] if miss is not None else None))
     if not found:
         return []
-    centres = np.array([np.median(points, axis=0) for _, points, _ in found])
+    centres = np.array([np.median(points, axis=0) for _, _, points, _ in found])
     outside = getattr(method, "beyond_training", None)
     flagged = outside(centres, rig.left.center) if outside else np.zeros(len(found), bool)
     rows = []
-    for (match, points, miss), (x, y, z), beyond in zip(found, centres, flagged, strict=True):
+    for (index, match, points, miss), (x, y, z), beyond in zip(
+        found, centres, flagged, strict=True
+    ):
         ranges = np.linalg.norm(points - rig.left.center, axis=1)
         q25, median, q75 = np.percentile(ranges, [25, 50, 75])
         left, right = left_boxes[match.left], right_boxes[match.right]
         rows.append(
             ObjectDistance(
+                match=index,
                 left=match.left,
                 right=match.right,
                 cls=left.cls,

@@ -24,7 +24,7 @@ from tasks.networks import network_for_rig
 from tasks.stage_inputs import detections_by_image, pair_rigs, rig_ids
 
 STAGE = "triangulate"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: objects numbered as the match table numbers them
 METHODS = ("auto", "cahv", "ann")
 INPUTS = ("pairs", "detections", "matches")
 
@@ -127,11 +127,11 @@ def run(
                 where = {name: matched[0][name] for name in IMAGE_PARTITIONS}
                 method = networks.get(pair_rig_ids.get(pair_id)) or CahvLeastSquares(rig)
                 found = object_distances(_matched(matched), left, right, rig, method)
-                for index, o in enumerate(found):
+                for o in found:  # numbered as the match table numbers them
                     rows.append(
                         {
                             "pair_id": pair_id,
-                            "object": index,
+                            "object": o.match,
                             "class": o.cls,
                             "score": o.score,
                             **dict(

@@ -151,3 +151,28 @@ def test_pairs_without_camera_models_are_counted_not_matched(staged):
 def test_unknown_methods_are_refused():
     with pytest.raises(ValueError, match="unknown triangulation method 'magic'"):
         triangulate.TriangulateConfig(method="magic")
+
+
+def test_objects_keep_their_match_numbers_when_one_has_no_point():
+    """An object whose rays meet behind the cameras gives no point and no row; the objects after
+    it keep the numbers the match table gave them, so keypoints join the right objects."""
+    from pathlib import Path
+
+    from rovervision.camera import StereoRig, read_model
+    from rovervision.detect import Detection
+    from rovervision.distances import CahvLeastSquares, object_distances
+    from rovervision.match import MatchedObject
+
+    data = Path(__file__).resolve().parent / "data" / "realdata"
+    rig = StereoRig(
+        read_model(data / "ch3_nav_left_cahv.txt", units="mm"),
+        read_model(data / "ch3_nav_right_cahv.txt", units="mm"),
+    )
+    point = rig.left.center + np.array([0.0, 0.0, 0.0]) + 4.0 * rig.left.unit_axis
+    left_px, right_px = rig.left.project(point[None]), rig.right.project(point[None])
+    behind = MatchedObject(0, 0, left_px, left_px + 2 * (left_px - right_px))  # rays diverge
+    ahead = MatchedObject(1, 1, left_px, right_px)
+    boxes = [Detection("rock", 0.9, 0, 0, 10, 10), Detection("rock", 0.8, 0, 0, 10, 10)]
+    found = object_distances([behind, ahead], boxes, boxes, rig, CahvLeastSquares(rig))
+    assert [o.match for o in found] == [1]
+    assert found[0].range_m == pytest.approx(4.0, rel=1e-6)
