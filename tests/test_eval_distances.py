@@ -48,3 +48,17 @@ def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
         assert (out.parent / plot).stat().st_size > 10_000
     bad = CliRunner().invoke(app, [*args[:-1], "some"])
     assert bad.exit_code == 2 and "test or all" in bad.output
+
+
+def test_scoring_networks_needs_no_torch():
+    """The networks are ONNX, run by onnxruntime: evaluating them works on the core install."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import training.eval_distances, training.distance_plots, training.ann_data\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert done.stdout.strip() == "ok", done.stderr[-1500:]

@@ -15,7 +15,8 @@ from tasks import enhance, ingest, training_set
 torch = pytest.importorskip("torch", reason="training needs the [train] extra")
 pytest.importorskip("onnx")
 
-from training.train_ann import AnnConfig, Split, load_training_data, train_ann
+from training.ann_data import Split, load_training_data
+from training.train_ann import AnnConfig, train_ann
 
 
 class _Handle:

@@ -15,7 +15,7 @@ from rovervision.distance_metrics import BAND_M, distance_errors, summary_cm
 from rovervision.distance_net import DistanceNetwork
 from schemas import ArtifactRef
 from storage import ArtifactStore
-from training.train_ann import Split, TrainingData, load_training_data
+from training.ann_data import Split, TrainingData, load_training_data
 
 
 def _joined(data: TrainingData, splits: tuple[str, ...]) -> tuple[Split, np.ndarray, np.ndarray]:

@@ -44,7 +44,8 @@ def evaluate_detector(model: str, source: str, kind: str) -> dict:
 def train_ann_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
     """Train one variant, score it on the test split, write ONNX and card, register it."""
     # torch is imported only when a network is trained
-    from training.train_ann import AnnConfig, card, load_training_data, score_network, train_ann
+    from training.ann_data import load_training_data, score_network
+    from training.train_ann import AnnConfig, card, train_ann
 
     store = open_store(store_uri)
     data = load_training_data(store, store.ref("training_set", key))

@@ -28,6 +28,7 @@ from torch import nn
 
 from rovervision.camera import CAHV, StereoRig
 from rovervision.onnx_session import file_sha256
+from training.ann_data import Split, TrainingData
 
 VARIANTS = ("paper", "physics")
 
@@ -47,14 +48,6 @@ class AnnConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r} (known: {', '.join(VARIANTS)})")
-
-
-@dataclass(frozen=True)
-class Split:
-    """Pixels (N, 4) and CAHV labels (N, 3) of one split."""
-
-    pixels: np.ndarray
-    xyz: np.ndarray
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
@@ -211,67 +204,6 @@ def _export(model: nn.Module, out: Path, metadata: dict[str, str]) -> None:
         entry = graph.metadata_props.add()
         entry.key, entry.value = key, value
     onnx.save(graph, str(out))
-
-
-@dataclass(frozen=True)
-class TrainingData:
-    """A training-set artifact as arrays: splits, the rig, and (synthetic) true points."""
-
-    splits: dict[str, Split]
-    truth: dict[str, np.ndarray]  # split -> (N, 3) true points (NaN where unknown)
-    spread: dict[str, np.ndarray]  # split -> (N,) truth range spread (NaN where unknown)
-    rig: StereoRig
-    rig_id: str
-
-
-def load_training_data(store, ref) -> TrainingData:
-    """The splits of one training-set artifact; it must hold one rig only."""
-    from tasks.stage_inputs import pair_rigs
-
-    table = store.read_table(ref).to_pylist()
-    rig_ids = {row["rig_id"] for row in table}
-    if len(rig_ids) != 1:
-        raise ValueError(
-            f"training set {ref.key} holds {len(rig_ids)} rigs; train one network per rig"
-        )
-    (rig_id,) = rig_ids
-    rigs = pair_rigs(store, store.ref("pairs", store.manifest(ref).inputs[0]))
-    rig = next(r for r in rigs.values() if r is not None)
-
-    def column(rows, names):
-        return np.array(
-            [[np.nan if r[n] is None else r[n] for n in names] for r in rows], float
-        ).reshape(-1, len(names))
-
-    splits, truth, spread = {}, {}, {}
-    for name in ("train", "val", "test"):
-        rows = [r for r in table if r["split"] == name]
-        splits[name] = Split(
-            column(rows, ["x_left", "y_left", "x_right", "y_right"]),
-            column(rows, ["x_m", "y_m", "z_m"]),
-        )
-        truth[name] = column(rows, ["truth_x_m", "truth_y_m", "truth_z_m"])
-        spread[name] = column(rows, ["truth_spread_m"])[:, 0]
-    return TrainingData(splits, truth, spread, rig, rig_id)
-
-
-def score_network(network, data: TrainingData, split: str = "test") -> dict:
-    """A trained network on one split, in the 1-10 m band: against the CAHV labels and,
-    where the training set carries them, against the true points (depth edges left out)."""
-    from rovervision.distance_metrics import distance_errors, summary_cm
-
-    part = data.splits[split]
-    origin = data.rig.left.center
-    predicted = network.predict(part.pixels[:, :2], part.pixels[:, 2:])
-    truth = data.truth[split].copy()
-    true_range = np.linalg.norm(truth - origin, axis=1)
-    with np.errstate(invalid="ignore"):
-        truth[~(data.spread[split] < 0.01 * true_range)] = np.nan
-    return {
-        "vs_cahv": summary_cm(distance_errors(predicted, part.xyz, origin)),
-        "vs_truth": summary_cm(distance_errors(predicted, truth, origin)),
-        "cahv_vs_truth": summary_cm(distance_errors(part.xyz, truth, origin)),
-    }
 
 
 def card(variant: str, result: AnnResult, scores: dict, data: TrainingData, source: str) -> str:
