@@ -209,10 +209,13 @@ def eval_depth(
     method: Annotated[str, typer.Option(help="fused, stereo or mono (as `depth`).")] = "fused",
     mono: Annotated[
         str | None,
-        typer.Option(help="The monocular source: depth-anything (needs --mono-weights)."),
+        typer.Option(
+            help="The monocular source: mono (the shipped network) or depth-anything (needs --mono-weights)."
+        ),
     ] = None,
     mono_weights: Annotated[
-        Path | None, typer.Option(help="A local Depth Anything V2 folder (Hugging Face layout).")
+        Path | None,
+        typer.Option(help="mono: another ONNX file; depth-anything: a local folder (HF layout)."),
     ] = None,
 ) -> None:
     """Score the depth stage's maps against a synthetic drop's true ranges, 1-10 m and by band;

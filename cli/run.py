@@ -238,12 +238,15 @@ def depth(
     ] = "fused",
     mono: Annotated[
         str | None,
-        typer.Option(help="The monocular source: depth-anything (needs --mono-weights)."),
+        typer.Option(
+            help="The monocular source: mono (the shipped network) or depth-anything (needs --mono-weights)."
+        ),
     ] = None,
     mono_weights: Annotated[
         Path | None,
         typer.Option(
-            help="A local Depth Anything V2 folder (Hugging Face layout); nothing is downloaded."
+            help="mono: another ONNX file of training/train_mono.py; depth-anything: a local folder "
+            "(Hugging Face layout). Nothing is downloaded."
         ),
     ] = None,
     previews: Annotated[
@@ -267,8 +270,8 @@ def depth(
         )
     except ValueError as err:
         fail(str(err))
-    if mono_weights is not None and not mono_weights.is_dir():
-        fail(f"{mono_weights}: no such folder (--mono-weights)")
+    if mono_weights is not None and not mono_weights.exists():
+        fail(f"{mono_weights}: no such file or folder (--mono-weights)")
     prefect_defaults()
     from flows.depth import depth_maps
 

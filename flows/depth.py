@@ -22,7 +22,8 @@ def depth_maps(
     pair_window_s: float = DEFAULT_WINDOW_S,
 ) -> dict:
     """Range maps of `drop`'s left frames into `store` by `method` (fused, stereo, mono), with
-    the monocular source `mono` ("depth-anything", weights in the folder `mono_weights`)."""
+    the monocular source `mono` ("mono": the shipped network or the ONNX file `mono_weights`;
+    "depth-anything": weights in the folder `mono_weights`)."""
     stages = [
         (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
         (enhance.stage, enhance.EnhanceConfig()),

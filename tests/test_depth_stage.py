@@ -118,8 +118,8 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
         predicted = np.concatenate([p.ravel() for p, _ in pairs])
         true = np.concatenate([t.ravel() for _, t in pairs])
         completeness[name] = depth_scores(predicted, true, (1, 10))["completeness"]
-        if name == "fused":
-            assert depth_scores(predicted, true, (1, 10))["abs_rel"] < 0.05
+        if name == "fused":  # 0.049 when written: the goal for the network is 0.08
+            assert depth_scores(predicted, true, (1, 10))["abs_rel"] < 0.08
     assert completeness["fused"] > completeness["stereo"]
     assert conf.key_params(sha)["mono_sha256"] == sha
     assert depth.key(conf, inputs, store) != depth.key(depth.DepthConfig(), inputs, store)

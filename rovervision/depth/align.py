@@ -31,6 +31,7 @@ class AlignConfig:
     min_points: int = 50  # fewer anchors: no fit
     max_median_residual: float = 0.05  # a fit whose inliers miss by more is flagged
     min_inlier_share: float = 0.5  # a fit that explains less of its anchors is flagged
+    max_extrapolation: float = 1.5  # no range beyond this many times the farthest inlier's
     seed: int = 0
 
 
@@ -46,6 +47,7 @@ class Alignment:
     spread: float  # robust sigma of the relative residuals over the inliers
     ok: bool
     reason: str | None  # why it is flagged (None when ok)
+    farthest_inverse: float = float("nan")  # the smallest inverse depth among the inliers
 
 
 @lru_cache(maxsize=8)
@@ -82,11 +84,11 @@ def fit_inverse_depth(
             best = inliers
     if best.sum() < 2:
         return Alignment(np.nan, np.nan, n, 0, np.nan, np.nan, False, "no consistent fit")
-    scale, shift = np.polyfit(x[best], y[best], 1)
+    scale, shift = np.polyfit(x[best], y[best], 1, w=1 / y[best])  # relative residuals
     residual = np.abs(scale * x + shift - y) / y
     inliers = residual <= conf.inlier_residual
     if inliers.sum() >= 2:
-        scale, shift = np.polyfit(x[inliers], y[inliers], 1)
+        scale, shift = np.polyfit(x[inliers], y[inliers], 1, w=1 / y[inliers])
         residual = np.abs(scale * x + shift - y) / y
         inliers = residual <= conf.inlier_residual
     median = float(np.median(residual[inliers])) if inliers.any() else float("nan")
@@ -99,8 +101,17 @@ def fit_inverse_depth(
         reason = f"the fit explains {share:.0%} of {n} anchors"
     elif not median <= conf.max_median_residual:
         reason = f"median residual {median:.3f}"
+    farthest = float(y[inliers].min()) if inliers.any() else float("nan")
     return Alignment(
-        float(scale), float(shift), n, int(inliers.sum()), median, spread, reason is None, reason
+        float(scale),
+        float(shift),
+        n,
+        int(inliers.sum()),
+        median,
+        spread,
+        reason is None,
+        reason,
+        farthest,
     )
 
 
@@ -144,5 +155,9 @@ def align(
     inverse_depth = fit.scale * relative.astype(np.float64) + fit.shift
     with np.errstate(divide="ignore", invalid="ignore"):
         ranges = np.where(inverse_depth > 0, 1.0 / (inverse_depth * _axis_cosines(model)), np.nan)
+    # beyond the anchors the fit is an extrapolation, and near zero inverse depth a wild one
+    ranges[inverse_depth < fit.farthest_inverse / (conf or AlignConfig()).max_extrapolation] = (
+        np.nan
+    )
     ranges[sky_mask(image)] = np.nan
     return RangeMap.from_layers(ranges, ranges * fit.spread, source_code), fit
