@@ -11,6 +11,7 @@ sha256, not its path.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -28,6 +29,7 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import fuse
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
+from rovervision.onnx_session import file_sha256
 from schemas import DEPTH, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
@@ -74,7 +76,7 @@ class DepthConfig:
 
 
 def _mono_model(conf: DepthConfig):
-    """The monocular model named by `conf` (None when there is none)."""
+    """The monocular model named by `conf` (None when there is none), loaded."""
     if conf.mono is None:
         return None
     if conf.mono == "mono":
@@ -86,10 +88,24 @@ def _mono_model(conf: DepthConfig):
     return DepthAnything(conf.mono_weights, threads=conf.threads)
 
 
+def _mono_sha256(conf: DepthConfig) -> str | None:
+    """The monocular model's identity, from its files: the cache key is asked for before every
+    task run, and loading a model (torch and its weights, for Depth Anything) only to hash it
+    would double the stage's start."""
+    if conf.mono is None:
+        return None
+    if conf.mono == "mono":
+        from rovervision.depth.mono_net import shipped_path
+
+        return file_sha256(Path(conf.mono_weights) if conf.mono_weights else shipped_path())
+    from rovervision.depth.depth_anything import weights_sha256
+
+    return weights_sha256(conf.mono_weights)
+
+
 def key(conf: DepthConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The depth artifact key: the config, the monocular model's bytes and the inputs."""
-    model = _mono_model(conf)
-    params = conf.key_params(model.sha256 if model else None)
+    params = conf.key_params(_mono_sha256(conf))
     return artifact_key(STAGE, STAGE_VERSION, params, [inputs[name].key for name in INPUTS])
 
 
@@ -180,13 +196,11 @@ def run(
 ) -> StageResult:
     """The range maps of the pairs' left frames; returns at once if made before."""
     pairs, enhanced, matches = (inputs[name] for name in INPUTS)
-    model = _mono_model(conf)
-    params = conf.key_params(model.sha256 if model else None)
-    depth_key = artifact_key(
-        STAGE, STAGE_VERSION, params, [r.key for r in (pairs, enhanced, matches)]
-    )
+    params = conf.key_params(_mono_sha256(conf))
+    depth_key = artifact_key(STAGE, STAGE_VERSION, params, [inputs[name].key for name in INPUTS])
     if store.exists(STAGE, depth_key):
         return _result(store.ref(STAGE, depth_key), reused=True)
+    model = _mono_model(conf)
     rigs = pair_rigs(store, pairs)
     by_pair: dict[str, list[dict]] = {}
     for row in store.read_table(matches).to_pylist():

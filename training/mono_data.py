@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from rovervision.camera import CameraModel, read_model
-from rovervision.depth.align import _axis_cosines
+from rovervision.depth.align import axis_cosines
 from rovervision.enhance import clahe
 
 MIN_COVER = 0.5  # an output pixel needs this share of valid input pixels to get a target
@@ -73,7 +73,7 @@ def side_of(product_id: str) -> str:
 
 def inverse_axial_depth(ranges: np.ndarray, model: CameraModel) -> np.ndarray:
     """1 / (range * cos(ray, axis)) per pixel (H, W) float32; NaN where the range is NaN."""
-    cos = _axis_cosines(model)
+    cos = axis_cosines(model)
     if cos.shape != ranges.shape:
         raise ValueError(f"range map {ranges.shape} does not fit the camera model {cos.shape}")
     with np.errstate(divide="ignore", invalid="ignore"):

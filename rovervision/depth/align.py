@@ -51,7 +51,7 @@ class Alignment:
 
 
 @lru_cache(maxsize=8)
-def _axis_cosines(model: CameraModel) -> np.ndarray:
+def axis_cosines(model: CameraModel) -> np.ndarray:
     """Per pixel, the cosine between its ray and the camera axis (range * it = axial depth)."""
     width, height = model.image_size
     xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
@@ -119,7 +119,7 @@ def anchors_from_ranges(
     model: CameraModel, ranges: np.ndarray, mask: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixel indices (flat) and inverse axial depths of the metric ranges in `ranges` (H, W)."""
-    cos = _axis_cosines(model)
+    cos = axis_cosines(model)
     valid = np.isfinite(ranges) if mask is None else (mask & np.isfinite(ranges))
     flat = np.flatnonzero(valid)
     return flat, 1.0 / (ranges.ravel()[flat] * cos.ravel()[flat])
@@ -133,7 +133,7 @@ def anchors_from_points(
     cols = np.clip(np.rint(pixels[:, 0]).astype(np.int64), 0, width - 1)
     rows = np.clip(np.rint(pixels[:, 1]).astype(np.int64), 0, height - 1)
     flat = rows * width + cols
-    return flat, 1.0 / (ranges * _axis_cosines(model).ravel()[flat])
+    return flat, 1.0 / (ranges * axis_cosines(model).ravel()[flat])
 
 
 def align(
@@ -154,7 +154,7 @@ def align(
         return RangeMap.from_layers(empty, empty, source_code), fit
     inverse_depth = fit.scale * relative.astype(np.float64) + fit.shift
     with np.errstate(divide="ignore", invalid="ignore"):
-        ranges = np.where(inverse_depth > 0, 1.0 / (inverse_depth * _axis_cosines(model)), np.nan)
+        ranges = np.where(inverse_depth > 0, 1.0 / (inverse_depth * axis_cosines(model)), np.nan)
     # beyond the anchors the fit is an extrapolation, and near zero inverse depth a wild one
     ranges[inverse_depth < fit.farthest_inverse / (conf or AlignConfig()).max_extrapolation] = (
         np.nan

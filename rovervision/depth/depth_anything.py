@@ -23,6 +23,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from rovervision.onnx_session import file_sha256
+
 DEFAULT_INPUT_SIZE = 518  # what DA-V2 was trained and evaluated at (37 patches of 14)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -71,16 +73,9 @@ class DepthAnything:
 
     @property
     def sha256(self) -> str:
-        """The model's identity for artifact keys: sha256 of model.safetensors; for a sharded
-        model, sha256 over each shard's name and sha256, shards sorted by name."""
+        """The model's identity for artifact keys (`weights_sha256`)."""
         if self._sha256 is None:
-            if len(self._weight_files) == 1:
-                self._sha256 = _file_sha256(self._weight_files[0])
-            else:
-                digest = hashlib.sha256()
-                for path in self._weight_files:
-                    digest.update(f"{path.name}\0{_file_sha256(path)}\n".encode())
-                self._sha256 = digest.hexdigest()
+            self._sha256 = weights_sha256(self.weights)
         return self._sha256
 
     def network_size(self, height: int, width: int) -> tuple[int, int]:
@@ -184,11 +179,15 @@ def _patch_multiple(value: float, patch: int) -> int:
     return max(patch, round(value / patch) * patch)
 
 
-def _file_sha256(path: Path) -> str:
+def weights_sha256(folder: Path | str) -> str:
+    """The identity of a weights folder without loading it: sha256 of model.safetensors; for
+    a sharded model, sha256 over each shard's name and sha256, shards sorted by name."""
+    files = _weight_files(Path(folder))
+    if len(files) == 1:
+        return file_sha256(files[0])
     digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
+    for path in files:
+        digest.update(f"{path.name}\0{file_sha256(path)}\n".encode())
     return digest.hexdigest()
 
 
