@@ -120,7 +120,8 @@ def test_a_few_training_steps_export_a_model_the_core_runs(drop, tmp_path):
     import torch
 
     from training.mono_data import drop_examples
-    from training.train_mono import MonoConfig, MonoDepthNet, export, train
+    from training.onnx_export import export_onnx
+    from training.train_mono import MonoConfig, MonoDepthNet, train
 
     examples = drop_examples(drop, 64)
     conf = MonoConfig(input_size=64, widths=(4, 8, 16), batch=2, epochs=5, threads=1)
@@ -133,8 +134,14 @@ def test_a_few_training_steps_export_a_model_the_core_runs(drop, tmp_path):
     # the graph computes what the torch model does
     torch.manual_seed(0)
     model = MonoDepthNet(64, (4, 8, 16)).eval()
-    export(
-        model, tmp_path / "same.onnx", 64, {"rover_vision.model": "mono-depth", "input_size": "64"}
+    metadata = {"rover_vision.model": "mono-depth", "input_size": "64"}
+    export_onnx(
+        model,
+        torch.zeros(1, 1, 64, 64),
+        tmp_path / "same.onnx",
+        ("image", "inverse_depth"),
+        "batch",
+        metadata,
     )
     image = examples.images[0]
     with torch.inference_mode():

@@ -29,6 +29,7 @@ from torch import nn
 from rovervision.camera import CAHV, StereoRig
 from rovervision.onnx_session import file_sha256
 from training.ann_data import Split, TrainingData
+from training.onnx_export import export_onnx
 
 VARIANTS = ("paper", "physics")
 
@@ -182,28 +183,8 @@ def train_ann(
         "config": json.dumps(asdict(conf), sort_keys=True),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    _export(model, out, metadata)
+    export_onnx(model, torch.zeros(2, 4), out, ("pixels", "xyz"), "points", metadata)
     return AnnResult(out, epoch, best_epoch, best, metadata)
-
-
-def _export(model: nn.Module, out: Path, metadata: dict[str, str]) -> None:
-    import onnx
-
-    torch.onnx.export(
-        model,
-        (torch.zeros(2, 4),),
-        str(out),
-        input_names=["pixels"],
-        output_names=["xyz"],
-        dynamic_axes={"pixels": {0: "points"}, "xyz": {0: "points"}},
-        opset_version=17,
-        dynamo=False,
-    )
-    graph = onnx.load(str(out))
-    for key, value in metadata.items():
-        entry = graph.metadata_props.add()
-        entry.key, entry.value = key, value
-    onnx.save(graph, str(out))
 
 
 def card(variant: str, result: AnnResult, scores: dict, data: TrainingData, source: str) -> str:

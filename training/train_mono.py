@@ -44,6 +44,7 @@ from torch import nn
 
 from rovervision.depth.metrics import BANDS_M, MAIN_BAND_M, depth_scores, scale_shift_invariant
 from training.mono_data import MonoSet, describe, drop_examples, render_drop
+from training.onnx_export import export_onnx
 
 MODEL_KIND = "mono-depth"  # the metadata's rover_vision.model
 
@@ -284,31 +285,11 @@ def train(
         "config": json.dumps(asdict(conf), sort_keys=True),
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    export(model, out, conf.input_size, metadata)
+    example = torch.zeros(1, 1, conf.input_size, conf.input_size)
+    export_onnx(model, example, out, ("image", "inverse_depth"), "batch", metadata)
     return MonoResult(
         out, epoch, best_epoch, best, seconds, parameter_count(model), history, metadata
     )
-
-
-def export(model: nn.Module, out: Path, size: int, metadata: dict[str, str]) -> None:
-    """The model as ONNX (opset 17, batch dynamic, input size fixed) with its metadata."""
-    import onnx
-
-    torch.onnx.export(
-        model.eval(),
-        (torch.zeros(1, 1, size, size),),
-        str(out),
-        input_names=["image"],
-        output_names=["inverse_depth"],
-        dynamic_axes={"image": {0: "batch"}, "inverse_depth": {0: "batch"}},
-        opset_version=17,
-        dynamo=False,
-    )
-    graph = onnx.load(str(out))
-    for key, value in metadata.items():
-        entry = graph.metadata_props.add()
-        entry.key, entry.value = key, value
-    onnx.save(graph, str(out))
 
 
 def load_sets(
