@@ -9,7 +9,7 @@ import math
 import os
 import tempfile
 from pathlib import Path
-from typing import NoReturn
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -17,6 +17,31 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 console = Console()
+
+# options several commands take, written once
+DropArgument = Annotated[
+    str,
+    typer.Argument(
+        help="The drop: a folder or s3:// prefix (a PRADAN bundle, a flat folder, a PDS3 volume)."
+    ),
+]
+StoreOption = Annotated[
+    str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
+]
+MonoOption = Annotated[
+    str | None,
+    typer.Option(
+        help="The monocular source: mono (the shipped network) or depth-anything "
+        "(needs --mono-weights)."
+    ),
+]
+MonoWeightsOption = Annotated[
+    Path | None,
+    typer.Option(
+        help="mono: another ONNX file of training/train_mono.py; depth-anything: a local folder "
+        "(Hugging Face layout). Nothing is downloaded."
+    ),
+]
 
 # the four scores of every detector evaluation, by key, with the names they are printed under
 SCORE_NAMES = {

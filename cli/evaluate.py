@@ -17,7 +17,15 @@ from cli.checks import (
     check_output_folder,
     check_store,
 )
-from cli.common import SCORE_NAMES, console, fail, prefect_defaults, score_cell
+from cli.common import (
+    SCORE_NAMES,
+    MonoOption,
+    MonoWeightsOption,
+    console,
+    fail,
+    prefect_defaults,
+    score_cell,
+)
 from rovervision.detect import DetectorConfig
 
 
@@ -207,16 +215,8 @@ def eval_depth(
     store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
     json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
     method: Annotated[str, typer.Option(help="fused, stereo or mono (as `depth`).")] = "fused",
-    mono: Annotated[
-        str | None,
-        typer.Option(
-            help="The monocular source: mono (the shipped network) or depth-anything (needs --mono-weights)."
-        ),
-    ] = None,
-    mono_weights: Annotated[
-        Path | None,
-        typer.Option(help="mono: another ONNX file; depth-anything: a local folder (HF layout)."),
-    ] = None,
+    mono: MonoOption = None,
+    mono_weights: MonoWeightsOption = None,
 ) -> None:
     """Score the depth stage's maps against a synthetic drop's true ranges, 1-10 m and by band;
     error maps and the error-by-range plot beside the JSON."""

@@ -12,7 +12,17 @@ import typer
 from rich.table import Table
 
 from cli.checks import check_drop, check_input_file, check_output_folder, check_store
-from cli.common import console, fail, prefect_defaults, progress_bars, run_failed
+from cli.common import (
+    DropArgument,
+    MonoOption,
+    MonoWeightsOption,
+    StoreOption,
+    console,
+    fail,
+    prefect_defaults,
+    progress_bars,
+    run_failed,
+)
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from rovervision.detect import DetectorConfig
 
@@ -160,15 +170,8 @@ def print_objects(result: dict, store: str, limit: int = 15) -> None:
 
 
 def nightly(
-    drop: Annotated[
-        str,
-        typer.Argument(
-            help="The drop: a folder or s3:// prefix (a PRADAN bundle, a flat folder, a PDS3 volume)."
-        ),
-    ],
-    store: Annotated[
-        str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
-    ],
+    drop: DropArgument,
+    store: StoreOption,
     pair_window_s: Annotated[
         float, typer.Option(help="Longest left-to-right delay of a stereo pair, seconds.")
     ] = DEFAULT_WINDOW_S,
@@ -221,34 +224,16 @@ def demo(
 
 
 def depth(
-    drop: Annotated[
-        str,
-        typer.Argument(
-            help="The drop: a folder or s3:// prefix (a PRADAN bundle, a flat folder, a PDS3 volume)."
-        ),
-    ],
-    store: Annotated[
-        str, typer.Option("--store", help="The artifact store: a folder or s3://bucket/prefix.")
-    ],
+    drop: DropArgument,
+    store: StoreOption,
     method: Annotated[
         str,
         typer.Option(
             help="fused (stereo, and the monocular map where stereo is unsure), stereo or mono."
         ),
     ] = "fused",
-    mono: Annotated[
-        str | None,
-        typer.Option(
-            help="The monocular source: mono (the shipped network) or depth-anything (needs --mono-weights)."
-        ),
-    ] = None,
-    mono_weights: Annotated[
-        Path | None,
-        typer.Option(
-            help="mono: another ONNX file of training/train_mono.py; depth-anything: a local folder "
-            "(Hugging Face layout). Nothing is downloaded."
-        ),
-    ] = None,
+    mono: MonoOption = None,
+    mono_weights: MonoWeightsOption = None,
     previews: Annotated[
         Path | None,
         typer.Option(
