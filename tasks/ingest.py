@@ -37,7 +37,7 @@ from schemas import (
     artifact_key,
     entries_to_table,
 )
-from storage import IMAGE_PARTITIONS, ArtifactStore
+from storage import IMAGE_PARTITIONS, ArtifactStore, lease
 from storage.drops import Drop, open_drop
 from tasks._stage import Inputs, Progress, Stage, StageResult
 
@@ -305,17 +305,39 @@ def run(
         return _summary(store, products_key, pairs_key, quarantine_path, reused=True)
 
     models, problems = pds4_ch3.read_rig(drop, list(drop.listing))
+    outcomes = _Outcomes(drop)
+    readings = _one_per_product(_read_labels(drop, models, problems, outcomes, progress), outcomes)
+    # which products are new depends on what the store holds: one ingest at a time reads the
+    # history and commits, or two drops holding the same products would both record them
+    with lease.hold(store, STAGE):
+        if store.exists("products", products_key) and store.exists("pairs", pairs_key):
+            # a run of the same drop committed while this one waited
+            return _summary(store, products_key, pairs_key, quarantine_path, reused=True)
+        _record(conf, drop, store, models, readings, outcomes, params)
+    return _summary(store, products_key, pairs_key, quarantine_path, reused=False)
+
+
+def _record(
+    conf: IngestConfig,
+    drop: Drop,
+    store: ArtifactStore,
+    models: dict[str, CameraModel],
+    readings: list[_Reading],
+    outcomes: _Outcomes,
+    params: dict,
+) -> None:
+    """Record the drop's readings against the store's history: products, pairs, the
+    quarantine and the drop's accounts."""
+    products_key = _products_key(conf, drop)
+    quarantine_path = f"quarantine/{STAGE}/{products_key}.parquet"
     rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
     earlier, partners = _history(store, drop.digest)
     known = {row["product_id"]: row for row in earlier}
-    outcomes = _Outcomes(drop)
     rows: list[dict] = []
     new_records: list[ProductRecord] = []
     ingested: set[str] = set()  # files of products recorded now
     unchanged: set[str] = set()  # files of products delivered before, unchanged
-    for reading in _one_per_product(
-        _read_labels(drop, models, problems, outcomes, progress), outcomes
-    ):
+    for reading in readings:
         record, shas = reading.record, reading.shas
         previous = known.get(record.product_id)
         if previous is not None and (previous["sha256_image"], previous["sha256_label"]) == shas:
@@ -389,7 +411,6 @@ def run(
                 out.write(_table(rows[start : start + CHUNK_PRODUCTS], PRODUCTS))
             if not rows:
                 out.write(_table([], PRODUCTS))
-    return _summary(store, products_key, pairs_key, quarantine_path, reused=False)
 
 
 def _side_model(record: ProductRecord, side: str, drop_rig: dict) -> CameraModel | None:

@@ -7,6 +7,7 @@ the listing already has, without reading a byte of it. Every file stays accounte
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import shutil
 import tracemalloc
@@ -278,3 +279,44 @@ def test_a_one_gigabyte_label_in_a_bundle_is_never_read(drop, tmp_path):
     assert result.counts["products_new"] == PRODUCTS - 1
     found, message = _quarantined(store)[label.name]
     assert found == "malformed_label" and f"{1 << 30:,} bytes" in message
+
+
+def _ingest_at_once(uri: str, store_uri: str, barrier) -> None:
+    barrier.wait()
+    ingest.run(ingest.IngestConfig(), {"drop": uri}, open_store(store_uri))
+
+
+def test_overlapping_drops_ingested_at_once_record_each_product_once(drop, tmp_path):
+    """Two runs at the same time, one on a drop and one on a drop holding it and more: each
+    product is recorded once, by whichever run took the store's ingest lease first."""
+    first = tmp_path / "first"
+    shutil.copytree(drop, first)
+    by_time = sorted(_labels(first), key=lambda label: label.name.split("_")[3])
+    for label in by_time[-2:]:  # the last frame's pair: only in the bigger drop
+        label.unlink()
+        label.with_suffix(".png").unlink()
+    store_uri = str(tmp_path / "store")
+    context = multiprocessing.get_context("spawn")
+    barrier = context.Barrier(2)
+    runs = [
+        context.Process(target=_ingest_at_once, args=(str(uri), store_uri, barrier))
+        for uri in (first, drop)
+    ]
+    for process in runs:
+        process.start()
+    for process in runs:
+        process.join(120)
+        assert process.exitcode == 0
+    store = open_store(store_uri)
+    ids = [
+        row["product_id"]
+        for manifest in store.catalog("products").to_pylist()
+        for row in store.read_table(store.ref("products", manifest["key"])).to_pylist()
+    ]
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == PRODUCTS
+    pairs = [
+        row["pair_id"]
+        for manifest in store.catalog("pairs").to_pylist()
+        for row in store.read_table(store.ref("pairs", manifest["key"])).to_pylist()
+    ]
+    assert len(pairs) == len(set(pairs)) == PAIRS
