@@ -5,6 +5,7 @@ loads it."""
 from __future__ import annotations
 
 import importlib.util
+import logging
 import math
 import os
 import tempfile
@@ -86,7 +87,15 @@ def run_failed(name: str, err: Exception) -> NoReturn:
 
 
 def prefect_defaults() -> None:
-    """Quiet, offline, local Prefect unless the user configured one."""
+    """Quiet, offline, local Prefect unless the user configured one; call it before the flows
+    are imported. Without a configured API, the command's own process (cli.main.main; not
+    typer's CliRunner) starts Prefect's temporary server now, so that it starts while the
+    flows import, and so that it dies with the command even on SIGKILL (cli.prefect_server).
+    Flow and task runs' own log records (a failed run's traceback, at ERROR) go to the API
+    only, not to the console: the command says in one line what failed (run_failed); with
+    --debug they are printed too."""
+    from cli import prefect_server
+
     home = Path(tempfile.gettempdir()) / "rover-vision-prefect"
     os.environ.setdefault("PREFECT_HOME", str(home))
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -95,6 +104,13 @@ def prefect_defaults() -> None:
     os.environ.setdefault(
         "PREFECT_LOCAL_STORAGE_PATH", str(Path(os.environ["PREFECT_HOME"]) / "results")
     )
+    # records of these loggers still go to their own handler (the API); Prefect's logging.yml
+    # sets no `propagate` for them, so this holds through its logging set-up at import
+    for name in ("prefect.flow_runs", "prefect.task_runs"):
+        logging.getLogger(name).propagate = debugging()
+    if prefect_server.owns_server():  # the command's own process (cli.main.main)
+        prefect_server.ensure_server(Path(os.environ["PREFECT_HOME"]).expanduser(), debugging())
+    prefect_server.tag_flow_runs()  # so that a later command can tell a killed command's runs
 
 
 def require_extra(command: str, extra: str, *modules: str, bootstrap: str | None = None) -> None:

@@ -18,7 +18,7 @@ import typer
 from rich.markup import escape
 from typer.core import TyperGroup
 
-from cli import camera, data, evaluate, reconstruct, run, store, train
+from cli import camera, data, evaluate, prefect_server, reconstruct, run, store, train
 from cli.common import console, debugging, set_debugging
 
 
@@ -112,7 +112,12 @@ def _exit_on_signal(signum: int, frame: FrameType | None) -> None:
 def main() -> None:
     """Run the CLI; SIGTERM and SIGHUP end it as an exception would, so that Prefect's temporary
     server and a training worker are stopped and the flow run is marked crashed, not left
-    running (the default handlers end the process before any clean-up)."""
+    running (the default handlers end the process before any clean-up).
+
+    A flow command starts the temporary server itself (cli.prefect_server): early, and so
+    that it dies with the command even on SIGKILL. It is stopped from an atexit hook, not
+    here: Prefect sends its last events and logs from hooks that run after this returns."""
+    prefect_server.run_own_server()
     for signum in STOP_SIGNALS:
         signal.signal(signum, _exit_on_signal)
     try:
