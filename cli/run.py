@@ -21,6 +21,7 @@ from cli.common import (
     fail,
     prefect_defaults,
     progress_bars,
+    require_extra,
     run_failed,
 )
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
@@ -29,13 +30,27 @@ from rovervision.detect import DetectorConfig
 NOTHING_INGESTED = 3  # the exit status of a run whose drop held no product
 
 
-def run_nightly(drop: str, store: str, pair_window_s: float, detector: str | None = None) -> dict:
+def run_nightly(
+    drop: str,
+    store: str,
+    pair_window_s: float,
+    detector: str | None = None,
+    dask: str | None = None,
+    part_pairs: int | None = None,
+) -> dict:
     """Run the nightly flow with a progress bar; returns its result (raises if it failed)."""
     prefect_defaults()
     from flows.nightly import nightly
 
     return with_progress(
-        "nightly", nightly, drop=drop, store=store, pair_window_s=pair_window_s, detector=detector
+        "nightly",
+        nightly,
+        drop=drop,
+        store=store,
+        pair_window_s=pair_window_s,
+        detector=detector,
+        dask=dask,
+        part_pairs=part_pairs,
     )
 
 
@@ -178,6 +193,20 @@ def nightly(
     detector: Annotated[
         Path | None, typer.Option(help="A detector ONNX model (default: the shipped one).")
     ] = None,
+    dask: Annotated[
+        str | None,
+        typer.Option(
+            metavar="ADDRESS",
+            help="Run the stages after ingest in parts on a Dask cluster: a scheduler's "
+            "address (tcp://HOST:PORT), or local:N for N worker processes here.",
+        ),
+    ] = None,
+    part_pairs: Annotated[
+        int | None,
+        typer.Option(
+            min=1, show_default=False, help="Pairs in each part, with --dask [default: 16]."
+        ),
+    ] = None,
 ) -> None:
     """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect,
     match and triangulate (each object's distance)."""
@@ -185,8 +214,18 @@ def nightly(
     check_store(store)
     if detector is not None:
         check_input_file(detector, "--detector")
+    if dask is not None:
+        require_extra("nightly --dask", "dask", "prefect_dask", "distributed")
+        from flows.cluster import check_dask_address
+
+        try:
+            check_dask_address(dask)
+        except ValueError as err:
+            fail(str(err))
     try:
-        result = run_nightly(drop, store, pair_window_s, str(detector) if detector else None)
+        result = run_nightly(
+            drop, store, pair_window_s, str(detector) if detector else None, dask, part_pairs
+        )
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("nightly run", err)
     print_summary(result, store)

@@ -6,29 +6,56 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
+from flows.cluster import DEFAULT_PART_PAIRS
+from flows.parts import run_on_dask
+from reports import publish_report, write_nightly_report
+from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from tasks import detect, enhance, ingest, match, triangulate
 from tasks._stage import run_stages
 
 
-@flow(name="nightly", log_prints=False)
-def nightly(
-    drop: str, store: str, pair_window_s: float = DEFAULT_WINDOW_S, detector: str | None = None
-) -> dict:
-    """Ingest `drop` (a folder or s3:// prefix of products) into `store`, enhance its pairs,
-    detect objects (the shipped detector unless `detector` names a model), match them left
-    to right and triangulate their distances."""
-    stages = [
-        (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
+def pair_stages(detector: str | None = None) -> list:
+    """The stages after ingest, each working pair by pair, with their configs."""
+    return [
         (enhance.stage, enhance.EnhanceConfig()),
         (detect.stage, detect.DetectConfig(model=detector) if detector else detect.DetectConfig()),
         (match.stage, match.MatchStageConfig()),
         (triangulate.stage, triangulate.TriangulateConfig()),
     ]
-    made, counts, results = run_stages(stages, {"drop": drop}, store)
+
+
+@flow(name="nightly", log_prints=False)
+def nightly(
+    drop: str,
+    store: str,
+    pair_window_s: float = DEFAULT_WINDOW_S,
+    detector: str | None = None,
+    dask: str | None = None,
+    part_pairs: int | None = None,
+) -> dict:
+    """Ingest `drop` (a folder or s3:// prefix of products) into `store`, enhance its pairs,
+    detect objects (the shipped detector unless `detector` names a model), match them left
+    to right and triangulate their distances. With `dask` (a scheduler's address, or
+    "local:N" for N local workers) the stages after ingest run in parts of `part_pairs`
+    pairs (default 16) on that Dask cluster."""
+    ingest_stage = [(ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s))]
+    made, counts, results = run_stages(ingest_stage, {"drop": drop}, store)
+    # a drop that pairs nothing new (one delivered before, copied again) ends here: the
+    # stages after would only commit empty artifacts
+    if made["pairs"].rows:
+        if dask:
+            parts = part_pairs or DEFAULT_PART_PAIRS
+            done = run_on_dask(pair_stages(detector), made, store, dask, parts)
+        else:
+            done = run_stages(pair_stages(detector), made, store)
+        made, counts, results = done[0], {**counts, **done[1]}, results + done[2]
     rows = [{"outcome": name, "count": count} for name, count in sorted(counts.items())]
     create_table_artifact(key="nightly-outcomes", table=rows, description=f"nightly run on {drop}")
     refs = {name: ref.to_dict() for name, ref in made.items() if name != "drop"}
     # "reused" only when no stage wrote: a run resumed after a crash may find ingest committed
     # and still write every later stage
-    return {**refs, "counts": counts, "reused": all(result.reused for result in results)}
+    done = {**refs, "counts": counts, "reused": all(result.reused for result in results)}
+    report = write_nightly_report(store, done, drop=drop, truth=truth_beside(drop))
+    publish_report("nightly", report)
+    return {**done, "report": report}

@@ -8,6 +8,8 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
+from reports import publish_report, write_reconstruct_report
+from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from tasks import (
     cross_check,
@@ -69,4 +71,7 @@ def reconstruct(
         key="reconstruct-outcomes", table=rows, description=f"reconstruction of {drop}"
     )
     refs = {name: ref.to_dict() for name, ref in made.items() if name not in ("drop", "truth")}
-    return {**refs, "counts": counts, "reused": results[-1].reused}
+    done = {**refs, "counts": counts, "reused": all(result.reused for result in results)}
+    report = write_reconstruct_report(store, done, drop=drop, truth=truth or truth_beside(drop))
+    publish_report("reconstruct", report)
+    return {**done, "report": report}

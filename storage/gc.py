@@ -5,8 +5,8 @@ files are listed only by the manifest written last; a writer that dies leaves te
 data files no manifest lists, which no reader reads. Two kinds of file are swept, and only
 once older than a grace period, since a writer at work has files its manifest does not list
 yet: temporaries, anywhere in the store, and files in an artifact's data folder that no
-committed manifest lists. The quarantine, the drops' accounts and the model registry are
-listed by no manifest and are never swept.
+committed manifest lists. The quarantine, the drops' accounts, the model registry and the
+run reports (`reports/`) are listed by no manifest and are never swept.
 
 The files are listed before the manifests are read, so a commit between the two keeps its
 files; and a file written again after it was found (a re-run writes the same content-named

@@ -146,6 +146,38 @@ class ArtifactStore:
         if os.name == "posix":  # the rename itself survives a power cut only once synced
             _fsync(parent)
 
+    @staticmethod
+    def _checked_path(path: str) -> str:
+        """`path` if every segment of it is a plain name; no empty, hidden or `..` segment,
+        so a caller's path can neither leave the store nor pass for a temporary file."""
+        if not isinstance(path, str) or not path:
+            raise ValueError(f"store path {path!r} must be a non-empty relative path")
+        for segment in path.split("/"):
+            layout.check_segment(segment, f"store path {path!r}: segment")
+        return path
+
+    def put_bytes(self, path: str, data: bytes) -> None:
+        """Write `data` whole at the store-relative `path`, replacing any file there.
+
+        For files that are not Parquet tables, such as run reports: written as every store
+        file is (a temporary sibling renamed locally, one upload on S3), so a reader sees
+        the old file or the new one, never part of one.
+        """
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise TypeError(f"data for {self.describe(path)} must be bytes, got {type(data)}")
+        self._put_bytes(self._checked_path(path), bytes(data))
+
+    def read_bytes(self, path: str) -> bytes:
+        """The bytes of the file at the store-relative `path`; FileNotFoundError names it."""
+        full = self._full(self._checked_path(path))
+        try:
+            with self.filesystem.open_input_stream(full) as stream:
+                return stream.readall()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{self.describe(path)}: no such file") from None
+        except OSError as err:
+            raise _naming(err, self.describe(path)) from err
+
     def put_file(self, path: str, table: pa.Table, spec: SchemaSpec) -> FileEntry:
         """Write `table` as `spec` at `path`, atomically, replacing any file there."""
         encoded = encode(table, spec)

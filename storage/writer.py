@@ -75,6 +75,7 @@ class ArtifactWriter:
         inputs: Iterable[str | ArtifactRef],
         partition_by: Sequence[str],
         code_version: str,
+        keyed_as: str | None = None,
     ) -> None:
         layout.check_segment(stage, "stage")
         if isinstance(inputs, str):
@@ -88,7 +89,9 @@ class ArtifactWriter:
         self.input_keys = tuple(
             item.key if isinstance(item, ArtifactRef) else item for item in inputs
         )
-        self.key = artifact_key(stage, stage_version, params, self.input_keys)
+        # a part of a stage's artifact is stored under a stage of its own but keyed as the
+        # stage keys its output, so the stage finds its part done by the key it computes
+        self.key = artifact_key(keyed_as or stage, stage_version, params, self.input_keys)
         self._store = store
         self._stage_version = stage_version
         self._params = canonical_json(dict(params), "params")
@@ -121,6 +124,14 @@ class ArtifactWriter:
         if self._manifest is None:
             raise RuntimeError(f"artifact {self.stage}/{self.key} is not committed yet")
         return self._manifest.ref()
+
+    def adopt(self, files: Iterable[FileEntry]) -> None:
+        """Make data files already in the store (the parts' files of an artifact made in
+        parts) files of this artifact too. Ignored if it was already committed."""
+        if self._closed:
+            raise RuntimeError(f"writer for {self.stage}/{self.key} is closed")
+        if self._manifest is None:
+            self._files.extend(files)
 
     def write(self, table: pa.Table) -> None:
         """Add a chunk of rows. Ignored if the artifact was already committed at the start."""

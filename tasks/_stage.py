@@ -190,7 +190,7 @@ class Stage:
         self.inputs = inputs
         self.run = run
         self.key = key
-        artifact = artifact or name
+        self.artifact = artifact = artifact or name
 
         def cache_key(context, parameters: dict) -> str:
             conf = config_from_dict(config, parameters["conf"])

@@ -59,7 +59,11 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
         and not first["reused"]
     )
     files = sorted(p for p in store.rglob("*") if p.is_file())
-    assert all(p.suffix == ".parquet" for p in files)  # the store holds Parquet only
+    reports = [p for p in files if p.suffix == ".html"]
+    assert [p.relative_to(store).parts[:2] for p in reports] == [("reports", "nightly")]
+    assert first["report"] == str(reports[0])
+    # the store holds Parquet, the run's report aside
+    assert all(p.suffix == ".parquet" for p in files if p not in reports)
     second = nightly(drop=str(small_drop), store=str(store))
     assert second["products"] == first["products"]
     assert sorted(p for p in store.rglob("*") if p.is_file()) == files

@@ -1,0 +1,70 @@
+"""Where a run's report goes: into the store beside the artifacts, named by the run's artifact
+keys, and linked from a Prefect markdown artifact.
+
+The name is a hash of the artifact keys the run made or found, so the same run (the same
+drop into the same store, the same code) always names the same report, and a re-run that
+finds everything done finds its report already written and writes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from reports.run_artifacts import artifact_refs
+from schemas import canonical_json
+from storage import ArtifactStore
+from storage.layout import check_segment
+
+REPORTS = "reports"  # the store's folder of run reports
+_ARTIFACT_NAME = re.compile(r"[a-z0-9]+(-[a-z0-9]+)*")  # what Prefect takes as an artifact key
+
+
+def report_key(result: Mapping[str, Any]) -> str:
+    """32 hex digits of the sha256 of the run's artifact keys, by artifact name."""
+    keys = {name: r.key for name, r in artifact_refs(result).items()}
+    if not keys:
+        raise ValueError("the run's result names no artifact; there is nothing to report")
+    return hashlib.sha256(canonical_json(keys, "artifact keys").encode("ascii")).hexdigest()[:32]
+
+
+def report_path(flow: str, result: Mapping[str, Any]) -> str:
+    """The store-relative path of a `flow` run's report: reports/<flow>/<key>.html."""
+    return f"{REPORTS}/{check_segment(flow, 'flow name')}/{report_key(result)}.html"
+
+
+def save_report(store: ArtifactStore, path: str, page: str) -> str:
+    """Write `page` at `path` in `store` unless the same bytes are there already; returns
+    where it is (a file path for a local store, the s3:// URI otherwise)."""
+    data = page.encode("utf-8")
+    if not (store.file_exists(path) and store.read_bytes(path) == data):
+        store.put_bytes(path, data)
+    return store.describe(path)
+
+
+def _link(where: str) -> str:
+    """A URL for `where`: a file: URI for a local path, the URI itself otherwise."""
+    if "://" in where:
+        return where
+    return Path(where).absolute().as_uri()
+
+
+def publish_report(name: str, where: str) -> None:
+    """A Prefect markdown artifact `<name>-report` (e.g. nightly-report) linking to the
+    report at `where`, so the run's page in the Prefect UI leads to it."""
+    if not _ARTIFACT_NAME.fullmatch(name):
+        raise ValueError(f"report name {name!r} must be lowercase letters, digits and dashes")
+    from prefect.artifacts import create_markdown_artifact
+
+    shown = where.replace("`", "%60")
+    markdown = (
+        f"## {name} run report\n\n"
+        f"[open the report]({_link(where).replace(')', '%29').replace(' ', '%20')})\n\n"
+        f"`{shown}`\n"
+    )
+    create_markdown_artifact(
+        key=f"{name}-report", markdown=markdown, description=f"the {name} run's HTML report"
+    )

@@ -1,0 +1,63 @@
+"""The pictures of one reconstructed site, as image bytes for the page: the fused depth maps,
+the cloud from above and from the rover, the DEM, its hillshade and the hazard map.
+
+They are the renderings `rover-vision reconstruct` writes as files (rovervision.fuse.views,
+rovervision.terrain.images, rovervision.depth.preview), so the report shows what the command
+exports; the terrain renderers write files, so they write into a temporary folder here.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from reports import html
+
+MAX_PX = 800  # the longest side of a site picture on the page
+DEPTH_MAX_PX = 1200  # a depth quicklook is three frames wide
+JPEG_QUALITY = 85
+
+
+def _read(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: the rendering did not decode")
+    return image
+
+
+def depth_uri(image: np.ndarray, depth_map) -> str:
+    """The quicklook of a fused range map (frame, range, source) as a data: URI."""
+    from rovervision.depth.preview import preview
+
+    quicklook = html.fit(preview(image, depth_map), DEPTH_MAX_PX)
+    return html.image_uri(quicklook, jpeg_quality=JPEG_QUALITY)
+
+
+def cloud_uris(cloud, camera=None) -> dict[str, str]:
+    """The cloud from above, and through `camera` (the site's first left camera) where given."""
+    from rovervision.fuse.views import camera_view, top_view
+
+    views = {"top": html.image_uri(html.fit(top_view(cloud), MAX_PX), jpeg_quality=JPEG_QUALITY)}
+    if camera is not None:
+        view = html.fit(camera_view(cloud, camera), MAX_PX)
+        views["rover"] = html.image_uri(view, jpeg_quality=JPEG_QUALITY)
+    return views
+
+
+def terrain_uris(dem, hazards) -> dict[str, str]:
+    """The DEM's heights (with a colour bar), hillshade and hazard map as data: URIs."""
+    from rovervision.terrain import hazard_png, height_png, hillshade_png
+
+    with tempfile.TemporaryDirectory(prefix="rover-vision-report-") as folder:
+        where = Path(folder)
+        height = _read(height_png(dem, where / "dem.png"))
+        shade = _read(hillshade_png(dem, where / "hillshade.png"))
+        hazard = _read(hazard_png(hazards, dem, where / "hazards.png"))
+    return {
+        "dem": html.image_uri(height),
+        "hillshade": html.image_uri(html.fit(shade, MAX_PX), jpeg_quality=JPEG_QUALITY),
+        "hazards": html.image_uri(html.fit(hazard, MAX_PX)),
+    }
