@@ -112,3 +112,24 @@ def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
     assert (tmp_path / "demo" / "drop" / "preview.png").is_file()
     again = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert again.exit_code == 0 and "drop already ingested" in again.output
+
+
+def test_a_drop_copied_again_commits_no_empty_artifacts(prefect_server, small_drop, tmp_path):
+    """The same products copied again (new file times, so a new listing): ingest accounts
+    for every file as known and pairs nothing new, and no stage after it runs."""
+    from flows.nightly import nightly
+
+    store = tmp_path / "store"
+    first = nightly(drop=str(small_drop), store=str(store))
+    again_drop = tmp_path / "copied"
+    shutil.copytree(small_drop / "nav", again_drop / "nav", copy_function=shutil.copyfile)
+    again = nightly(drop=str(again_drop), store=str(store))
+    assert again["products"]["key"] != first["products"]["key"]  # another listing
+    assert again["counts"]["pairs"] == 0 and again["counts"]["products_known"] == 4
+    assert again["counts"]["files_known"] == first["counts"]["files_ingested"]
+    assert not {"enhanced", "detections", "matches", "objects"} & set(again)
+    opened = open_store(str(store))
+    for stage in ("enhance", "detect", "match", "match_rejections", "triangulate"):
+        assert len(opened.catalog(stage)) == 1, stage  # the first run's only
+    said = CliRunner().invoke(app, ["nightly", str(again_drop), "--store", str(store)])
+    assert said.exit_code == 0 and "products known" in said.output
