@@ -20,14 +20,32 @@ deployments:
       drop: s3://rover-vision-archive/incoming/latest
       store: s3://rover-vision-store/pipeline
       pair_window_s: 120.0
+      dask: null
+      part_pairs: 16
     schedules:
       - cron: "30 2 * * *"
         timezone: UTC
         slug: nightly-drop
         active: true
 
+  - name: retrain-distances
+    description: Rebuild the distance network's training set from the archive, train both variants (paper, physics) and promote each only where it beats the rig's current network on the same held-out pairs.
+    entrypoint: flows/retrain.py:retrain_distances
+    work_pool:
+      name: rover-vision
+    parameters:
+      drop: s3://rover-vision-archive/incoming
+      store: s3://rover-vision-store/pipeline
+      out: /data/rover-vision/distance-networks
+      variants: [paper, physics]
+    schedules:
+      - cron: "0 3 * * 6"
+        timezone: UTC
+        slug: weekly-retrain
+        active: true
+
   - name: reconstruct-sites
-    description: Reconstruct every landing site of the week's drop (placement by SfM, fused cloud, mesh, DEM, hazard maps, cross-checks); run it on demand with site set to one site id, or a "START/END" window, to redo one site.
+    description: Reconstruct every landing site of the week's drop (frames placed by stereo odometry, fused cloud, mesh, DEM, hazard maps, cross-checks); run it on demand with site set to one site id, or a "START/END" window, to redo one site.
     entrypoint: flows/reconstruct.py:reconstruct
     work_pool:
       name: rover-vision
