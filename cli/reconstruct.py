@@ -146,6 +146,8 @@ def print_reconstruction(result: dict, store: str, written: dict[str, list[Path]
         )
     for site, files in written.items():
         console.print(f"{site}: {files[0].parent}  ({', '.join(f.name for f in files)})")
+    if "report" in result:
+        console.print(f"report: {result['report']}", soft_wrap=True)
     if not sites:
         console.print("[bold yellow]warning:[/bold yellow] the drop held no site to reconstruct")
 

@@ -109,6 +109,8 @@ def print_summary(result: dict, store: str) -> None:
     console.print(
         f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"
     )
+    if "report" in result:
+        console.print(f"report: {result['report']}", soft_wrap=True)
 
 
 def nothing_usable(counts: dict) -> bool:

@@ -98,6 +98,8 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     assert result.exit_code == 0, result.output  # a quarantined product is not a failed run
     assert "products new" in result.output and "quarantined: empty_file" in result.output
     assert "images enhanced" in result.output
+    report = " ".join(result.output.split()).split("report: ", 1)[1].split(".html")[0] + ".html"
+    assert Path(report).is_file() and Path(report).parent == store / "reports" / "nightly"
     assert (store / "quarantine").is_dir()
     assert read_quarantine(open_store(str(store))).num_rows >= 1
     missing = CliRunner().invoke(app, ["nightly", str(tmp_path / "nowhere"), "--store", str(store)])
