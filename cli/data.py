@@ -7,13 +7,20 @@ tests/test_cli.py holds them equal.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from cli.checks import check_drop, check_input_folder, check_output_folder, check_store
+from cli.checks import (
+    check_drop,
+    check_input_folder,
+    check_output_file,
+    check_output_folder,
+    check_store,
+)
 from cli.common import console, fail, prefect_defaults, progress_bars, run_failed
 from synth.rigs import RIG_KINDS
 
@@ -89,31 +96,123 @@ def convert_coco(
     console.print(f"data: {out / 'data.yaml'}")
 
 
-def build_training_set(
-    drop: Annotated[str, typer.Option(help="The drop: a folder or s3:// prefix of products.")],
-    store: Annotated[str, typer.Option(help="The artifact store: a folder or s3://bucket/prefix.")],
-    truth: Annotated[
-        Path | None,
-        typer.Option(help="A synthetic drop's truth folder: carry true points for evaluation."),
-    ] = None,
-) -> None:
-    """Label whole-frame keypoints of a drop's pairs by CAHV triangulation, split by pair."""
-    check_drop(drop, "--drop")
-    check_store(store)
-    if truth is not None:
-        check_input_folder(truth, "--truth")
-    prefect_defaults()
-    from flows.training_set import training_set
+def _iso_date(text: str | None, option: str) -> str | None:
+    """`text` as a YYYY-MM-DD date, or the command ends with a one-line error."""
+    if text is None:
+        return None
+    from datetime import date
 
     try:
-        with console.status(f"labelling the keypoints of {drop}"):
-            result = training_set(drop=drop, store=store, truth=str(truth) if truth else None)
+        return date.fromisoformat(text).isoformat()
+    except ValueError:
+        fail(f"{option} {text!r}: not a date; write YYYY-MM-DD")
+
+
+def _store_rigs(store: str) -> list[str]:
+    """The rig ids of the pairs the store holds; the command ends if it holds no pair."""
+    from schemas import PAIRS
+    from storage import open_store
+
+    opened = open_store(store)
+    rigs: set[str] = set()
+    manifests = [
+        m for m in opened.catalog("pairs").to_pylist() if m["schema_version"] == PAIRS.version
+    ]
+    for manifest in manifests:
+        table = opened.read_table(opened.ref("pairs", manifest["key"]), columns=["rig_id"])
+        rigs |= {rig for rig in table.column("rig_id").to_pylist() if rig}
+    if not manifests:
+        fail(f"{store}: the store holds no pairs; ingest a drop first (nightly, or --drop)")
+    return sorted(rigs)
+
+
+def build_training_set(
+    store: Annotated[str, typer.Option(help="The artifact store: a folder or s3://bucket/prefix.")],
+    drop: Annotated[
+        str | None,
+        typer.Option(help="A drop (folder or s3:// prefix) to ingest and enhance first."),
+    ] = None,
+    rig: Annotated[
+        str | None, typer.Option("--rig", help="Only this rig's pairs (a rig id).")
+    ] = None,
+    mission: Annotated[str | None, typer.Option(help="Only this mission's pairs.")] = None,
+    since: Annotated[
+        str | None, typer.Option(help="Only pairs acquired on or after this date (YYYY-MM-DD).")
+    ] = None,
+    until: Annotated[
+        str | None, typer.Option(help="Only pairs acquired on or before this date (YYYY-MM-DD).")
+    ] = None,
+    truth: Annotated[
+        list[Path] | None,
+        typer.Option(
+            help="A synthetic drop's truth folder (repeatable): its pairs carry true points "
+            "for evaluation."
+        ),
+    ] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Also write the summary here (JSON).")
+    ] = None,
+) -> None:
+    """Label whole-frame keypoints of every pair in the store by CAHV triangulation (only
+    pairs not labelled before), one training set per rig, split by scene."""
+    if drop is not None:
+        check_drop(drop, "--drop")
+        check_store(store)
+    else:
+        check_store(store, must_exist=True)
+    for folder in truth or []:
+        check_input_folder(folder, "--truth")
+        if not (folder / "options.json").is_file():
+            fail(f"{folder}: not a synthetic drop's truth folder (no options.json) (--truth)")
+    if json_out is not None:
+        check_output_file(json_out, "--json")
+    since, until = _iso_date(since, "--since"), _iso_date(until, "--until")
+    if since and until and since > until:
+        fail(f"--since {since} is after --until {until}")
+    if drop is None:
+        rigs = _store_rigs(store)
+        if rig is not None and rig not in rigs:
+            fail(f"{store}: no pair of rig {rig}; its pairs' rigs: {', '.join(rigs) or 'none'}")
+    prefect_defaults()
+    from flows.training_set import training_sets
+    from tasks.training_set import NoPairs
+
+    try:
+        with console.status(f"labelling the new pairs of {store}"):
+            result = training_sets(
+                store=store,
+                drop=drop,
+                truth=[str(folder) for folder in truth or []],
+                rig_id=rig,
+                mission=mission,
+                since=since,
+                until=until,
+            )
+    except NoPairs as err:
+        fail(str(err))
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("training set", err)
-    table = Table(title=f"training set {result['training_set']['key'][:16]}...")
-    for column in ("split", "pairs", "keypoints"):
-        table.add_column(column, justify="left" if column == "split" else "right")
-    for name, counts in result["splits"].items():
-        table.add_row(name, str(counts["pairs"]), str(counts["keypoints"]))
+    table = Table(title=f"training sets of {store}")
+    for column in ("rig", "set", "split", "pairs", "keypoints", "new pairs"):
+        table.add_column(column, justify="left" if column in ("rig", "set", "split") else "right")
+    for rig_id, built in result["rigs"].items():
+        for name, counts in built["splits"].items():
+            table.add_row(
+                rig_id[:12],
+                built["training_set"]["key"][:12],
+                name,
+                str(counts["pairs"]),
+                str(counts["keypoints"]),
+                str(counts["new_pairs"]),
+            )
+    table.add_row(
+        "all", "", "", str(result["pairs"]), str(result["keypoints"]), str(result["new_pairs"])
+    )
     console.print(table)
+    skipped = ", ".join(f"{n} {reason}" for reason, n in result["skipped"].items())
+    console.print(f"labelled now: {result['labelled']} pairs; left out: {skipped or 'none'}")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+        console.print(f"summary: {json_out}")
     console.print(f"store: {store}")

@@ -1,7 +1,7 @@
-"""The distance-network training flow: a training-set artifact in, both network variants
-trained, scored on its held-out pairs, written as ONNX with cards and registered per rig;
-the promotion gate makes a new network current only if it beats the current one on the
-same held-out split."""
+"""The distance-network training flow: a rig's training set in, both network variants
+trained, scored on its held-out pairs, written as ONNX with cards and registered for that
+rig; the promotion gate makes a new network current only if it beats the rig's current one
+on the same held-out split."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 from prefect import flow
 
 from storage import open_store
+from tasks.training_set import sets_by_rig
 from training.tasks import train_ann_variant
 
 
@@ -19,12 +20,30 @@ def train_networks(
     out: str,
     training_set: str | None = None,
     variants: tuple[str, ...] = ("paper", "physics"),
+    rig_id: str | None = None,
 ) -> dict:
-    """Train `variants` on the training set `training_set` (its key; default: the newest)."""
-    if training_set is None:
-        built = open_store(store).catalog("training_set").to_pylist()
-        if not built:
+    """Train `variants` for `rig_id` on `training_set` (its key; default: the rig's newest
+    set), or, with no rig given, for every rig with a set, each on its newest one (a
+    `training_set` key given alone must hold one rig). Results are keyed by variant; where
+    several rigs are trained, by `variant@rig` (the rig id's first 12 characters), each
+    rig's files in `out/<rig>/`."""
+    if training_set is not None:
+        targets = [(rig_id, training_set)]
+    else:
+        sets = {rig: manifest.key for rig, manifest in sets_by_rig(open_store(store)).items()}
+        if not sets:
             raise LookupError(f"{store}: no training set (run rover-vision build-training-set)")
-        training_set = max(built, key=lambda m: m["created"])["key"]
-    Path(out).mkdir(parents=True, exist_ok=True)
-    return {variant: train_ann_variant(store, training_set, variant, out) for variant in variants}
+        if rig_id is not None and rig_id not in sets:
+            raise LookupError(
+                f"{store}: no training set of rig {rig_id}; sets exist for {', '.join(sets)}"
+            )
+        targets = [(rig_id, sets[rig_id])] if rig_id is not None else sorted(sets.items())
+    several = len(targets) > 1
+    results = {}
+    for rig, key in targets:
+        folder = Path(out) / rig[:12] if several and rig else Path(out)
+        folder.mkdir(parents=True, exist_ok=True)
+        for variant in variants:
+            name = f"{variant}@{rig[:12]}" if several and rig else variant
+            results[name] = train_ann_variant(store, key, variant, str(folder), rig)
+    return results

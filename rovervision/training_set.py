@@ -91,9 +91,11 @@ def label_pair(
     return LabelledKeypoints(pl[order], pr[order], xyz[order], miss[order])
 
 
-def split_of(pair_id: str) -> str:
-    """The split a pair belongs to, from a hash of its id: stable, and never two splits."""
-    fraction = int(hashlib.sha256(pair_id.encode()).hexdigest()[:8], 16) / 0x1_0000_0000
+def split_of(scene: str) -> str:
+    """The split of a scene, from a hash of its id: the pair's left product id without its
+    version, so a re-delivered product (version 2) stays in its split and a held-out pair
+    never becomes a training pair as the archive grows."""
+    fraction = int(hashlib.sha256(scene.encode()).hexdigest()[:8], 16) / 0x1_0000_0000
     edge = 0.0
     for name, share in SPLITS:
         edge += share

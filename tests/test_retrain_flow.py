@@ -1,5 +1,6 @@
-"""The weekly retraining flow under a real Prefect server: a drop's training set rebuilt,
-a network trained on it and registered, promoted once, and a second run promoting nothing."""
+"""The weekly retraining flow under a real Prefect server: the store's training set rebuilt
+with a drop, a network trained on it and registered, promoted once, and a second run from
+the store alone labelling and promoting nothing."""
 
 from __future__ import annotations
 
@@ -28,15 +29,18 @@ def test_retrain_builds_trains_and_promotes_once(tmp_path, monkeypatch):
     }
     with prefect_test_harness(server_startup_timeout=90):
         first = retrain_distances(**run)
-        second = retrain_distances(**run)
+        second = retrain_distances(**{**run, "drop": None})  # from the store alone
     built = first["training_set"]
-    assert set(built["splits"]) == {"train", "val", "test"}
-    assert second["training_set"]["training_set"] == built["training_set"]  # found, not rebuilt
-    trained = first["trained"]["physics"]
-    assert trained["promoted"] and not second["trained"]["physics"]["promoted"]
-    rig_id = open_store(run["store"]).read_table(
-        open_store(run["store"]).ref("pairs", built["pairs"]["key"]), columns=["rig_id"]
-    )["rig_id"][0].as_py()
+    (rig_id,) = built["rigs"]
+    assert built["pairs"] == built["new_pairs"] == built["labelled"] == 12
+    assert all(built["splits"][name]["pairs"] for name in ("train", "val", "test"))
+    rebuilt = second["training_set"]
+    assert rebuilt["labelled"] == rebuilt["new_pairs"] == 0  # found, not rebuilt
+    assert rebuilt["rigs"][rig_id]["training_set"] == built["rigs"][rig_id]["training_set"]
+    trained = first["trained"][rig_id]["physics"]
+    assert trained["rig_id"] == rig_id
+    assert trained["training_set"] == built["rigs"][rig_id]["training_set"]["key"]
+    assert trained["promoted"] and not second["trained"][rig_id]["physics"]["promoted"]
     current = ModelRegistry(open_store(run["store"])).current(rig_id, "distance-physics")
     assert current["sha256"] == trained["sha256"]
     assert (tmp_path / "networks" / "distance-physics.md").is_file()

@@ -53,8 +53,8 @@ def test_stage_configs_hold_the_core_configs_instead_of_copying_them():
 def test_the_key_params_are_the_flat_fields_artifact_keys_were_made_from():
     """Keys of stores written before the configs were nested must not change."""
     assert match.MatchStageConfig().key_params() == {**asdict(MatchConfig()), "chunk_pairs": 16}
-    params = training_set.TrainingSetConfig().key_params(None)
-    assert params == {**asdict(LabelConfig()), "chunk_pairs": 8, "truth": None}
+    params = training_set.label_params(LabelConfig(), "p", None)
+    assert params == {**asdict(LabelConfig()), "pair_id": "p", "truth": None}
     params = detect.DetectConfig().key_params("abc")
     assert "threads" not in params and params["model_sha256"] == "abc"
     assert params["score_threshold"] == 0.25 and params["chunk_pairs"] == 16

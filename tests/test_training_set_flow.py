@@ -25,7 +25,7 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     store = open_store(str(tmp_path / "store"))
     pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
     enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
-    conf = training_set.TrainingSetConfig(chunk_pairs=1)
+    conf = training_set.TrainingSetConfig()
 
     def label(truth):
         inputs = {"pairs": pairs, "enhanced": enhanced, "truth": truth}
@@ -33,7 +33,7 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
 
     result = label(str(drop / "truth"))
     ref = result.outputs["training_set"]
-    assert result.counts == {"keypoints": ref.rows} and not result.reused
+    assert result.counts == {"keypoints": ref.rows, "pairs_labelled": 3} and not result.reused
     rows = store.read_table(ref).to_pylist()
     assert len({r["pair_id"] for r in rows}) == 3
     for pair_id in {r["pair_id"] for r in rows}:
@@ -52,14 +52,19 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     smooth = spread < 0.01 * ranges
     error = np.linalg.norm(cahv - true, axis=1)[smooth] / ranges[smooth]
     assert np.median(error) < 0.01
-    assert label(str(drop / "truth")).outputs["training_set"] == ref  # nothing recomputed
-    without = label(None).outputs["training_set"]  # another key: no truth
+    again = label(str(drop / "truth"))
+    assert again.outputs["training_set"] == ref and again.reused  # nothing recomputed
+    assert again.counts["pairs_labelled"] == 0
+    without = label(None)  # other labels, so another set: no truth
+    assert without.counts["pairs_labelled"] == 3
+    without = without.outputs["training_set"]
     assert without.key != ref.key
     assert all(r["truth_x_m"] is None for r in store.read_table(without).to_pylist())
     with pytest.raises(FileNotFoundError, match="options.json"):
         label(str(tmp_path))
 
 
+@pytest.mark.slow
 def test_flow_and_cli(drop, tmp_path, monkeypatch):
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     with prefect_test_harness(server_startup_timeout=90):

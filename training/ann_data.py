@@ -29,19 +29,23 @@ class TrainingData:
     rig_id: str
 
 
-def load_training_data(store, ref) -> TrainingData:
-    """The splits of one training-set artifact; it must hold one rig only."""
-    from tasks.stage_inputs import pair_rigs
+def load_training_data(store, ref, rig_id: str | None = None) -> TrainingData:
+    """The splits of one training-set artifact, of `rig_id`'s pairs (None: the set must hold
+    one rig only; a network serves one rig)."""
+    from tasks.training_set import set_rig
 
     table = store.read_table(ref).to_pylist()
     rig_ids = {row["rig_id"] for row in table}
-    if len(rig_ids) != 1:
-        raise ValueError(
-            f"training set {ref.key} holds {len(rig_ids)} rigs; train one network per rig"
-        )
-    (rig_id,) = rig_ids
-    rigs = pair_rigs(store, store.ref("pairs", store.manifest(ref).inputs[0]))
-    rig = rigs[table[0]["pair_id"]]  # the rig of the set's own pairs, not of any pair
+    if rig_id is None:
+        if len(rig_ids) != 1:
+            raise ValueError(
+                f"training set {ref.key} holds {len(rig_ids)} rigs; train one network per rig"
+            )
+        (rig_id,) = rig_ids
+    elif rig_id not in rig_ids:
+        raise LookupError(f"training set {ref.key} holds no pair of rig {rig_id}")
+    table = [row for row in table if row["rig_id"] == rig_id]
+    rig = set_rig(store, ref, rig_id)  # the models of the set's own pairs of that rig
 
     def column(rows, names):
         return np.array(

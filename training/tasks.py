@@ -41,14 +41,17 @@ def evaluate_detector(model: str, source: str, kind: str) -> dict:
 
 
 @task(name="train-ann", cache_policy=NO_CACHE)
-def train_ann_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
-    """Train one variant, score it on the test split, write ONNX and card, register it."""
+def train_ann_variant(
+    store_uri: str, key: str, variant: str, out: str, rig_id: str | None = None
+) -> dict:
+    """Train one variant on the pairs of `rig_id` (None: the set's one rig) of training set
+    `key`, score it on the test split, write ONNX and card, register it for that rig."""
     # torch is imported only when a network is trained
     from training.ann_data import load_training_data, score_network
     from training.train_ann import AnnConfig, card, train_ann
 
     store = open_store(store_uri)
-    data = load_training_data(store, store.ref("training_set", key))
+    data = load_training_data(store, store.ref("training_set", key), rig_id)
     target = Path(out) / f"distance-{variant}.onnx"
     result = train_ann(
         AnnConfig(variant=variant),
@@ -88,6 +91,8 @@ def train_ann_variant(store_uri: str, key: str, variant: str, out: str) -> dict:
         current_value,
     )
     return {
+        "rig_id": data.rig_id,
+        "training_set": key,
         "onnx": str(target),
         "sha256": sha256,
         "scores": scores,
