@@ -29,15 +29,16 @@ deployments:
         active: true
 
   - name: retrain-distances
-    description: Rebuild the distance network's training set from the archive, train both variants (paper, physics) and promote each only where it beats the rig's current network on the same held-out pairs.
+    description: Rebuild the distance network's training sets from every pair the store holds (one per rig), train both variants (paper, physics) and promote each only where it beats the rig's current network on the same held-out pairs.
     entrypoint: flows/retrain.py:retrain_distances
     work_pool:
       name: rover-vision
     parameters:
-      drop: s3://rover-vision-archive/incoming
+      drop: null
       store: s3://rover-vision-store/pipeline
       out: /data/rover-vision/distance-networks
       variants: [paper, physics]
+      rig_id: null
     schedules:
       - cron: "0 3 * * 6"
         timezone: UTC
