@@ -145,12 +145,15 @@ def _reaches(
     return regions
 
 
-def _overlaps(region: np.ndarray, box: tuple[float, ...], slack: float) -> bool:
-    return not (
-        box[2] < region[0] - slack
-        or box[0] > region[2] + slack
-        or box[3] < region[1] - slack
-        or box[1] > region[3] + slack
+def _overlapping(region: np.ndarray, boxes: np.ndarray, slack: float) -> np.ndarray:
+    """Indices of the (x0, y0, x1, y1) `boxes` that come within `slack` of `region`."""
+    return np.flatnonzero(
+        ~(
+            (boxes[:, 2] < region[0] - slack)
+            | (boxes[:, 0] > region[2] + slack)
+            | (boxes[:, 3] < region[1] - slack)
+            | (boxes[:, 1] > region[3] + slack)
+        )
     )
 
 
@@ -165,8 +168,10 @@ def _mutual(left: _Keypoints, right: _Keypoints) -> tuple[np.ndarray, np.ndarray
     li = np.array([m.queryIdx for m in found], int)
     ri = np.array([m.trainIdx for m in found], int)
     pixels = np.hstack([left.xy[li], right.xy[ri]])
-    _, first = np.unique(pixels, axis=0, return_index=True)
-    keep = np.sort(first)
+    first: dict[tuple[float, ...], int] = {}  # each pair of pixels -> where it first comes
+    for index, row in enumerate(map(tuple, pixels.tolist())):
+        first.setdefault(row, index)
+    keep = np.fromiter(first.values(), int, len(first))
     return li[keep], ri[keep]
 
 
@@ -240,14 +245,15 @@ def match_objects(
 
     rejected: Counter[str] = Counter()
     mutual: list[_BoxMatches] = []
+    right_xyxy = np.array([d.box for d in right_boxes], np.float64).reshape(-1, 4)
     for i, region in enumerate(_reaches(rig.left, rig.right, left_boxes, right_size, conf)):
         if region is None:
             rejected[OUTSIDE_OVERLAP] += 1
             continue
         near = [
             j
-            for j, d in enumerate(right_boxes)
-            if _overlaps(region, d.box, conf.margin_px) and len(keypoints_of_right(j).xy)
+            for j in _overlapping(region, right_xyxy, conf.margin_px).tolist()
+            if len(keypoints_of_right(j).xy)
         ]
         if not near:
             rejected[NO_RIGHT_BOX] += 1

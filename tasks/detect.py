@@ -1,15 +1,18 @@
 """Stage 3, detect: the YOLO detector (ONNX, onnxruntime) on both enhanced images of each pair.
 
-Reads an `enhanced` artifact file by file (one chunk of PNGs in memory at a time), runs
-the two images of a pair as one batch, and writes a `detections` artifact, a chunk of
-pairs per write. The model is identified by its sha256, which is part of the key and of
-every row: a new model gives new detections, the same model finds them committed.
+Reads an `enhanced` artifact file by file (one chunk of images in memory at a time), runs
+the two images of a pair as one batch, pairs side by side (a one-thread onnxruntime session
+each), and writes a `detections` artifact in the pairs' order, a chunk of pairs per write.
+The model is identified by its sha256, which is part of the key and of every row: a new
+model gives new detections, the same model finds them committed.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from contextlib import closing
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from queue import SimpleQueue
 
 import pyarrow as pa
 
@@ -20,6 +23,7 @@ from schemas import DETECTIONS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.stage_inputs import decode_image, pairs_of
+from tasks.workers import ordered_map
 
 STAGE = "detect"
 STAGE_VERSION = 2  # 2: boxes of non-square frames mapped back per axis
@@ -29,7 +33,10 @@ _CARRIED = ("pair_id", "side", "product_id", "version", "mission", "instrument",
 @dataclass(frozen=True)
 class DetectConfig:
     """The model (a path; its sha256 is what enters the key), the detector's thresholds and
-    threads, pairs per chunk. A batch run has the machine's two cores to itself; onboard
+    threads, pairs per chunk. A batch run has the machine's two cores to itself: the stage
+    runs `detector.threads` pairs side by side, each on a one-thread session of its own,
+    which uses the cores better than one pair on a two-thread session (the pre- and
+    post-processing run beside the network) and gives the same detections; onboard
     (rovervision.perceive) the detector runs on one."""
 
     model: str = field(default_factory=lambda: str(shipped_model(DETECTOR)))
@@ -84,20 +91,38 @@ def run(
     detections_key = artifact_key(STAGE, STAGE_VERSION, params, [enhanced.key])
     if store.exists(STAGE, detections_key):
         return _result(store.ref(STAGE, detections_key), reused=True)
-    detector = Detector(conf.model, conf.detector)
+    # a session for each pair run at once: runs of one session side by side wait on each other
+    detectors: SimpleQueue[Detector] = SimpleQueue()
+    for _ in range(max(1, conf.detector.threads)):
+        detectors.put(Detector(conf.model, replace(conf.detector, threads=1)))
     total = store.manifest(enhanced).rows // 2
-    with store.writer(
-        STAGE,
-        DETECTIONS,
-        stage_version=STAGE_VERSION,
-        params=params,
-        inputs=[enhanced],
-        partition_by=IMAGE_PARTITIONS,
-    ) as out:
+
+    def detect_pair(pair: list[dict]) -> list[dict]:
+        images = [decode_image(image) for image in pair]
+        detector = detectors.get()
+        try:
+            found = detector.detect(images)
+        finally:
+            detectors.put(detector)
+        return _rows(pair, found, sha256)
+
+    with (
+        store.writer(
+            STAGE,
+            DETECTIONS,
+            stage_version=STAGE_VERSION,
+            params=params,
+            inputs=[enhanced],
+            partition_by=IMAGE_PARTITIONS,
+        ) as out,
+        closing(
+            ordered_map(detect_pair, pairs_of(store, enhanced, _CARRIED), conf.detector.threads)
+        ) as found,
+    ):
         rows: list[dict] = []
         done = 0
-        for pair in pairs_of(store, enhanced):
-            rows += _rows(pair, detector.detect([decode_image(image) for image in pair]), sha256)
+        for pair_rows in found:
+            rows += pair_rows
             done += 1
             if done % conf.chunk_pairs == 0:
                 out.write(pa.Table.from_pylist(rows, schema=DETECTIONS.schema))

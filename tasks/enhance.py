@@ -1,13 +1,17 @@
-"""Stage 2, enhance: CLAHE on both images of every new pair, stored as PNG bytes.
+"""Stage 2, enhance: CLAHE on both images of every new pair, stored as raw pixels.
 
 Reads the pairs artifact of an ingest run, finds each image through the products ever
 ingested (a pair may join a new image to an earlier one), and writes one `enhanced`
 artifact, chunk by chunk of pairs, with the CLAHE parameters in every row and in the key.
+The images are read, decoded and enhanced on `threads` threads side by side (OpenCV lets
+go of the GIL), in the pairs' order.
 """
 
 from __future__ import annotations
 
+from contextlib import closing
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import cv2
 import numpy as np
@@ -25,36 +29,37 @@ from schemas import (
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from storage.drops import read_uri
 from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.workers import ordered_map
 
 STAGE = "enhance"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: raw pixels (enhanced schema 2), not PNG
+SIDES = ("left", "right")
 
 
 @dataclass(frozen=True)
 class EnhanceConfig:
-    """CLAHE parameters (part of the artifact key) and pairs per chunk."""
+    """CLAHE parameters and pairs per chunk (the artifact key), and the threads enhancing
+    images side by side (not in the key: they change how fast, not what)."""
 
     clip_limit: float = 2.0
     tiles_x: int = 8
     tiles_y: int = 8
     chunk_pairs: int = 16
+    threads: int = 2
+
+    def key_params(self) -> dict:
+        params = asdict(self)
+        del params["threads"]
+        return params
 
 
 def _sources(store: ArtifactStore) -> dict[tuple[str, int], dict]:
     """(product id, version) -> its products row, over every ingest run."""
     rows = {}
+    columns = ["product_id", "version", "source_uri", "mission", "instrument", "acquisition_date"]
     for manifest in store.catalog("products").to_pylist():
-        columns = [
-            "product_id",
-            "version",
-            "source_uri",
-            "mission",
-            "instrument",
-            "acquisition_date",
-        ]
-        for row in store.read_table(
-            store.ref("products", manifest["key"]), columns=columns
-        ).to_pylist():
+        ref = store.ref("products", manifest["key"])
+        for row in store.read_table(ref, columns=columns).to_pylist():
             rows[(row["product_id"], row["version"])] = row
     return rows
 
@@ -68,13 +73,41 @@ def _grey(data: bytes, uri: str) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 
+def _enhanced(conf: EnhanceConfig, uri: str) -> np.ndarray | QuarantineEntry:
+    """The product at `uri` read, decoded and enhanced, or why it cannot be."""
+    try:
+        image = _grey(read_uri(uri), uri)
+    except ValueError as err:
+        return QuarantineEntry(uri, STAGE, "unsupported_image", str(err))
+    return clahe(image, conf.clip_limit, (conf.tiles_x, conf.tiles_y))
+
+
 def key(conf: EnhanceConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The enhanced artifact's key: the CLAHE parameters and the pairs."""
-    return artifact_key(STAGE, STAGE_VERSION, asdict(conf), [inputs["pairs"].key])
+    return artifact_key(STAGE, STAGE_VERSION, conf.key_params(), [inputs["pairs"].key])
 
 
 def _result(enhanced: ArtifactRef, *, reused: bool) -> StageResult:
     return StageResult({"enhanced": enhanced}, {"images_enhanced": enhanced.rows}, reused)
+
+
+def _row(conf: EnhanceConfig, pair: dict, side: str, product: dict, image: np.ndarray) -> dict:
+    return {
+        "pair_id": pair["pair_id"],
+        "side": side,
+        "product_id": product["product_id"],
+        "version": product["version"],
+        "width": image.shape[1],
+        "height": image.shape[0],
+        "bit_depth": 8 * image.dtype.itemsize,
+        "clip_limit": conf.clip_limit,
+        "tiles_x": conf.tiles_x,
+        "tiles_y": conf.tiles_y,
+        "pixels": image.astype(image.dtype.newbyteorder("<"), copy=False).tobytes(),
+        "mission": product["mission"],
+        "instrument": product["instrument"],
+        "acquisition_date": product["acquisition_date"],
+    }
 
 
 def run(
@@ -82,56 +115,50 @@ def run(
 ) -> StageResult:
     """Enhance the images of the pairs; returns at once if this was done before."""
     pairs = inputs["pairs"]
-    params = asdict(conf)
+    params = conf.key_params()
     enhanced_key = key(conf, inputs, store)
     if store.exists(STAGE, enhanced_key):
         return _result(store.ref(STAGE, enhanced_key), reused=True)
-    pair_rows = store.read_table(pairs).to_pylist()
+    columns = [
+        "pair_id",
+        *(f"{side}_{name}" for side in SIDES for name in ("product_id", "version")),
+    ]
+    pair_rows = store.read_table(pairs, columns=columns).to_pylist()
     sources = _sources(store) if pair_rows else {}
+    jobs = [
+        (pair, side, sources[(pair[f"{side}_product_id"], pair[f"{side}_version"])])
+        for pair in pair_rows
+        for side in SIDES
+    ]
     entries: list[QuarantineEntry] = []
-    with store.writer(
-        STAGE,
-        ENHANCED,
-        stage_version=STAGE_VERSION,
-        params=params,
-        inputs=[pairs],
-        partition_by=IMAGE_PARTITIONS,
-    ) as out:
-        for start in range(0, len(pair_rows), conf.chunk_pairs):
-            rows = []
-            for pair in pair_rows[start : start + conf.chunk_pairs]:
-                for side in ("left", "right"):
-                    product = sources[(pair[f"{side}_product_id"], pair[f"{side}_version"])]
-                    try:
-                        image = _grey(read_uri(product["source_uri"]), product["source_uri"])
-                    except ValueError as err:
-                        entries.append(
-                            QuarantineEntry(
-                                product["source_uri"], STAGE, "unsupported_image", str(err)
-                            )
-                        )
-                        continue
-                    enhanced = clahe(image, conf.clip_limit, (conf.tiles_x, conf.tiles_y))
-                    rows.append(
-                        {
-                            "pair_id": pair["pair_id"],
-                            "side": side,
-                            "product_id": product["product_id"],
-                            "version": product["version"],
-                            "width": image.shape[1],
-                            "height": image.shape[0],
-                            "clip_limit": conf.clip_limit,
-                            "tiles_x": conf.tiles_x,
-                            "tiles_y": conf.tiles_y,
-                            "png": cv2.imencode(".png", enhanced)[1].tobytes(),
-                            "mission": product["mission"],
-                            "instrument": product["instrument"],
-                            "acquisition_date": product["acquisition_date"],
-                        }
-                    )
-            out.write(pa.Table.from_pylist(rows, schema=ENHANCED.schema))
-            if progress:
-                progress(min(start + conf.chunk_pairs, len(pair_rows)), len(pair_rows))
+    with (
+        store.writer(
+            STAGE,
+            ENHANCED,
+            stage_version=STAGE_VERSION,
+            params=params,
+            inputs=[pairs],
+            partition_by=IMAGE_PARTITIONS,
+        ) as out,
+        closing(
+            ordered_map(
+                partial(_enhanced, conf),
+                [product["source_uri"] for _, _, product in jobs],
+                conf.threads,
+            )
+        ) as made,
+    ):
+        rows = []
+        for done, ((pair, side, product), image) in enumerate(zip(jobs, made, strict=True), 1):
+            if isinstance(image, QuarantineEntry):
+                entries.append(image)
+            else:
+                rows.append(_row(conf, pair, side, product, image))
+            if done % (2 * conf.chunk_pairs) == 0 or done == len(jobs):
+                out.write(pa.Table.from_pylist(rows, schema=ENHANCED.schema))
+                rows = []
+                if progress:
+                    progress((done + 1) // 2, len(pair_rows))
         if not pair_rows:
             out.write(pa.Table.from_pylist([], schema=ENHANCED.schema))
         if entries:

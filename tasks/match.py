@@ -3,13 +3,16 @@
 Reads the pairs (for their camera models), the enhanced images (pair by pair) and the
 detections, and writes two artifacts with one key: `match` (one row per matched keypoint
 pair, with the object it belongs to) and `match_rejections` (per pair, how many objects
-were dropped and why: the run's rejection table).
+were dropped and why: the run's rejection table). Pairs are matched `threads` at a time
+(SIFT lets go of the GIL), and written in their order.
 """
 
 from __future__ import annotations
 
+from contextlib import closing
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import pyarrow as pa
 
 from rovervision.match import REASONS, MatchConfig, match_objects
@@ -17,6 +20,7 @@ from schemas import MATCH_REJECTIONS, MATCHES, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.stage_inputs import decode_image, detections_by_image, pair_rigs, pairs_of
+from tasks.workers import ordered_map
 
 STAGE = "match"
 REJECTIONS = "match_rejections"
@@ -27,10 +31,12 @@ INPUTS = ("pairs", "enhanced", "detections")
 
 @dataclass(frozen=True)
 class MatchStageConfig:
-    """The core's matching parameters and pairs per chunk (all in the key)."""
+    """The core's matching parameters and pairs per chunk (the key), and the pairs matched
+    side by side (not in the key: they change how fast, not what)."""
 
     match: MatchConfig = field(default_factory=MatchConfig)
     chunk_pairs: int = 16
+    threads: int = 2
 
     def key_params(self) -> dict:
         return {**asdict(self.match), "chunk_pairs": self.chunk_pairs}
@@ -54,6 +60,49 @@ def _result(matches: ArtifactRef, rejections: ArtifactRef, *, reused: bool) -> S
     return StageResult(outputs, {"matched_keypoints": matches.rows}, reused)
 
 
+def _pair_matches(
+    conf: MatchStageConfig, pair: list[dict], left_boxes, right_boxes, rig
+) -> tuple[pa.Table | None, list[dict]]:
+    """One pair's matched keypoints (a table, None if it has none) and its rejection rows."""
+    pair_id = pair[0]["pair_id"]
+    where = {name: pair[0][name] for name in IMAGE_PARTITIONS}
+    if len(pair) != 2 or not left_boxes:
+        return None, []
+    if rig is None:
+        return None, [
+            {"pair_id": pair_id, "reason": NO_CAMERA_MODEL, "objects": len(left_boxes), **where}
+        ]
+    images = [decode_image(image) for image in pair]
+    result = match_objects(*images, left_boxes, right_boxes, rig, conf.match)
+    dropped = [
+        {"pair_id": pair_id, "reason": reason, "objects": result.rejected[reason], **where}
+        for reason in REASONS
+        if result.rejected[reason]
+    ]
+    if not result.objects:
+        return None, dropped
+    sizes = [len(obj.px_left) for obj in result.objects]
+    px_left = np.concatenate([obj.px_left for obj in result.objects]).reshape(-1, 2)
+    px_right = np.concatenate([obj.px_right for obj in result.objects]).reshape(-1, 2)
+    n = len(px_left)
+    columns = {
+        "pair_id": [pair_id] * n,
+        "object": np.repeat(np.arange(len(sizes)), sizes),
+        "left_detection": np.repeat([obj.left for obj in result.objects], sizes),
+        "right_detection": np.repeat([obj.right for obj in result.objects], sizes),
+        "x_left": px_left[:, 0],
+        "y_left": px_left[:, 1],
+        "x_right": px_right[:, 0],
+        "y_right": px_right[:, 1],
+        **{name: [value] * n for name, value in where.items()},
+    }
+    return pa.table(columns), dropped
+
+
+def _table(tables: list[pa.Table]) -> pa.Table:
+    return pa.concat_tables(tables) if tables else MATCHES.schema.empty_table()
+
+
 def run(
     conf: MatchStageConfig,
     inputs: Inputs,
@@ -68,7 +117,8 @@ def run(
             store.ref(STAGE, matches_key), store.ref(REJECTIONS, rejections_key), reused=True
         )
     rigs = pair_rigs(store, pairs)
-    found = detections_by_image(store.read_table(detections).to_pylist())
+    columns = ["pair_id", "side", "detection", "class", "score", "x0", "y0", "x1", "y1"]
+    found = detections_by_image(store.read_table(detections, columns=columns).to_pylist())
     total = store.manifest(enhanced).rows // 2
     writer_args = {
         "stage_version": STAGE_VERSION,
@@ -76,64 +126,35 @@ def run(
         "inputs": [pairs, enhanced, detections],
         "partition_by": IMAGE_PARTITIONS,
     }
+
+    def match_pair(pair: list[dict]) -> tuple[pa.Table | None, list[dict]]:
+        pair_id = pair[0]["pair_id"]
+        left_boxes = found.get((pair_id, "left"), [])
+        right_boxes = found.get((pair_id, "right"), [])
+        return _pair_matches(conf, pair, left_boxes, right_boxes, rigs.get(pair_id))
+
     with (
         store.writer(STAGE, MATCHES, **writer_args) as out,
         store.writer(REJECTIONS, MATCH_REJECTIONS, **writer_args) as refused,
+        closing(
+            ordered_map(match_pair, pairs_of(store, enhanced, IMAGE_PARTITIONS), conf.threads)
+        ) as matched,
     ):
-        rows: list[dict] = []
+        tables: list[pa.Table] = []
         dropped: list[dict] = []
         done = 0
-        for pair in pairs_of(store, enhanced):
-            pair_id = pair[0]["pair_id"]
-            where = {name: pair[0][name] for name in IMAGE_PARTITIONS}
-            left_boxes = found.get((pair_id, "left"), [])
-            right_boxes = found.get((pair_id, "right"), [])
-            rig = rigs.get(pair_id)
-            if len(pair) == 2 and rig is None and left_boxes:
-                dropped.append(
-                    {
-                        "pair_id": pair_id,
-                        "reason": NO_CAMERA_MODEL,
-                        "objects": len(left_boxes),
-                        **where,
-                    }
-                )
-            elif len(pair) == 2 and left_boxes:
-                images = [decode_image(image) for image in pair]
-                result = match_objects(*images, left_boxes, right_boxes, rig, conf.match)
-                for index, obj in enumerate(result.objects):
-                    for (xl, yl), (xr, yr) in zip(obj.px_left, obj.px_right, strict=True):
-                        rows.append(
-                            {
-                                "pair_id": pair_id,
-                                "object": index,
-                                "left_detection": obj.left,
-                                "right_detection": obj.right,
-                                "x_left": xl,
-                                "y_left": yl,
-                                "x_right": xr,
-                                "y_right": yr,
-                                **where,
-                            }
-                        )
-                dropped += [
-                    {
-                        "pair_id": pair_id,
-                        "reason": reason,
-                        "objects": result.rejected[reason],
-                        **where,
-                    }
-                    for reason in REASONS
-                    if result.rejected[reason]
-                ]
+        for table, pair_dropped in matched:
+            if table is not None:
+                tables.append(table)
+            dropped += pair_dropped
             done += 1
             if done % conf.chunk_pairs == 0:
-                out.write(pa.Table.from_pylist(rows, schema=MATCHES.schema))
+                out.write(_table(tables))
                 refused.write(pa.Table.from_pylist(dropped, schema=MATCH_REJECTIONS.schema))
-                rows, dropped = [], []
+                tables, dropped = [], []
                 if progress:
                     progress(done, total)
-        out.write(pa.Table.from_pylist(rows, schema=MATCHES.schema))
+        out.write(_table(tables))
         refused.write(pa.Table.from_pylist(dropped, schema=MATCH_REJECTIONS.schema))
         if progress:
             progress(done, total)

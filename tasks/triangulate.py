@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from rovervision.distance_net import DistanceNetwork
 from rovervision.distances import CahvLeastSquares, object_distances
@@ -67,19 +68,35 @@ def _params(conf: TriangulateConfig, networks: dict) -> dict:
     return {**asdict(conf), "networks": shas}
 
 
-def _matched(rows: list[dict]) -> list[MatchedObject]:
-    objects: dict[int, list[dict]] = {}
-    for row in rows:
-        objects.setdefault(row["object"], []).append(row)
-    return [
-        MatchedObject(
-            group[0]["left_detection"],
-            group[0]["right_detection"],
-            np.array([[r["x_left"], r["y_left"]] for r in group]),
-            np.array([[r["x_right"], r["y_right"]] for r in group]),
+def _matched_by_pair(table: pa.Table) -> dict[str, tuple[list[MatchedObject], dict]]:
+    """pair_id -> its matched objects in `object` order (each object's keypoints in the
+    table's order) and the pair's partition values, from a matches table."""
+    if table.num_rows == 0:
+        return {}
+    # a stable sort: within an object the keypoints keep their order
+    table = table.take(pc.sort_indices(table, [("pair_id", "ascending"), ("object", "ascending")]))
+    pair_ids = table.column("pair_id").to_numpy(zero_copy_only=False)
+    objects = table.column("object").to_numpy()
+    px_left = np.column_stack([table.column(c).to_numpy() for c in ("x_left", "y_left")])
+    px_right = np.column_stack([table.column(c).to_numpy() for c in ("x_right", "y_right")])
+    left = table.column("left_detection").to_numpy()
+    right = table.column("right_detection").to_numpy()
+    first = np.ones(len(objects), bool)
+    first[1:] = (pair_ids[1:] != pair_ids[:-1]) | (objects[1:] != objects[:-1])
+    starts = np.flatnonzero(first)
+    ends = np.append(starts[1:], len(objects))
+    where = {name: table.column(name).take(starts).to_pylist() for name in IMAGE_PARTITIONS}
+    by_pair: dict[str, tuple[list[MatchedObject], dict]] = {}
+    for index, (start, end) in enumerate(zip(starts.tolist(), ends.tolist())):
+        pair_id = pair_ids[start]
+        if pair_id not in by_pair:
+            by_pair[pair_id] = ([], {name: where[name][index] for name in IMAGE_PARTITIONS})
+        by_pair[pair_id][0].append(
+            MatchedObject(
+                int(left[start]), int(right[start]), px_left[start:end], px_right[start:end]
+            )
         )
-        for _, group in sorted(objects.items())
-    ]
+    return by_pair
 
 
 def key(conf: TriangulateConfig, inputs: Inputs, store: ArtifactStore) -> str:
@@ -126,12 +143,17 @@ def run(
         done = store.ref(STAGE, objects_key)
         return _result(conf, networks, done, store, reused=True)
     rigs = pair_rigs(store, pairs)
-    detected = store.read_table(detections).to_pylist()
-    boxes = detections_by_image(detected)
-    detector = {r["pair_id"]: r["model_sha256"] for r in detected}
-    by_pair: dict[str, list[dict]] = {}
-    for row in store.read_table(matches).to_pylist():
-        by_pair.setdefault(row["pair_id"], []).append(row)
+    columns = ["pair_id", "side", "detection", "class", "score", "x0", "y0", "x1", "y1"]
+    detected = store.read_table(detections, columns=[*columns, "model_sha256"])
+    boxes = detections_by_image(detected.select(columns).to_pylist())
+    detector = dict(
+        zip(
+            detected.column("pair_id").to_pylist(),
+            detected.column("model_sha256").to_pylist(),
+            strict=True,
+        )
+    )
+    by_pair = _matched_by_pair(store.read_table(matches))
     with store.writer(
         STAGE,
         OBJECTS,
@@ -144,11 +166,10 @@ def run(
         for start in range(0, len(ordered), conf.chunk_pairs):
             rows = []
             for pair_id in ordered[start : start + conf.chunk_pairs]:
-                rig, matched = rigs[pair_id], by_pair[pair_id]
+                rig, (matched, where) = rigs[pair_id], by_pair[pair_id]
                 left, right = boxes[(pair_id, "left")], boxes[(pair_id, "right")]
-                where = {name: matched[0][name] for name in IMAGE_PARTITIONS}
                 method = networks.get(pair_rig_ids.get(pair_id)) or CahvLeastSquares(rig)
-                found = object_distances(_matched(matched), left, right, rig, method)
+                found = object_distances(matched, left, right, rig, method)
                 for o in found:  # numbered as the match table numbers them
                     rows.append(
                         {

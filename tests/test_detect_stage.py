@@ -5,14 +5,15 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
+from storage import open_store
 from synth.generate import SynthOptions, generate
 from tasks import detect, enhance, ingest
+from tasks.stage_inputs import decode_image
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def test_detections_are_the_detectors_on_each_pair(store, enhanced):
     detector = Detector(conf.model, DetectorConfig(score_threshold=0.05))
     first = [r for r in images if r["pair_id"] == images[0]["pair_id"]]
     pair = sorted(first, key=lambda r: r["side"])
-    decoded = [cv2.imdecode(np.frombuffer(r["png"], np.uint8), cv2.IMREAD_UNCHANGED) for r in pair]
+    decoded = [decode_image(r) for r in pair]
     expected = detector.detect(decoded)
     for image, found in zip(pair, expected, strict=True):
         stored = sorted(
@@ -79,3 +80,22 @@ def test_the_key_follows_the_model_and_thresholds_not_the_threads(store, enhance
     other = tmp_path / "other.onnx"
     other.write_bytes(Path(conf.model).read_bytes() + b"\0")
     assert key(replace(conf, model=str(other))) != key(conf)
+
+
+def test_pairs_side_by_side_write_what_one_pair_at_a_time_writes(drop, tmp_path):
+    """Two pairs at a time, each on its own one-thread session, as the batch runs: the same
+    rows, in the same order, as one pair at a time."""
+    made = {}
+    for threads in (1, 2):
+        store = open_store(str(tmp_path / f"threads-{threads}"))
+        pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+        enhanced = enhance.run(
+            enhance.EnhanceConfig(chunk_pairs=2, threads=threads), {"pairs": pairs}, store
+        ).outputs["enhanced"]
+        conf = detect.DetectConfig(
+            detector=DetectorConfig(score_threshold=0.05, threads=threads), chunk_pairs=2
+        )
+        ref = detect.run(conf, {"enhanced": enhanced}, store).outputs["detections"]
+        made[threads] = (ref, store.read_table(ref))
+    assert made[1][0] == made[2][0] and made[1][0].rows > 0
+    assert made[1][1].equals(made[2][1])

@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from rovervision.enhance import clahe
-from storage import open_store
+from schemas import MANIFEST, get_spec
+from storage import layout, open_store
 from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest
+from tasks.stage_inputs import IMAGE_COLUMNS, decode_image, pairs_of
 
 
 def test_clahe_spreads_a_dim_low_contrast_image():
@@ -53,9 +55,11 @@ def test_enhance_stage_writes_both_images_of_every_pair(ingested):
     products = {r["product_id"]: r for r in store.read_table(ingest_out["products"]).to_pylist()}
     for row in rows[:2]:
         original = cv2.imread(products[row["product_id"]]["source_uri"], cv2.IMREAD_UNCHANGED)
-        stored = cv2.imdecode(np.frombuffer(row["png"], np.uint8), cv2.IMREAD_UNCHANGED)
+        stored = decode_image(row)
         np.testing.assert_array_equal(stored, clahe(original, 2.0, (8, 8)))
+        assert stored.flags.writeable  # an array of its own, not a view of the table read
         assert (row["clip_limit"], row["tiles_x"], row["tiles_y"]) == (2.0, 8, 8)
+        assert row["bit_depth"] == 8 and len(row["pixels"]) == row["width"] * row["height"]
     manifest = store.manifest(ref)
     assert '"clip_limit":2.0' in manifest.params and manifest.inputs == (pairs.key,)
     assert len(manifest.files) >= 2  # written chunk by chunk
@@ -69,3 +73,56 @@ def test_other_parameters_are_another_artifact(ingested):
     a = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
     b = enhance.run(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs["enhanced"]
     assert a.key != b.key
+
+
+def test_threads_change_neither_the_key_nor_the_rows(ingested, tmp_path):
+    store, ingest_out = ingested
+    inputs = {"pairs": ingest_out["pairs"]}
+    one = enhance.EnhanceConfig(threads=1, chunk_pairs=2)
+    two = enhance.EnhanceConfig(threads=2, chunk_pairs=2)
+    assert enhance.key(one, inputs, store) == enhance.key(two, inputs, store)
+    a = enhance.run(one, inputs, store).outputs["enhanced"]
+    other = open_store(str(tmp_path / "other"))
+    for name in ("products", "pairs"):  # the same ingest artifacts in another store
+        for entry in store.manifest(ingest_out[name]).files:
+            other.put_file(entry.path, store.read_file(entry.path), get_spec(name))
+        manifest = store.manifest(ingest_out[name])
+        other.put_file(layout.manifest_path(name, manifest.key), manifest.to_table(), MANIFEST)
+    b = enhance.run(two, inputs, other).outputs["enhanced"]
+    assert a == b
+    assert store.read_table(a).equals(other.read_table(b))
+
+
+def test_pairs_of_reads_the_columns_asked_and_views_the_pixels(ingested):
+    store, ingest_out = ingested
+    ref = enhance.run(enhance.EnhanceConfig(), {"pairs": ingest_out["pairs"]}, store).outputs[
+        "enhanced"
+    ]
+    whole = {(r["pair_id"], r["side"]): r for r in store.read_table(ref).to_pylist()}
+    pairs = list(pairs_of(store, ref, columns=["mission"]))
+    assert len(pairs) == ingest_out["pairs"].rows
+    for pair in pairs:
+        assert [r["side"] for r in pair] == ["left", "right"]
+        for row in pair:
+            assert set(row) == {*IMAGE_COLUMNS, "mission"}
+            assert not row["pixels"].flags.writeable  # a view of the chunk read
+            full = whole[(row["pair_id"], row["side"])]
+            np.testing.assert_array_equal(decode_image(row), decode_image(full))
+
+
+def test_decode_image_reads_16_bit_pixels_and_refuses_a_short_row():
+    image = np.arange(12, dtype=np.uint16).reshape(3, 4) * 5000
+    row = {
+        "product_id": "p",
+        "width": 4,
+        "height": 3,
+        "bit_depth": 16,
+        "pixels": image.astype("<u2").tobytes(),
+    }
+    decoded = decode_image(row)
+    assert decoded.dtype == np.uint16
+    np.testing.assert_array_equal(decoded, image)
+    with pytest.raises(ValueError, match="does not hold 4x3 samples"):
+        decode_image({**row, "pixels": row["pixels"][:-2]})
+    with pytest.raises(ValueError, match="bit depth 12"):
+        decode_image({**row, "bit_depth": 12})
