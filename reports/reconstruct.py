@@ -31,7 +31,7 @@ def _depth_uris(store: ArtifactStore, result: Mapping[str, Any], pair_ids: set[s
     one pass over the depth maps, each rendered as it is read, so few are held at once."""
     from rovervision.depth import RangeMap
     from tasks.depth import read_map
-    from tasks.fuse import left_images
+    from tasks.stage_inputs import left_images
 
     images = left_images(store, ref(result, "enhanced"), pair_ids)
     columns = ["pair_id", "map", "width", "height", "range_m", "error_m", "source"]

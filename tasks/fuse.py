@@ -29,7 +29,7 @@ from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.depth import fused_maps
 from tasks.place import read_poses
-from tasks.stage_inputs import decode_image, pair_rigs
+from tasks.stage_inputs import left_images, pair_rigs
 
 STAGE = "fuse"
 STAGE_VERSION = 1
@@ -60,16 +60,6 @@ def _result(models: ArtifactRef, store: ArtifactStore, *, reused: bool) -> Stage
     clouds = [r["count"] for r in table if r["kind"] == "cloud"]
     counts = {"sites_fused": len(clouds), "cloud_points": int(sum(clouds))}
     return StageResult({"site_models": models}, counts, reused)
-
-
-def left_images(store: ArtifactStore, enhanced: ArtifactRef, pair_ids: set[str]) -> dict:
-    """pair_id -> its enhanced left image, for the pairs asked."""
-    images = {}
-    for table in store.iter_tables(enhanced):
-        for row in table.to_pylist():
-            if row["side"] == "left" and row["pair_id"] in pair_ids:
-                images[row["pair_id"]] = decode_image(row)
-    return images
 
 
 def site_cloud(conf: FuseConfig, order: list[str], poses: dict, rigs: dict, maps, images):

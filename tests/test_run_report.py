@@ -328,3 +328,29 @@ def test_the_reconstruction_report_shows_each_site(browser, runs):
     ):
         assert alt in alts
     assert all(i["complete"] and i["width"] > 0 for i in images), images
+
+
+@pytest.mark.slow
+def test_the_nightly_report_needs_nothing_of_the_site_extra(runs):
+    """The core install writes the nightly report: building it loads neither pycolmap nor
+    Open3D nor rasterio (the [site] extra), which a core install lacks."""
+    import json
+    import subprocess
+    import sys
+
+    result, _ = runs["nightly"]
+    probe = (
+        "import json, sys\n"
+        "from reports.nightly import nightly_page\n"
+        "from storage import open_store\n"
+        "page = nightly_page(open_store(sys.argv[1]), json.loads(sys.argv[2]), drop='d')\n"
+        "assert 'Contact sheet' in page\n"
+        "print(sorted(m for m in ('pycolmap', 'open3d', 'rasterio', 'scipy') if m in sys.modules))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe, runs["store"], json.dumps(result)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert done.stdout.strip().splitlines()[-1] == "[]"
