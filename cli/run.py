@@ -79,6 +79,8 @@ def progress_label(stage: str) -> str:
 
 
 def print_summary(result: dict, store: str) -> None:
+    from reports.sections import outcome_rows
+
     counts = result["counts"]
     title = "nightly run"
     if result["reused"]:
@@ -86,25 +88,8 @@ def print_summary(result: dict, store: str) -> None:
     table = Table(title=title)
     table.add_column("outcome")
     table.add_column("count", justify="right")
-    for name in (
-        "files_ingested",
-        "files_known",
-        "files_quarantined",
-        "files_ignored",
-        "products_new",
-        "products_redelivered",
-        "products_known",
-        "pairs",
-        "images_enhanced",
-        "detections",
-        "matched_keypoints",
-        "objects",
-    ):
-        table.add_row(name.replace("_", " "), str(counts.get(name, 0)))
-    for prefix in ("quarantined_", "ignored_"):
-        for name, count in sorted(counts.items()):
-            if name.startswith(prefix):
-                table.add_row(f"{prefix[:-1]}: {name[len(prefix) :]}", str(count))
+    for label, count in outcome_rows(counts):
+        table.add_row(label, str(count))
     console.print(table)
     console.print(
         f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"

@@ -26,7 +26,7 @@ TILE_JPEG_QUALITY = 82
 
 Section = tuple[str, str, html.Html]
 
-# the nightly outcomes in the order the nightly command prints them
+# the nightly outcomes first, in this order; the report and the nightly command show them so
 MAIN_COUNTS = (
     "files_ingested",
     "files_known",
@@ -65,21 +65,27 @@ def intro(store_uri: str, drop: str) -> list[html.Html]:
     return [html.paragraph(f"drop: {drop}"), html.paragraph(f"store: {store_uri}")]
 
 
-def outcomes(store: ArtifactStore, result: Mapping[str, Any]) -> Section:
-    """The run's outcome counts, and the artifacts it made or found (stage, key, rows)."""
-    counts: Mapping[str, int] = result.get("counts", {})
+def outcome_rows(counts: Mapping[str, int]) -> list[tuple[str, int]]:
+    """(label, count) of a run's outcomes: the main ones in their order, any others, then
+    the quarantine and ignore codes as they are (`quarantined: empty_file`)."""
     shown = [(_words(name), counts.get(name, 0)) for name in MAIN_COUNTS]
     shown += [
         (_words(name), count)
         for name, count in sorted(counts.items())
         if name not in MAIN_COUNTS and not name.startswith(_GROUPED)
     ]
-    for prefix in _GROUPED:  # as the nightly command prints them: the code as it is
+    for prefix in _GROUPED:
         shown += [
             (f"{prefix[:-1]}: {name[len(prefix) :]}", count)
             for name, count in sorted(counts.items())
             if name.startswith(prefix)
         ]
+    return shown
+
+
+def outcomes(store: ArtifactStore, result: Mapping[str, Any]) -> Section:
+    """The run's outcome counts, and the artifacts it made or found (stage, key, rows)."""
+    shown = outcome_rows(result.get("counts", {}))
     refs = artifact_refs(result)
     return html.section(
         "outcomes",

@@ -50,8 +50,13 @@ class _Entry:
 
     @property
     def ticket(self) -> tuple[int, str]:
-        number, holder = self.name.split(_SEP, 1)
-        return int(number), holder
+        return _ticket(self.name)
+
+
+def _ticket(name: str) -> tuple[int, str]:
+    """A ticket file's place in the queue: its number, then its holder."""
+    number, holder = name.split(_SEP, 1)
+    return int(number), holder
 
 
 def _alive(pid: int) -> bool:
@@ -120,7 +125,7 @@ class _Lease:
     def my_turn(self, ticket: str) -> bool:
         if any(not e.name.endswith(self.holder) for e in self._entries("entering")):
             return False
-        mine = _Entry(ticket.rsplit("/", 1)[1], "", 0, 0.0).ticket
+        mine = _ticket(ticket.rsplit("/", 1)[1])
         return all(entry.ticket >= mine for entry in self._entries("tickets"))
 
 

@@ -131,8 +131,8 @@ def detections_by_image(rows: list[dict]) -> dict[tuple[str, str], list[Detectio
 def left_images(store: ArtifactStore, enhanced: ArtifactRef, pair_ids: set[str]) -> dict:
     """pair_id -> its enhanced left image, for the pairs asked."""
     images = {}
-    for table in store.iter_tables(enhanced):
-        for row in table.to_pylist():
+    for table in store.iter_tables(enhanced, columns=list(IMAGE_COLUMNS)):
+        for row in _rows(table):  # pixels as views: only the images asked for are copied
             if row["side"] == "left" and row["pair_id"] in pair_ids:
                 images[row["pair_id"]] = decode_image(row)
     return images

@@ -1,4 +1,5 @@
-"""Shared fixtures: a store on a local folder and one on a real S3 API (moto's server).
+"""Shared fixtures: a store on a local folder and one on a real S3 API (moto's server), and
+a real Prefect server for the flow tests.
 
 The S3 server runs once per session on a free local port; each test gets its own prefix
 in one bucket, so tests never see each other's files.
@@ -77,3 +78,18 @@ def store(request: pytest.FixtureRequest, tmp_path: Path) -> ArtifactStore:
         return open_store(str(tmp_path / "store"))
     s3: S3Server = request.getfixturevalue("s3_server")
     return open_store(s3.uri(), **s3.options)
+
+
+@pytest.fixture(scope="module")
+def prefect_server(tmp_path_factory):
+    """A real Prefect server for the module's flow runs (Prefect's test harness), with its
+    home in a temporary folder."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    home = tmp_path_factory.mktemp("prefect-home")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("PREFECT_HOME", str(home))
+        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
+        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+        with prefect_test_harness(server_startup_timeout=90):
+            yield

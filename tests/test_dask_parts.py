@@ -7,7 +7,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from prefect.testing.utilities import prefect_test_harness
 
 from flows.cluster import check_dask_address
 from schemas import ArtifactRef
@@ -16,17 +15,6 @@ from synth.generate import SynthOptions, generate
 
 PER_PAIR = ("enhanced", "detections", "matches", "match_rejections", "objects")
 SORT_BY = ("pair_id", "side", "detection", "object", "keypoint")
-
-
-@pytest.fixture(scope="module")
-def prefect_server(tmp_path_factory):
-    home = tmp_path_factory.mktemp("prefect-home")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_HOME", str(home))
-        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with prefect_test_harness(server_startup_timeout=90):
-            yield
 
 
 @pytest.fixture(scope="module")
