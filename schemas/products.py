@@ -16,7 +16,7 @@ _PARTITIONS = [
 PRODUCTS = register(
     SchemaSpec(
         "products",
-        1,
+        2,
         pa.schema(
             [
                 ("product_id", pa.string()),
@@ -41,9 +41,13 @@ PRODUCTS = register(
                 ("pitch_deg", pa.float64()),
                 ("status", pa.string()),
                 ("version", pa.int32()),
+                # the label's own camera model (JPL text, metres), so a product that pairs in a
+                # later drop is triangulated with it; null where the drop's rig calibration applies
+                ("camera_model", pa.string()),
                 *_PARTITIONS,
             ]
         ),
+        added=((2, ("camera_model",)),),
     )
 )
 

@@ -9,11 +9,15 @@ Adding an artifact type is one call, in the module that owns its records::
 
     DETECTIONS = register(SchemaSpec("detections", 1, pa.schema([...])))
 
-Changing the columns of a registered type means bumping its version.
+Changing the columns of a registered type means bumping its version. A version that only
+adds nullable columns says so in `added` (version -> the columns it added); files of the
+versions before it stay readable, the added columns read as nulls, so a store's history
+(products ingested months ago) needs no rewrite.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import pyarrow as pa
@@ -37,6 +41,7 @@ class SchemaSpec:
     name: str
     version: int
     schema: pa.Schema
+    added: tuple[tuple[int, tuple[str, ...]], ...] = ()  # (version, the nullable columns it added)
 
     def __post_init__(self) -> None:
         if not self.name or not self.name.replace("_", "").isalnum():
@@ -45,6 +50,44 @@ class SchemaSpec:
             raise ValueError(f"schema {self.name!r}: version must be an int >= 1")
         if self.schema.metadata:
             raise ValueError(f"schema {self.name!r}: give the bare schema, the spec adds metadata")
+        for version, columns in self.added:
+            if not 1 < version <= self.version:
+                raise ValueError(f"schema {self.name!r}: no version {version} added columns")
+            for column in columns:
+                if column not in self.schema.names or not self.schema.field(column).nullable:
+                    raise ValueError(
+                        f"schema {self.name!r}: added column {column!r} is not a nullable column"
+                    )
+
+    def readable_versions(self) -> tuple[int, ...]:
+        """The file versions this code reads: its own, and each older one that every later
+        version only added columns to."""
+        steps = dict(self.added)
+        versions = [self.version]
+        while versions[-1] in steps:
+            versions.append(versions[-1] - 1)
+        return tuple(versions)
+
+    def schema_at(self, version: int) -> pa.Schema:
+        """The columns a file of `version` (a readable one) holds."""
+        later = {c for v, columns in self.added if v > version for c in columns}
+        return pa.schema([field for field in self.schema if field.name not in later])
+
+    def upgrade(self, table: pa.Table, version: int, columns: Sequence[str] | None) -> pa.Table:
+        """`table`, read from a file of `version`, as this version's `columns` (all by
+        default): the columns added since then are nulls."""
+        if version == self.version:
+            return table
+        wanted = list(columns) if columns is not None else self.schema.names
+        return pa.table(
+            {
+                name: table.column(name)
+                if name in table.column_names
+                else pa.nulls(table.num_rows, self.schema.field(name).type)
+                for name in wanted
+            },
+            schema=pa.schema([self.schema.field(name) for name in wanted]),
+        )
 
     @property
     def metadata(self) -> dict[bytes, bytes]:
@@ -98,8 +141,11 @@ def get_spec(name: str) -> SchemaSpec:
         ) from None
 
 
-def check_file_schema(schema: pa.Schema, source: str, expected: str | None = None) -> SchemaSpec:
-    """Return the spec a file's schema claims, after checking this code can read it.
+def check_file_schema(
+    schema: pa.Schema, source: str, expected: str | None = None
+) -> tuple[SchemaSpec, int]:
+    """Return the spec a file's schema claims and the file's version, after checking this
+    code can read it (its version, or an older one `SchemaSpec.upgrade` reads).
 
     `source` names the file in error messages; `expected` is the schema name the caller
     needs (a manifest says which one its data files hold).
@@ -122,14 +168,21 @@ def check_file_schema(schema: pa.Schema, source: str, expected: str | None = Non
             f"{source}: unknown schema {name!r} (file version {version_text}); "
             f"this code reads no version of it (known: {sorted(_REGISTRY)})"
         )
-    if version_text != str(spec.version):
+    readable = spec.readable_versions()
+    if version_text not in {str(v) for v in readable}:
         raise SchemaVersionError(
             f"{source}: schema {name!r} is version {version_text} in the file, "
-            f"this code reads version {spec.version}"
+            f"this code reads version {_versions_text(readable)}"
         )
-    if not schema.remove_metadata().equals(spec.schema):
+    version = int(version_text)
+    if not schema.remove_metadata().equals(spec.schema_at(version)):
         raise SchemaError(
-            f"{source}: columns do not match schema {name!r} v{spec.version}: "
-            f"file has {schema.remove_metadata()}, expected {spec.schema}"
+            f"{source}: columns do not match schema {name!r} v{version}: "
+            f"file has {schema.remove_metadata()}, expected {spec.schema_at(version)}"
         )
-    return spec
+    return spec, version
+
+
+def _versions_text(versions: tuple[int, ...]) -> str:
+    """'3', or '1 to 3' where older files are read too."""
+    return str(versions[0]) if len(versions) == 1 else f"{versions[-1]} to {versions[0]}"

@@ -41,11 +41,17 @@ def decode(
     expected: str | None = None,
     columns: Sequence[str] | None = None,
 ) -> pa.Table:
-    """Read a Parquet file after checking its stamp; `name` identifies it in errors.
+    """Read a Parquet file after checking its stamp; `name` identifies it in errors. A file
+    of an older version its schema still reads comes back as the current version.
 
     Only the footer and the requested columns are read, so a projection that leaves out
     a binary column (ONNX bytes, PNG images) does not fetch it.
     """
     parquet = pq.ParquetFile(source)
-    check_file_schema(parquet.schema_arrow, name, expected)
-    return parquet.read(columns=list(columns) if columns is not None else None)
+    spec, version = check_file_schema(parquet.schema_arrow, name, expected)
+    held = parquet.schema_arrow.names
+    wanted = (
+        None if columns is None else [c for c in columns if c in held or c not in spec.schema.names]
+    )
+    table = parquet.read(columns=wanted)
+    return spec.upgrade(table, version, columns)

@@ -262,7 +262,7 @@ class ArtifactStore:
         manifest = self.manifest(ref)
         source = self.describe(layout.manifest_path(ref.stage, ref.key))
         spec = get_spec(manifest.schema_name)
-        if manifest.schema_version != spec.version:
+        if manifest.schema_version not in spec.readable_versions():
             raise SchemaVersionError(
                 f"{source}: schema {spec.name!r} is version {manifest.schema_version} in the "
                 f"manifest, this code reads version {spec.version}"

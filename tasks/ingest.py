@@ -27,7 +27,7 @@ from rovervision.archive.records import (
     ProductError,
     ProductRecord,
 )
-from rovervision.camera import CameraModel, StereoRig, format_model
+from rovervision.camera import CameraModel, StereoRig, format_model, parse_model
 from schemas import (
     DROP_FILES,
     PAIRS,
@@ -43,8 +43,8 @@ from tasks._stage import Inputs, Progress, Stage, StageResult
 
 STAGE = "ingest"
 # 2: pairs carry their camera models; 3: CPU-independent rig and model ids; 4: one products row
-# per product id, links out of the drop refused
-STAGE_VERSION = 4
+# per product id, links out of the drop refused; 5: products keep their label's camera model
+STAGE_VERSION = 5
 CHUNK_PRODUCTS = 64
 
 
@@ -95,14 +95,15 @@ def _model_id(record: ProductRecord, rig_id: str | None) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], dict[str, set[str]]]:
-    """Products ingested by earlier runs (latest version of each id), and each paired id's partners."""
+def _history(store: ArtifactStore, own_keys: set[str]) -> tuple[list[dict], dict[str, set[str]]]:
+    """Products ingested by earlier runs (latest version of each id), and each paired id's
+    partners; `own_keys` are this run's artifacts, which a crash may have left committed."""
     products: dict[str, dict] = {}
     partners: dict[str, set[str]] = {}
     for stage in ("products", "pairs"):
         for manifest in store.catalog(stage).to_pylist():
-            if f'"drop":"{digest}"' in manifest["params"]:
-                continue  # this run's own artifact, committed before a crash
+            if manifest["key"] in own_keys:
+                continue
             for row in store.read_table(store.ref(stage, manifest["key"])).to_pylist():
                 if stage == "pairs":
                     left, right = row["left_product_id"], row["right_product_id"]
@@ -117,6 +118,8 @@ def _history(store: ArtifactStore, digest: str) -> tuple[list[dict], dict[str, s
 
 
 def _record_from_row(row: dict) -> ProductRecord:
+    """The record of an earlier drop's product, with its label's camera model."""
+    model = row["camera_model"]
     return ProductRecord(
         product_id=row["product_id"],
         lid=row["lid"],
@@ -136,6 +139,7 @@ def _record_from_row(row: dict) -> ProductRecord:
         pitch_deg=row["pitch_deg"],
         image_path=row["source_uri"],
         label_path=row["label_uri"],
+        model=parse_model(model, units="m", source=row["label_uri"]) if model else None,
     )
 
 
@@ -170,6 +174,7 @@ def _product_row(
         "pitch_deg": record.pitch_deg,
         "status": status,
         "version": version,
+        "camera_model": _model_text(record.model) if record.model else None,
         "mission": record.mission,
         "instrument": record.instrument,
         "acquisition_date": record.start_time.date().isoformat(),
@@ -331,7 +336,8 @@ def _record(
     products_key = _products_key(conf, drop)
     quarantine_path = f"quarantine/{STAGE}/{products_key}.parquet"
     rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
-    earlier, partners = _history(store, drop.digest)
+    pairs_key = artifact_key("pairs", STAGE_VERSION, params, [products_key])
+    earlier, partners = _history(store, {products_key, pairs_key})
     known = {row["product_id"]: row for row in earlier}
     rows: list[dict] = []
     new_records: list[ProductRecord] = []
@@ -442,12 +448,17 @@ def _pair_row(pair, versions: dict[str, int], drop_rig: dict) -> dict:
         "rig_id": StereoRig(left.model, right.model).rig_id
         if left.model and right.model
         else drop_rig["rig_id"],
-        "left_model": format_model(models[0], units="m", header=False) if models[0] else None,
-        "right_model": format_model(models[1], units="m", header=False) if models[1] else None,
+        "left_model": _model_text(models[0]) if models[0] else None,
+        "right_model": _model_text(models[1]) if models[1] else None,
         "mission": left.mission,
         "instrument": left.instrument,
         "acquisition_date": left.start_time.date().isoformat(),
     }
+
+
+def _model_text(model: CameraModel) -> str:
+    """A model as the products and pairs tables hold it: JPL text in metres."""
+    return format_model(model, units="m", header=False)
 
 
 def _table(rows: list[dict], spec) -> pa.Table:

@@ -217,7 +217,7 @@ def _file_schema(spec: SchemaSpec) -> pa.Schema:
 
 
 def test_check_accepts_a_file_of_the_known_version() -> None:
-    assert check_file_schema(_file_schema(SPEC), "f.parquet") == SPEC
+    assert check_file_schema(_file_schema(SPEC), "f.parquet") == (SPEC, 1)
 
 
 def test_check_refuses_another_version_naming_file_schema_and_both_versions() -> None:
@@ -249,6 +249,77 @@ def test_check_refuses_a_file_without_a_stamp_or_of_the_wrong_schema_or_columns(
     other_columns = pa.schema([("name", pa.string())], metadata=SPEC.metadata)
     with pytest.raises(SchemaError, match="columns do not match"):
         check_file_schema(other_columns, "f.parquet")
+
+
+# Version 3 of a spec only added columns: "label" in 2, "weight" in 3.
+GROWN = SchemaSpec(
+    "test_spec_grown",
+    3,
+    pa.schema(
+        [
+            pa.field("name", pa.string(), nullable=False),
+            pa.field("label", pa.string()),
+            pa.field("x", pa.float64()),
+            pa.field("weight", pa.float32()),
+        ]
+    ),
+    added=((2, ("label",)), (3, ("weight",))),
+)
+
+
+def _parquet(table: pa.Table, spec: SchemaSpec) -> pa.BufferReader:
+    sink = pa.BufferOutputStream()
+    pq.write_table(spec.conform(table), sink)
+    return pa.BufferReader(sink.getvalue())
+
+
+def test_a_spec_that_only_added_columns_reads_its_older_files() -> None:
+    from storage.parquet_io import decode
+
+    register(GROWN)
+    assert GROWN.readable_versions() == (3, 2, 1)
+    first = SchemaSpec(GROWN.name, 1, GROWN.schema_at(1))
+    assert first.schema.names == ["name", "x"]
+    old = pa.table({"name": ["a", "b"], "x": [1.0, 2.0]})
+    table = decode(_parquet(old, first), "old.parquet")
+    assert table.schema.names == GROWN.schema.names
+    assert table.column("name").to_pylist() == ["a", "b"]
+    assert table.column("weight").type == pa.float32()
+    assert table.column("label").null_count == table.column("weight").null_count == 2
+    projected = decode(_parquet(old, first), "old.parquet", columns=["weight", "x"])
+    assert projected.schema.names == ["weight", "x"] and projected.column("x").to_pylist() == [1, 2]
+    second = SchemaSpec(GROWN.name, 2, GROWN.schema_at(2))
+    with_label = pa.table({"name": ["a"], "label": ["rock"], "x": [1.0]})
+    assert decode(_parquet(with_label, second), "f").column("label").to_pylist() == ["rock"]
+
+
+def test_an_older_file_must_hold_the_columns_of_its_own_version() -> None:
+    wrong = SchemaSpec(GROWN.name, 1, GROWN.schema_at(2))  # v1 stamp, v2 columns
+    register(GROWN)
+    with pytest.raises(SchemaError, match="columns do not match schema 'test_spec_grown' v1"):
+        check_file_schema(_file_schema(wrong), "f.parquet")
+
+
+def test_a_version_that_changed_columns_ends_what_is_read() -> None:
+    changed = SchemaSpec("test_spec_changed", 3, GROWN.schema, added=((3, ("weight",)),))
+    register(changed)
+    assert changed.readable_versions() == (3, 2)
+    first = _file_schema(SchemaSpec(changed.name, 1, GROWN.schema_at(1)))
+    with pytest.raises(SchemaVersionError, match="this code reads version 2 to 3"):
+        check_file_schema(first, "f.parquet")
+
+
+@pytest.mark.parametrize(
+    ("added", "why"),
+    [
+        (((2, ("name",)),), "not a nullable column"),
+        (((2, ("z",)),), "not a nullable column"),
+        (((4, ("label",)),), "no version 4"),
+    ],
+)
+def test_added_columns_are_checked(added, why) -> None:
+    with pytest.raises(ValueError, match=why):
+        SchemaSpec("test_spec_bad", 3, GROWN.schema, added=added)
 
 
 REF = ArtifactRef("detect", "0" * 32, "detections", 1, 12)
@@ -286,7 +357,7 @@ def test_manifest_round_trips_through_parquet() -> None:
     sink = pa.BufferOutputStream()
     pq.write_table(manifest.to_table(), sink)
     table = pq.read_table(pa.BufferReader(sink.getvalue()))
-    assert check_file_schema(table.schema, "m") == MANIFEST
+    assert check_file_schema(table.schema, "m") == (MANIFEST, 1)
     assert Manifest.from_table(table, "m") == manifest
     assert manifest.rows == 5
     assert manifest.ref() == ArtifactRef("detect", "0" * 32, "detections", 1, 5)
