@@ -3,6 +3,7 @@ a store whose products were recorded before products kept their models still ing
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -59,6 +60,19 @@ def ch3_drop(tmp_path_factory) -> Path:
     return root
 
 
+def as_previous_version(source, result, store):
+    """Copy an ingest's products (as schema v1) and pairs into `store`, keyed as the previous
+    ingest version keyed them; returns the v1 products table."""
+    manifest = source.manifest(result.outputs["products"])
+    old = {"stage_version": STAGE_VERSION - 1, "params": json.loads(manifest.params)}
+    products = source.read_table(result.outputs["products"]).drop_columns(["camera_model"])
+    with store.writer("products", PRODUCTS_V1, **old, partition_by=IMAGE_PARTITIONS) as out:
+        out.write(products)
+    with store.writer("pairs", PAIRS, **old, inputs=[], partition_by=IMAGE_PARTITIONS) as out:
+        out.write(source.read_table(result.outputs["pairs"]))
+    return products
+
+
 def test_products_recorded_before_they_kept_models_are_read(ch3_drop, tmp_path):
     """Earlier products files (schema v1, no camera_model) read as v2 with nulls: ingest's
     history takes them in, so a later drop adds only its new products."""
@@ -73,12 +87,7 @@ def test_products_recorded_before_they_kept_models_are_read(ch3_drop, tmp_path):
     assert first.counts["products_new"] == 4
 
     store = open_store(str(tmp_path / "store"))
-    old = {"stage_version": STAGE_VERSION - 1, "params": {"drop": "earlier"}}
-    products = first_store.read_table(first.outputs["products"]).drop_columns(["camera_model"])
-    with store.writer("products", PRODUCTS_V1, **old, partition_by=IMAGE_PARTITIONS) as out:
-        out.write(products)
-    with store.writer("pairs", PAIRS, **old, inputs=[], partition_by=IMAGE_PARTITIONS) as out:
-        out.write(first_store.read_table(first.outputs["pairs"]))
+    products = as_previous_version(first_store, first, store)
     (manifest,) = store.catalog("products").to_pylist()
     assert manifest["schema_version"] == 1
     upgraded = store.read_table(store.ref("products", manifest["key"]))
@@ -93,3 +102,15 @@ def test_products_recorded_before_they_kept_models_are_read(ch3_drop, tmp_path):
     second = ingest(ch3_drop, store)
     assert second.counts["products_new"] == 2
     assert first.outputs["pairs"].rows + second.outputs["pairs"].rows == 3
+
+
+def test_a_drop_ingested_by_the_previous_version_adds_nothing(ch3_drop, tmp_path):
+    """The previous version's artifacts of the very same drop are history, not this run's own."""
+    first_store = open_store(str(tmp_path / "first"))
+    first = ingest(ch3_drop, first_store)
+    store = open_store(str(tmp_path / "store"))
+    as_previous_version(first_store, first, store)
+    again = ingest(ch3_drop, store)
+    assert not again.reused
+    assert again.counts["products_new"] == 0 and again.counts["products_known"] == 6
+    assert again.outputs["pairs"].rows == 0
