@@ -163,6 +163,10 @@ def train_ann(
     variant: Annotated[
         list[str] | None, typer.Option(help="paper and/or physics (default: both).")
     ] = None,
+    rig: Annotated[
+        str | None,
+        typer.Option("--rig", help="Only this rig's network (a rig id; default: every rig's)."),
+    ] = None,
 ) -> None:
     """Train the distance network (both variants), score it, write ONNX + card, register it."""
     require_train_extra("train-ann", "torch", "onnx")
@@ -175,7 +179,7 @@ def train_ann(
     try:
         with console.status(f"training {', '.join(variants)} on {store}"):
             result = train_networks(
-                store=store, training_set=training_set, out=str(out), variants=variants
+                store=store, training_set=training_set, out=str(out), variants=variants, rig_id=rig
             )
     except (LookupError, ValueError, TypeError) as err:
         fail(str(err))

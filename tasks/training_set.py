@@ -215,7 +215,8 @@ def plan_pairs(
     """The pairs of the store (or of the pairs artifacts `enhanced` maps to their enhanced
     artifacts) that a set holds: with camera models and enhanced images, kept by `filters`,
     the newest enhanced pair of each re-delivered scene, and with both images; each with
-    its label key and whether that label is committed. Reads no image. NoPairs if
+    its label key and whether that label is committed. Reads no image. A scene whose newest
+    delivery lost an image at enhance keeps its newest delivery that has both. NoPairs if
     `filters` names a rig no pair carries."""
     filters = filters or Filters()
     digests = {str(folder): truth_digest(folder) for folder in truths}
@@ -237,7 +238,7 @@ def plan_pairs(
             f"{store.uri}: no pair of rig {filters.rig_id}; its pairs' rigs: "
             f"{', '.join(store_rigs) or 'none'}"
         )
-    scenes: dict[tuple[str, str], dict] = {}
+    scenes: dict[tuple[str, str], list[dict]] = {}
     for row in rows.values():
         if not Filters(None, filters.mission, filters.since, filters.until).keeps(row):
             continue
@@ -249,43 +250,55 @@ def plan_pairs(
         if row["pairs_key"] not in enhanced_keys:
             skip("not_enhanced")
             continue
-        scene = (row["left_product_id"], row["right_product_id"])
-        versions = (row["left_version"], row["right_version"])
-        kept = scenes.get(scene)
-        if kept is not None:
-            skip("superseded")
-            if (kept["left_version"], kept["right_version"]) > versions:
-                continue
-        scenes[scene] = row
-    planned = []
-    for row in sorted(scenes.values(), key=lambda r: r["pair_id"]):
-        enhanced_key = enhanced_keys[row["pairs_key"]]
-        truth = _truth_of(digests, row["left_product_id"])
-        params = label_params(label, row["pair_id"], digests[truth] if truth else None)
-        key = artifact_key(LABELS, LABELS_VERSION, params, [row["pairs_key"], enhanced_key])
-        planned.append(
-            PairPlan(
-                pair_id=row["pair_id"],
-                scene=row["left_product_id"],
-                split=split_of(row["left_product_id"]),
-                rig_id=row["rig_id"],
-                pairs_key=row["pairs_key"],
-                enhanced_key=enhanced_key,
-                truth=truth,
-                label_key=key,
-                labelled=store.exists(LABELS, key),
-            )
-        )
-    complete = {
-        key: _both_sides(store, key) for key in {p.enhanced_key for p in planned if not p.labelled}
-    }
+        scenes.setdefault((row["left_product_id"], row["right_product_id"]), []).append(row)
+    complete: dict[str, set[str]] = {}
+
+    def usable(pair: PairPlan) -> bool:
+        """Labelled already, or both of its images enhanced (one may have been quarantined)."""
+        if pair.labelled:
+            return True
+        if pair.enhanced_key not in complete:
+            complete[pair.enhanced_key] = _both_sides(store, pair.enhanced_key)
+        return pair.pair_id in complete[pair.enhanced_key]
+
     pairs = []
-    for pair in planned:
-        if not pair.labelled and pair.pair_id not in complete[pair.enhanced_key]:
+    for versions in scenes.values():
+        # the newest delivery of the scene with both images; an older one where it has not
+        versions.sort(key=lambda r: (r["left_version"], r["right_version"]), reverse=True)
+        for index, row in enumerate(versions):
+            pair = _plan(store, label, row, enhanced_keys[row["pairs_key"]], digests)
+            if usable(pair):
+                pairs.append(pair)
+                for _ in versions[index + 1 :]:
+                    skip("superseded")
+                break
             skip("one_image")
-            continue
-        pairs.append(pair)
+    pairs.sort(key=lambda pair: pair.pair_id)
     return Plan(pairs, skipped, store_rigs)
+
+
+def _plan(
+    store: ArtifactStore,
+    label: LabelConfig,
+    row: dict,
+    enhanced_key: str,
+    digests: Mapping[str, str],
+) -> PairPlan:
+    """A pair of the store as a set holds it: its split, truth and label key."""
+    truth = _truth_of(digests, row["left_product_id"])
+    params = label_params(label, row["pair_id"], digests[truth] if truth else None)
+    key = artifact_key(LABELS, LABELS_VERSION, params, [row["pairs_key"], enhanced_key])
+    return PairPlan(
+        pair_id=row["pair_id"],
+        scene=row["left_product_id"],
+        split=split_of(row["left_product_id"]),
+        rig_id=row["rig_id"],
+        pairs_key=row["pairs_key"],
+        enhanced_key=enhanced_key,
+        truth=truth,
+        label_key=key,
+        labelled=store.exists(LABELS, key),
+    )
 
 
 def _truth_range(truth: str | None, product_id: str) -> np.ndarray | None:

@@ -98,17 +98,22 @@ def test_train_ann_writes_where_it_is_told_and_nowhere_by_default(tmp_path, monk
 
     seen = {}
 
-    def flow(store, out, training_set, variants):
-        seen.update(store=store, out=out, variants=variants)
+    def flow(store, out, training_set, variants, rig_id):
+        seen.update(store=store, out=out, variants=variants, rig_id=rig_id)
         return {}
 
     monkeypatch.setattr(flows.train_ann, "train_networks", flow)
     result = runner.invoke(app, ["train-ann", "--store", str(tmp_path)])
     assert result.exit_code != 0 and "--out" in result.output and not seen
     args = ["train-ann", "--store", str(tmp_path), "--out", str(tmp_path / "run")]
-    result = runner.invoke(app, [*args, "--variant", "physics"])
+    result = runner.invoke(app, [*args, "--variant", "physics", "--rig", "ab" * 32])
     assert result.exit_code == 0, result.output
-    assert seen == {"store": str(tmp_path), "out": str(tmp_path / "run"), "variants": ("physics",)}
+    assert seen == {
+        "store": str(tmp_path),
+        "out": str(tmp_path / "run"),
+        "variants": ("physics",),
+        "rig_id": "ab" * 32,
+    }
 
 
 def test_convert_coco_reports_what_it_did(tmp_path):

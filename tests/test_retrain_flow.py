@@ -5,7 +5,9 @@ the store alone labelling and promoting nothing."""
 from __future__ import annotations
 
 import pytest
+from typer.testing import CliRunner
 
+from cli.main import app
 from storage import ModelRegistry, open_store
 from synth.generate import SynthOptions, generate
 
@@ -30,6 +32,11 @@ def test_retrain_builds_trains_and_promotes_once(tmp_path, monkeypatch):
     with prefect_test_harness(server_startup_timeout=90):
         first = retrain_distances(**run)
         second = retrain_distances(**{**run, "drop": None})  # from the store alone
+        other = "0" * 64
+        refused = CliRunner().invoke(
+            app,
+            ["train-ann", "--store", run["store"], "--out", str(tmp_path / "o"), "--rig", other],
+        )
     built = first["training_set"]
     (rig_id,) = built["rigs"]
     assert built["pairs"] == built["new_pairs"] == built["labelled"] == 12
@@ -44,3 +51,5 @@ def test_retrain_builds_trains_and_promotes_once(tmp_path, monkeypatch):
     current = ModelRegistry(open_store(run["store"])).current(rig_id, "distance-physics")
     assert current["sha256"] == trained["sha256"]
     assert (tmp_path / "networks" / "distance-physics.md").is_file()
+    assert refused.exit_code == 2
+    assert f"no training set of rig {other}; sets exist for {rig_id}" in refused.output
