@@ -154,7 +154,8 @@ def eval_distances(
         ),
     ] = "test",
 ) -> None:
-    """Score CAHV and both networks on a synthetic drop's held-out pairs (1-10 m)."""
+    """Score CAHV and both networks on a synthetic drop's held-out pairs (1-10 m), and per
+    band of true range beside the rig's stereo limit."""
     if pairs not in ("test", "all"):
         fail(f"--pairs is test or all, not {pairs!r}")
     check_drop(drop, "--drop")
@@ -215,9 +216,44 @@ def eval_distances(
     table.add_column("figure")
     table.add_column("value", justify="right")
     for name, value in summary.items():
-        table.add_row(name, str(value if not isinstance(value, float) else f"{value:.4f}"))
+        if name != "bands":
+            table.add_row(name, str(value if not isinstance(value, float) else f"{value:.4f}"))
     console.print(table)
+    print_distance_bands(summary)
     console.print(f"scores: {json_out}; plots: {', '.join(str(p) for p in drawn) or 'none'}")
+
+
+# The band table's rows: label, and the key of each band's median it shows.
+BAND_ROWS = {
+    "ANN vs CAHV cm": "ann_vs_cahv_median_cm",
+    "PINN vs CAHV cm": "pinn_vs_cahv_median_cm",
+    "CAHV vs truth cm": "cahv_vs_truth_median_cm",
+    "ANN vs truth cm": "ann_vs_truth_median_cm",
+    "PINN vs truth cm": "pinn_vs_truth_median_cm",
+    "CAHV vs truth %": "cahv_vs_truth_median_pct",
+    "objects vs truth %": "objects_vs_truth_median_pct",
+}
+
+
+def print_distance_bands(summary: dict) -> None:
+    """The median errors per band of true range beside the rig's stereo limit, so a far
+    band's figure is read against what the rig can do there, not against the near field's.
+    A column a band, so that it fits a terminal of 80 columns."""
+    bands = summary["bands"]
+    table = Table(title=f"by true range (sigma_d {summary['sigma_d_px']:g} px)")
+    table.add_column("figure (medians)")
+    for band in bands:
+        table.add_column("{:g}-{:g} m".format(*band["band_m"]), justify="right")
+    table.add_row("keypoints", *(str(band["n_points"]) for band in bands))
+    for label, key in BAND_ROWS.items():
+        table.add_row(label, *(score_cell(band[key]) for band in bands))
+    table.add_row("objects", *(str(band["n_objects"]) for band in bands))
+    table.add_row(
+        "stereo limit cm, edges",
+        *("-".join(f"{v:.2f}" for v in band["stereo_limit_cm_at_edges"]) for band in bands),
+    )
+    console.print(table)
+    console.print("stereo limit: Z^2 sigma_d / (f B) at each band's edges, the rig's f and B")
 
 
 def eval_depth(

@@ -44,10 +44,28 @@ def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
     assert figures["n_points"] > 200 and len(figures["ann_vs_cahv_iqr_cm"]) == 2
     assert figures["ann_vs_cahv_median_cm"] <= 2.26 and figures["pinn_vs_cahv_median_cm"] <= 0.5
     assert figures["cahv_vs_truth_median_pct"] <= 1.0
+    _check_bands(figures, result.output)
     for plot in ("true_vs_predicted.png", "error_by_distance.png"):
         assert (out.parent / plot).stat().st_size > 10_000
     bad = CliRunner().invoke(app, [*args[:-1], "some"])
     assert bad.exit_code == 2 and "test or all" in bad.output
+
+
+def _check_bands(figures: dict, output: str) -> None:
+    """The figures per band of true range: every band listed with its counts, its medians
+    null only where it holds nothing, the stereo limit growing as Z^2; printed as a table."""
+    bands = figures["bands"]
+    assert [b["band_m"] for b in bands] == [[1, 2], [2, 5], [5, 10], [10, 20]]
+    assert figures["sigma_d_px"] == 0.25 and bands[0]["n_points"] > 100
+    for band in bands:
+        assert (band["ann_vs_cahv_median_cm"] is None) == (band["n_points"] == 0)
+        assert (band["objects_vs_truth_median_pct"] is None) == (band["n_objects"] == 0)
+        lo, hi = band["band_m"]
+        near, far = band["stereo_limit_cm_at_edges"]
+        assert far / near == pytest.approx((hi / lo) ** 2)
+    # The Pragyan rig: f about 1400 px, B 0.242 m, so 0.25 px at 1 m is about 0.074 cm.
+    assert bands[0]["stereo_limit_cm_at_edges"][0] == pytest.approx(0.0737, abs=0.001)
+    assert "by true range" in output and "stereo limit cm, edges" in output
 
 
 def test_scoring_networks_needs_no_torch():

@@ -78,6 +78,7 @@ def test_every_pair_of_a_drop_is_scored_into_strict_json(staged, drop):
     summary, _ = _evaluate(staged, drop, ("train", "val", "test"))
     figures = _strict(json.dumps(json_safe(summary), allow_nan=False))
     assert figures["held_out_pairs"] == 1 and figures["n_points"] > 0
+    assert len(figures["bands"]) == 4 and figures["bands"][0]["n_points"] > 0
 
 
 def test_nan_becomes_null_in_lists_and_dicts_alike():
