@@ -88,15 +88,15 @@ def show(model_file: Path, units: UnitsOption) -> None:
 def rig(left_file: Path, right_file: Path, units: UnitsOption) -> None:
     """Print a stereo rig's baseline, its id and the range resolution it gives."""
     from rovervision.camera import StereoRig
+    from rovervision.distance_metrics import stereo_limit_m
 
     left, right = _load(left_file, units), _load(right_file, units)
     stereo = StereoRig(left, right)
-    focal = (left.hs + right.hs) / 2
     table = Table(title="stereo rig", show_header=False)
     table.add_row("baseline", f"{stereo.baseline:.6f} m")
     table.add_row("rig id", stereo.rig_id)
     for distance in (1.0, 5.0, 10.0, 20.0):
-        per_pixel = distance**2 / (stereo.baseline * focal)
+        per_pixel = stereo_limit_m(stereo, distance, sigma_d_px=1.0)
         table.add_row(
             f"range step at {distance:g} m", f"{100 * per_pixel:.2f} cm per pixel of disparity"
         )

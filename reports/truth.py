@@ -4,9 +4,9 @@ Each object is tied to a true object much as `training.eval_distances.object_sco
 (the instance under most of its left keypoints, with that instance's median true range in the
 left image), with one difference: keypoints on the bare ground are not counted. A box's
 keypoints include its margin, and in small frames most fall on the regolith around the
-object, which would leave most objects tied to nothing. `object_scores` returns only the errors
-in the 1-10 m band, and a figure needs each object's measured and true distance, so the pairing
-is done here.
+object, which would leave most objects tied to nothing. `object_scores` returns each object's
+relative error and true range, and a figure needs its measured distance too, so the pairing is
+done here.
 """
 
 from __future__ import annotations
