@@ -26,7 +26,7 @@ from rovervision.depth.align import (
     anchors_from_points,
     anchors_from_ranges,
 )
-from rovervision.depth.fuse import fuse
+from rovervision.depth.fuse import FuseConfig, fuse, sure_stereo
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
 from rovervision.onnx_session import file_sha256
@@ -36,7 +36,7 @@ from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
 
 STAGE = "depth"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: the monocular map corrected by the stereo pixels around it
 INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")
 MONO_SOURCES = ("depth-anything", "mono")
@@ -54,7 +54,7 @@ class DepthConfig:
     mono_weights: str | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
-    max_stereo_error: float = 0.02  # stereo pixels surer than this share of range are kept
+    fuse: FuseConfig = field(default_factory=FuseConfig)
     threads: int = 2
     chunk_pairs: int = 4
 
@@ -170,8 +170,7 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
         if model.metric:  # metres of axial depth: aligned all the same, in inverse depth
             with np.errstate(divide="ignore"):
                 relative = np.where(relative > 0, 1.0 / relative, np.nan).astype(np.float32)
-        with np.errstate(invalid="ignore"):
-            sure = stereo_map.error_m <= conf.max_stereo_error * stereo_map.range_m
+        sure = sure_stereo(stereo_map, conf.fuse.max_stereo_error)
         stereo_flat, stereo_inverse = anchors_from_ranges(rig.left, stereo_map.range_m, sure)
         key_flat, key_inverse = anchors_from_points(rig.left, *keypoints)
         anchors = (
@@ -186,7 +185,7 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
     elif conf.method == "mono":
         fused = mono_map
     else:
-        fused = fuse(stereo_map, mono_map, conf.max_stereo_error)
+        fused = fuse(stereo_map, mono_map, conf.fuse)
     rows.insert(0, _row(carried, "fused", fused))
     return rows
 

@@ -16,7 +16,7 @@ from rovervision.depth.align import (
     anchors_from_ranges,
     fit_inverse_depth,
 )
-from rovervision.depth.fuse import fuse
+from rovervision.depth.fuse import FuseConfig, fuse
 from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
 from rovervision.depth.stereo import StereoConfig, StereoDepth
@@ -136,15 +136,51 @@ def test_fusion_keeps_sure_stereo_and_fills_the_rest_from_mono():
     stereo_error = np.full(shape, 0.01, np.float32)
     stereo_error[0, 0] = 1.0  # unsure: the mono value wins there
     stereo = RangeMap.from_layers(stereo_range, stereo_error, STEREO)
-    mono_range = np.full(shape, 6.0, np.float32)
+    mono_range = np.full(shape, 5.0, np.float32)
     mono_range[3, 3] = np.nan
     mono = RangeMap.from_layers(mono_range, np.full(shape, 0.3), MONO)
-    fused = fuse(stereo, mono)
+    fused = fuse(stereo, mono, FuseConfig(shrink=1))
     assert fused.source[0, 1] == STEREO and fused.range_m[0, 1] == 5.0
-    assert fused.source[0, 0] == MONO and fused.range_m[0, 0] == 6.0
+    assert fused.source[0, 0] == MONO and fused.range_m[0, 0] == pytest.approx(5.0)
     assert fused.source[2, 2] == MONO and fused.source[3, 3] == NONE
     assert not np.isfinite(fused.range_m[3, 3])
     assert fuse(stereo, None) is stereo
+
+
+def _tilted(shape: tuple[int, int], truth: float, factor: np.ndarray) -> RangeMap:
+    """A monocular map wrong by `factor` (per column), with a 10 % global band."""
+    ranges = np.broadcast_to(truth * factor, shape).astype(np.float32)
+    return RangeMap.from_layers(ranges, 0.1 * ranges, MONO)
+
+
+def test_fusion_corrects_the_monocular_map_by_the_stereo_around_it():
+    """A mono map 0-20 % long from left to right; stereo on every other block of columns:
+    the mono pixels between them come out near the truth, with a band that says so."""
+    shape = (96, 256)
+    factor = np.linspace(1.0, 1.2, shape[1])
+    mono = _tilted(shape, 4.0, factor)
+    columns = (np.arange(shape[1]) // 16) % 2 == 0
+    stereo_range = np.where(columns, 4.0, np.nan) * np.ones(shape)
+    stereo = RangeMap.from_layers(stereo_range, np.full(shape, 0.004), STEREO)
+    fused = fuse(stereo, mono, FuseConfig(scales_px=(8.0, 32.0), shrink=2))
+    filled = fused.source == MONO
+    assert filled.sum() == (~columns).sum() * shape[0]
+    error = np.abs(fused.range_m[filled] - 4.0) / 4.0
+    assert np.median(error) < 0.005 and error.max() < 0.025  # from up to 20 %
+    assert np.median(fused.error_m[filled] / fused.range_m[filled]) < 0.01  # the fit's: 10 %
+
+
+def test_far_from_any_stereo_the_correction_fades_and_the_fit_band_stays():
+    shape = (64, 1024)
+    mono = _tilted(shape, 4.0, np.full(shape[1], 1.1))
+    stereo_range = np.full(shape, np.nan)
+    stereo_range[:, :32] = 4.0  # stereo only at the left edge
+    stereo = RangeMap.from_layers(stereo_range, np.full(shape, 0.004), STEREO)
+    fused = fuse(stereo, mono, FuseConfig(scales_px=(8.0, 32.0), shrink=2))
+    near, far = fused.range_m[:, 40], fused.range_m[:, -1]
+    assert np.allclose(near, 4.0, rtol=0.02)  # corrected beside the stereo pixels
+    assert np.allclose(far, 4.4, rtol=1e-4)  # left as aligned, with the fit's 10 % band
+    assert np.allclose(fused.error_m[:, -1], 0.44, rtol=1e-3)
 
 
 def test_scores():
