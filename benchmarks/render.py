@@ -5,6 +5,7 @@ time to build the site (terrain, objects, ray-casting BVH) and each pair's time 
 renders, sensor, PNG, truth maps, object truth), then the totals.
 
     python benchmarks/render.py [--sites 2] [--frames 5] [--size 1024 1024] [--rig isro]
+                                [--supersample]
 """
 
 from __future__ import annotations
@@ -27,9 +28,15 @@ def main() -> None:
     parser.add_argument("--size", type=int, nargs=2, default=(1024, 1024))
     parser.add_argument("--rig", default="isro")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--supersample", action="store_true", help="four rays a pixel")
     args = parser.parse_args()
     options = SynthOptions(
-        sites=args.sites, frames=args.frames, seed=args.seed, size=tuple(args.size), rig=args.rig
+        sites=args.sites,
+        frames=args.frames,
+        seed=args.seed,
+        size=tuple(args.size),
+        rig=args.rig,
+        supersample=args.supersample,
     )
     stamps: list[float] = []
     with tempfile.TemporaryDirectory() as folder:
@@ -39,7 +46,8 @@ def main() -> None:
         )
         total = time.perf_counter() - start
     table = Table(
-        title=f"synth: {args.sites} sites x {args.frames} pairs, {args.size[0]}x{args.size[1]}, rig {args.rig}"
+        title=f"synth: {args.sites} sites x {args.frames} pairs, {args.size[0]}x{args.size[1]}, "
+        f"rig {args.rig}{', supersampled' if args.supersample else ''}"
     )
     for column in (
         "site",

@@ -4,6 +4,13 @@ Every pixel's ray comes from the camera model's unproject (so CAHVOR/CAHVORE dis
 and moving pupils are rendered exactly); Open3D's RaycastingScene finds the first hit
 and tests the shadow ray. Regolith follows the Lommel-Seeliger law with a lunar phase
 curve, rocks a Lommel-Seeliger/Lambert mix, hardware is diffuse with a specular lobe.
+
+The ground's texture (terrain.Pyramid) is averaged over each ray's footprint on the
+ground, read at the level of detail the footprint's width calls for: albedo from the
+site's fine field and the grain, and, as bump slopes on the mesh's smooth normal, the
+grain's relief and the fine relief as the footprint sees it in place of what the mesh
+carries there, so both cameras of a pair see the same band-limited texture at any range;
+the range truth is the mesh alone.
 """
 
 from __future__ import annotations
@@ -15,10 +22,19 @@ import open3d as o3d
 
 from rovervision.camera import CameraModel
 from synth.objects import CLASSES, CRATER, METAL, PANEL, STONE, ObjectMeshes, SiteObject
-from synth.terrain import Terrain
+from synth.terrain import GridCells, Pyramid, Terrain
 
 REGOLITH_ALBEDO = 0.12
 AMBIENT = 0.012  # light scattered from the sunlit surroundings into shadows, relative
+LEVEL_TOLERANCE = 0.01  # of a pyramid level: node spacings off 2 cm by rounding are 2 cm
+# A ray's footprint on the ground is its spacing x range across and 1 / cos(incidence)
+# times that along the view (30 times at 15 m from a NavCam 0.5 m above the ground). Read
+# in taps along the view, each at most TAP_ANISOTROPY times as long as it is wide and read
+# at its geometric mean width, the texture is under-filtered along the view by at most
+# sqrt(4) = 2 fold, which the two rows of rays a pixel of supersampling cover.
+TAP_ANISOTROPY = 4.0
+MAX_TAPS = 8  # 8 x 4 = 32, the footprint at 15 m: longer ones get wider, blurrier taps
+MIN_INCIDENCE = 1e-3  # cos(incidence) floor: a ray grazing the ground
 
 
 @dataclass
@@ -95,15 +111,87 @@ def _rays(origins: np.ndarray, directions: np.ndarray) -> o3d.core.Tensor:
 def _interpolate(values: np.ndarray, triangles: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Barycentric blend of per-vertex values over the hit triangles (uv from the caster)."""
     u, v = uv[:, :1], uv[:, 1:]
-    return (
-        (1 - u - v) * values[triangles[:, 0]]
-        + u * values[triangles[:, 1]]
-        + v * values[triangles[:, 2]]
+    a, b, c = (np.take(values, triangles[:, k], axis=0) for k in range(3))
+    return (1 - u - v) * a + u * b + v * c
+
+
+def pixel_angle(camera: CameraModel) -> float:
+    """The angle a pixel subtends at the principal point, radians."""
+    return 1.0 / float(np.sqrt(camera.hs * camera.vs))
+
+
+def _footprint_mean(
+    pyramid: Pyramid,
+    x: np.ndarray,
+    y: np.ndarray,
+    minor: np.ndarray,
+    major: np.ndarray,
+    along: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pyramid's channels averaged over footprints at points (x, y), `minor` metres across
+    and `major` along the unit (x, y) directions `along`; with the level and the number of
+    taps each was read with.
+
+    A footprint narrower than the pyramid's finest texel is read as wide as one (magnified,
+    bilinearly at level 0). Along its major axis it is read in taps, each covering at most
+    TAP_ANISOTROPY times its width, at the level of the geometric mean of that share: the
+    texture is band-limited in both directions at any range and incidence.
+    """
+    minor = np.maximum(minor, np.float32(pyramid.cell))
+    major = np.maximum(major, minor)
+    taps = np.clip(np.ceil(major / (minor * TAP_ANISOTROPY)), 1, MAX_TAPS).astype(np.int64)
+    level = pyramid.level_of(np.sqrt(minor * major / taps))
+    out = pyramid.sample(x, y, level)  # one tap: the point itself
+    many = np.flatnonzero(taps > 1)
+    if not many.size:
+        return out, level, taps
+    counts = taps[many]
+    first = np.cumsum(counts) - counts
+    hit = np.repeat(many, counts)
+    rank = (np.arange(hit.size) - np.repeat(first, counts)).astype(np.float32)
+    offset = major[hit] * ((rank + 0.5) / np.repeat(counts, counts) - 0.5)
+    values = pyramid.sample(
+        x[hit] + offset * along[hit, 0], y[hit] + offset * along[hit, 1], level[hit]
     )
+    out[many] = np.add.reduceat(values, first, axis=0) / counts[:, None]
+    return out, level, taps
 
 
-def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
-    """First hits of rays (origins (N, 3) or one (3,), unit directions (N, 3))."""
+def _ground_texture(
+    terrain: Terrain,
+    cells: GridCells,
+    x: np.ndarray,
+    y: np.ndarray,
+    minor: np.ndarray,
+    mu: np.ndarray,
+    ray: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(relative albedo, (dz/dx, dz/dy) to add to the mesh's slopes) of the ground at points
+    (x, y) seen along unit rays `ray` at incidence cosines `mu`, their footprints `minor`
+    metres across and minor / mu along the view: the fine field's and the grain's albedo,
+    the grain's slopes, and the fine relief as the footprint sees it less the fine relief
+    the mesh itself carries at the point (what its smooth normal already shows)."""
+    x, y, minor, mu = (np.asarray(a, np.float32) for a in (x, y, minor, mu))
+    along = np.asarray(ray[:, :2], np.float32)
+    along /= np.maximum(np.hypot(along[:, 0], along[:, 1]), 1e-6)[:, None]
+    major = minor / mu
+    fine, fine_level, fine_taps = _footprint_mean(terrain.fine, x, y, minor, major, along)
+    grain = _footprint_mean(terrain.grain, x, y, minor, major, along)[0]
+    mesh_level = terrain.mesh_level(cells)
+    slopes = grain[:, 1:] + fine[:, 1:]
+    # off the mesh's finest cells, or seen coarser or in several taps
+    own = np.flatnonzero((fine_taps > 1) | (np.abs(mesh_level - fine_level) > LEVEL_TOLERANCE))
+    carried = fine[:, 1:].copy()  # elsewhere the footprint sees what the mesh carries
+    if own.size:
+        carried[own] = terrain.fine.sample(x[own], y[own], mesh_level[own])[:, 1:]
+    return fine[:, 0] * grain[:, 0], slopes - carried
+
+
+def cast(
+    scene: SiteScene, origins: np.ndarray, directions: np.ndarray, *, ray_spacing: float
+) -> Hits:
+    """First hits of rays (origins (N, 3) or one (3,), unit directions (N, 3)), textured
+    for rays `ray_spacing` radians apart (a pixel's angle, half of it when supersampled)."""
     origins = np.broadcast_to(origins, directions.shape)
     result = scene.raycaster.cast_rays(_rays(origins, directions))
     t_hit = result["t_hit"].numpy().astype(np.float64)
@@ -122,16 +210,19 @@ def cast(scene: SiteScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
     uv = result["primitive_uvs"].numpy()
     if on_terrain.any():  # smooth shading across the heightfield's facets
         x, y = point[on_terrain, 0], point[on_terrain, 1]
-        cells = scene.terrain.cells(x, y)
-        grain_albedo, slope_x, slope_y = scene.terrain.grain.sample(x, y)
-        instance[on_terrain] = cells.nearest(scene.terrain.crater_ids)
-        albedo[on_terrain] = (
-            REGOLITH_ALBEDO * cells.interpolate(scene.terrain.albedo) * grain_albedo
-        )
+        terrain = scene.terrain
+        cells = terrain.triangle_cells(primitive[on_terrain], x, y)
+        instance[on_terrain] = cells.nearest(terrain.crater_ids)
         corners = scene.terrain_triangles[primitive[on_terrain]]
         smooth = _interpolate(scene.terrain_normals, corners, uv[on_terrain])
-        smooth[:, 0] -= slope_x * smooth[:, 2]  # bump-map the grain onto the smooth normal
-        smooth[:, 1] -= slope_y * smooth[:, 2]
+        smooth /= np.linalg.norm(smooth, axis=1, keepdims=True)
+        ray = directions[on_terrain]
+        mu = np.clip(np.abs(np.einsum("ij,ij->i", smooth, ray)), MIN_INCIDENCE, 1.0)
+        minor = t_hit[on_terrain] * ray_spacing
+        texture, slopes = _ground_texture(terrain, cells, x, y, minor, mu, ray)
+        albedo[on_terrain] = REGOLITH_ALBEDO * cells.interpolate(terrain.ejecta) * texture
+        smooth[:, 0] -= slopes[:, 0] * smooth[:, 2]  # bump-map onto the smooth normal
+        smooth[:, 1] -= slopes[:, 1] * smooth[:, 2]
         normal[on_terrain] = smooth
     if on_object.any():
         objects = scene.objects
@@ -225,14 +316,15 @@ def render_view(
 ) -> tuple[np.ndarray, ViewTruth]:
     """Radiance (H, W) and truth of the image `camera` (a model in the site frame) takes."""
     width, height = camera.image_size
+    angle = pixel_angle(camera)
     origins, directions = camera.unproject(pixel_grid(width, height))
-    hits = cast(scene, origins, directions)
+    hits = cast(scene, origins, directions, ray_spacing=angle)
     lit = sunlit(scene, hits, sun)
     if supersample:  # four rays a pixel for the picture; the truth stays at pixel centres
         radiance = np.zeros(width * height)
         for offset in SUPERSAMPLE_OFFSETS:
             o, d = camera.unproject(pixel_grid(width, height, offset))
-            radiance += shade(scene, cast(scene, o, d), d, sun)
+            radiance += shade(scene, cast(scene, o, d, ray_spacing=angle / 2), d, sun)
         radiance /= len(SUPERSAMPLE_OFFSETS)
     else:
         radiance = shade(scene, hits, directions, sun, lit)
@@ -254,6 +346,7 @@ __all__ = [
     "ViewTruth",
     "build_scene",
     "cast",
+    "pixel_angle",
     "render_view",
     "shade",
     "sunlit",

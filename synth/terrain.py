@@ -1,9 +1,17 @@
 """Lunar terrain of one site: a fractal heightfield, a crater population and rover tracks.
 
 The site frame is x east, y north, z up, metres, origin at the site centre. Heights are
-sampled on a tensor grid with 2 cm cells over the site (a NavCam pixel covers 2 cm at
+sampled on a tensor grid with 2 cm cells near the rover (a NavCam pixel covers 2 cm at
 28 m, so nothing finer is seen) and cells growing outwards to a far field of a few
 hundred metres, seen only at grazing angles, that gives frames a horizon.
+
+The site's fine relief and albedo are periodic 2 cm fields over the site, and a grain
+texture of 4 mm texels lies under them. Each is kept as a level-of-detail pyramid
+(`Pyramid`): a mesh node takes the heights of the level that matches its spacing, so
+the coarse outer mesh carries the band-limited relief rather than aliased samples of
+it, and the renderer reads albedo and bump slopes at the level of each pixel's
+footprint, so that both cameras of a pair see the same band-limited texture at every
+range.
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 # Roughness spectrum: power spectral density ~ k^-SPECTRAL_SLOPE (a fractal surface with
@@ -64,15 +73,17 @@ class GridCells:
 
 @dataclass(frozen=True)
 class Terrain:
-    """Heights on a tensor grid: z[i, j] is the height at (xs[j], ys[i])."""
+    """Heights on a tensor grid: z[i, j] is the height at (xs[j], ys[i]), and the textures
+    the renderer reads below the mesh."""
 
     xs: np.ndarray
     ys: np.ndarray
     z: np.ndarray
     craters: tuple[Crater, ...]
-    albedo: np.ndarray  # relative albedo on the same grid (fresh ejecta is brighter)
+    ejecta: np.ndarray  # relative albedo of fresh ejecta on the same grid (1 elsewhere)
     crater_ids: np.ndarray  # 1 + index of the smallest crater bowl at a node, 0 outside
-    grain: Grain
+    fine: Pyramid  # the site's fine field: relative albedo, dz/dx, dz/dy of its relief
+    grain: Pyramid  # the grain under it: relative albedo, dz/dx, dz/dy
 
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinearly interpolated height at points (x, y)."""
@@ -83,9 +94,26 @@ class Terrain:
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
         j = np.clip(np.searchsorted(self.xs, x) - 1, 0, len(self.xs) - 2)
         i = np.clip(np.searchsorted(self.ys, y) - 1, 0, len(self.ys) - 2)
+        return self._in_cells(i, j, x, y)
+
+    def triangle_cells(self, triangles: np.ndarray, x: np.ndarray, y: np.ndarray) -> GridCells:
+        """The cells of points (x, y) on mesh() triangles `triangles`: mesh() lists the
+        cells' first triangles, then their second ones, row by row (no search needed)."""
+        cell = np.asarray(triangles, np.int64) % ((len(self.ys) - 1) * (len(self.xs) - 1))
+        i, j = np.divmod(cell, len(self.xs) - 1)
+        return self._in_cells(i, j, np.asarray(x, np.float64), np.asarray(y, np.float64))
+
+    def _in_cells(self, i: np.ndarray, j: np.ndarray, x: np.ndarray, y: np.ndarray) -> GridCells:
         fx = np.clip((x - self.xs[j]) / (self.xs[j + 1] - self.xs[j]), 0.0, 1.0)
         fy = np.clip((y - self.ys[i]) / (self.ys[i + 1] - self.ys[i]), 0.0, 1.0)
         return GridCells(i, j, fx, fy)
+
+    def mesh_level(self, cells: GridCells) -> np.ndarray:
+        """The fine pyramid's level whose relief the mesh carries at points in `cells`."""
+        level_x, level_y = node_levels(self.fine, self.xs, self.ys)
+        along_x = level_x[cells.j] * (1 - cells.fx) + level_x[cells.j + 1] * cells.fx
+        along_y = level_y[cells.i] * (1 - cells.fy) + level_y[cells.i + 1] * cells.fy
+        return np.maximum(along_x, along_y)
 
     def vertex_normals(self) -> np.ndarray:
         """Unit surface normals at the grid nodes, (N, 3) in the order of mesh()'s vertices."""
@@ -149,40 +177,153 @@ def _clods(rng: np.random.Generator, n: int, cell: float) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class Grain:
-    """Sub-mesh surface texture: relative albedo and height slopes on a periodic tile."""
+class Pyramid:
+    """Level-of-detail pyramid of a periodic square field with a few channels.
 
-    albedo: np.ndarray
-    slope_x: np.ndarray
-    slope_y: np.ndarray
+    Level L is the field band-limited and resampled to m_L = n / 2^L texels a period
+    (Fourier cropping, exact for a periodic field of any size), down to the mean at one
+    texel. Texel (i, j) of a level lies at (x, y) = (j, i) x period / m_L. The levels lie
+    side by side in one atlas image, each with its first row and column repeated after
+    its last, so that OpenCV's remap reads every point at its own level bilinearly in one
+    call.
+    """
+
+    atlas: np.ndarray  # (rows, columns, channels) float32
+    sizes: np.ndarray  # (levels,) m_L, texels along each side of level L
+    origins: np.ndarray  # (levels, 2) atlas column and row of level L's texel (0, 0)
+    period: float  # metres
 
     @classmethod
-    def create(cls, rng: np.random.Generator) -> Grain:
-        height = GRAIN_RMS_M * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 2.2)
-        slope_y, slope_x = np.gradient(height, GRAIN_CELL_M)
-        albedo = 1.0 + GRAIN_ALBEDO * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 1.6)
-        return cls(
-            albedo.astype(np.float32), slope_x.astype(np.float32), slope_y.astype(np.float32)
-        )
+    def of_fields(cls, fields: list[np.ndarray], period: float) -> Pyramid:
+        """The pyramid of periodic n x n fields (one channel each) over `period` metres."""
+        n = fields[0].shape[0]
+        spectra = [np.fft.fft2(f) for f in fields]
+        k = np.fft.fftfreq(n, d=1.0 / n).astype(np.int64)  # integer wavenumbers
+        sizes = [n]
+        while sizes[-1] > 1:  # halving, until 3 texels (the first harmonics) and then the mean
+            half = round(sizes[-1] / 2)
+            sizes.append(half if half >= 3 else 1)
+        # level 0 at the top left, the coarser ones in a column to its right
+        origins = [(0, 0)] + [(n + 1, sum(m + 1 for m in sizes[1:i])) for i in range(1, len(sizes))]
+        rows = max(n + 1, origins[-1][1] + sizes[-1] + 1)
+        atlas = np.zeros((rows, n + 1 + sizes[1] + 1, len(fields)), np.float32)
+        for m, (column, row) in zip(sizes, origins, strict=True):
+            if m == n:
+                level = np.stack(fields, axis=-1)
+            else:
+                half = (m - 1) // 2  # a symmetric band without the Nyquist term: real
+                keep = np.flatnonzero(np.abs(k) <= half)
+                dest = k[keep] % m
+                cropped = np.zeros((m, m, len(fields)), complex)
+                cropped[np.ix_(dest, dest)] = np.stack([f[np.ix_(keep, keep)] for f in spectra], -1)
+                level = np.fft.ifft2(cropped, axes=(0, 1)).real * (m * m / (n * n))
+            wrapped = np.pad(level, ((0, 1), (0, 1), (0, 0)), mode="wrap")
+            atlas[row : row + m + 1, column : column + m + 1] = wrapped
+        return cls(atlas, np.array(sizes, np.int64), np.array(origins, np.float64), float(period))
 
-    def sample(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(albedo, dz/dx, dz/dy) of the texture at points (x, y), nearest texel."""
-        j = np.floor(x / GRAIN_CELL_M).astype(np.int64) % GRAIN_TILE
-        i = np.floor(y / GRAIN_CELL_M).astype(np.int64) % GRAIN_TILE
-        return self.albedo[i, j], self.slope_x[i, j], self.slope_y[i, j]
+    @property
+    def cell(self) -> float:
+        """Texel size of level 0, metres."""
+        return self.period / int(self.sizes[0])
+
+    @property
+    def top(self) -> int:
+        """The coarsest level (one texel: the mean)."""
+        return len(self.sizes) - 1
+
+    def level(self, index: int) -> np.ndarray:
+        """Level `index` as an (m, m, channels) array."""
+        m = int(self.sizes[index])
+        column, row = self.origins[index].astype(int)
+        return self.atlas[row : row + m, column : column + m]
+
+    def level_of(self, footprint: np.ndarray) -> np.ndarray:
+        """The fractional level whose texels are as large as `footprint` (metres): 0 for
+        anything finer than level 0, the top for anything coarser than the period."""
+        with np.errstate(divide="ignore"):
+            scale = np.log2(np.asarray(footprint, np.float64))
+        cells = np.log2(self.period / self.sizes)
+        return np.interp(scale, cells, np.arange(len(self.sizes), dtype=np.float64))
+
+    def sample(self, x: np.ndarray, y: np.ndarray, level: np.ndarray | float) -> np.ndarray:
+        """(N, channels) at points (x, y), trilinear: bilinear in the two levels around each
+        point's fractional `level`, blended."""
+        x, y = np.asarray(x, np.float32).ravel(), np.asarray(y, np.float32).ravel()
+        level = np.clip(np.broadcast_to(np.asarray(level, np.float32), x.shape), 0, self.top)
+        fine = level.astype(np.int64)
+        t = level - fine
+        # positions in the period (float32: 20 um 300 m out), then in the atlas
+        period, inverse = np.float32(self.period), np.float32(1.0 / self.period)
+        wx, wy = x - period * np.floor(x * inverse), y - period * np.floor(y * inverse)
+        out = self._bilinear(wx, wy, fine)
+        blend = np.flatnonzero(t)
+        if 4 * blend.size > x.size:  # most points: reading all is cheaper than picking them
+            coarse = self._bilinear(wx, wy, np.minimum(fine + 1, self.top))
+            coarse -= out
+            coarse *= t[:, None]
+            out += coarse
+        elif blend.size:
+            coarse = self._bilinear(wx[blend], wy[blend], fine[blend] + 1)
+            out[blend] += t[blend, None] * (coarse - out[blend])
+        return out
+
+    def _bilinear(self, wx: np.ndarray, wy: np.ndarray, level: np.ndarray) -> np.ndarray:
+        """Bilinear samples at positions in the period (float32) at whole levels."""
+        scale = np.take((self.sizes / self.period).astype(np.float32), level)
+        column, row = (np.take(origin, level) for origin in self.origins.T.astype(np.float32))
+        return _remap(self.atlas, wx * scale + column, wy * scale + row)
 
 
-def _sample_periodic(field: np.ndarray, cell: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a periodic uniform-grid field at the tensor grid (x, y)."""
-    n = field.shape[0]
-    fx, fy = x / cell, y / cell
-    j0, i0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-    tx, ty = (fx - j0)[None, :], (fy - i0)[:, None]
-    j0, i0 = j0 % n, i0 % n
-    j1, i1 = (j0 + 1) % n, (i0 + 1) % n
-    top = field[i0[:, None], j0[None, :]] * (1 - tx) + field[i0[:, None], j1[None, :]] * tx
-    bottom = field[i1[:, None], j0[None, :]] * (1 - tx) + field[i1[:, None], j1[None, :]] * tx
-    return top * (1 - ty) + bottom * ty
+_REMAP_WIDTH = 1024  # remap's maps are images, each side under 32767
+
+
+def _remap(image: np.ndarray, columns: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N, channels) of an image at fractional (column, row) positions."""
+    n = columns.size
+    padded = -(-n // _REMAP_WIDTH) * _REMAP_WIDTH
+    maps = np.empty((2, padded), np.float32)
+    maps[0, :n], maps[1, :n] = columns, rows
+    maps[:, n:] = 0.0
+    shape = (padded // _REMAP_WIDTH, _REMAP_WIDTH)
+    out = cv2.remap(
+        image,
+        maps[0].reshape(shape),
+        maps[1].reshape(shape),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.reshape(padded, image.shape[2])[:n]
+
+
+def _slopes(height: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """(dz/dx, dz/dy) of a periodic field by central differences (as np.gradient, wrapped)."""
+    slope_x = (np.roll(height, -1, axis=1) - np.roll(height, 1, axis=1)) / (2 * cell)
+    slope_y = (np.roll(height, -1, axis=0) - np.roll(height, 1, axis=0)) / (2 * cell)
+    return slope_x, slope_y
+
+
+def _grain_pyramid(rng: np.random.Generator) -> Pyramid:
+    """Sub-mesh surface texture on a periodic tile: channels relative albedo, dz/dx, dz/dy."""
+    height = GRAIN_RMS_M * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 2.2)
+    albedo = 1.0 + GRAIN_ALBEDO * _fractal_noise(rng, GRAIN_TILE, GRAIN_CELL_M, 1.6)
+    return Pyramid.of_fields([albedo, *_slopes(height, GRAIN_CELL_M)], GRAIN_TILE * GRAIN_CELL_M)
+
+
+def node_levels(pyramid: Pyramid, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pyramid's levels matching a tensor grid's node spacing along x (per column) and
+    y (per row); a node's relief is band-limited to the coarser of its two."""
+    return pyramid.level_of(np.gradient(xs)), pyramid.level_of(np.gradient(ys))
+
+
+def grid_heights(heights: Pyramid, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """A periodic relief's heights at the nodes of the tensor grid (xs, ys), each node's
+    band-limited to its spacing: the fine cells carry the relief itself, coarser cells the
+    relief they can hold, never aliases of what is finer than them."""
+    level_x, level_y = node_levels(heights, xs, ys)
+    gx, gy = np.meshgrid(xs, ys)
+    level = np.maximum(level_x[None, :], level_y[:, None])
+    z = heights.sample(gx.ravel(), gy.ravel(), level.ravel())[:, 0]
+    return z.reshape(gx.shape).astype(np.float64)
 
 
 def _far_undulation(rng: np.random.Generator, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -283,15 +424,17 @@ def make_terrain(
     xs = _axis(fine_half, cell, half_size, far_half)
     ys = xs.copy()
     n = round(2 * half_size / cell)
+    period = n * cell
     field = RMS_ROUGHNESS_M * _fractal_noise(rng, n, cell)
     field += MICRO_RMS_M * _fractal_noise(rng, n, cell, MICRO_SLOPE) + _clods(rng, n, cell)
-    z = _sample_periodic(field, cell, xs, ys) + _far_undulation(rng, xs, ys)
+    z = grid_heights(Pyramid.of_fields([field], period), xs, ys) + _far_undulation(rng, xs, ys)
     albedo_field = (
         1.0 + 0.07 * _fractal_noise(rng, n, cell, 3.0) + 0.06 * _fractal_noise(rng, n, cell, 1.2)
     )
-    albedo = _sample_periodic(albedo_field, cell, xs, ys)
+    fine = Pyramid.of_fields([albedo_field, *_slopes(field, cell)], period)
     craters = sample_craters(rng, half_size, path)
     gx, gy = np.meshgrid(xs, ys)
+    ejecta = np.ones(z.shape)
     crater_ids = np.zeros(z.shape, np.uint32)
     for index, crater in enumerate(craters):  # largest first: smaller bowls overwrite ids
         reach = 3.0 * crater.radius
@@ -305,7 +448,7 @@ def make_terrain(
         crater_ids[window] = np.where(r < crater.radius, index + 1, crater_ids[window])
         if crater.fresh:  # bright ejecta, fading out to two radii
             s = r / crater.radius
-            albedo[window] *= 1.0 + 0.18 * np.clip(2.0 - s, 0.0, 1.0) * (s > 0.6)
+            ejecta[window] *= 1.0 + 0.18 * np.clip(2.0 - s, 0.0, 1.0) * (s > 0.6)
     if track is not None:
         z -= _track_depth(xs, ys, track)
     return Terrain(
@@ -313,7 +456,8 @@ def make_terrain(
         ys=ys,
         z=z,
         craters=craters,
-        albedo=albedo,
+        ejecta=ejecta,
         crater_ids=crater_ids,
-        grain=Grain.create(rng),
+        fine=fine,
+        grain=_grain_pyramid(rng),
     )

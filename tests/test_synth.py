@@ -469,7 +469,7 @@ def test_a_bowl_is_seen_by_its_difference_from_the_plain_around_it():
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     from synth.generate import site_cameras
-    from synth.render import cast, pixel_grid, render_view, shade
+    from synth.render import cast, pixel_angle, pixel_grid, render_view, shade
     from synth.rigs import make_rig
     from synth.truth import plain_shadow_share
 
@@ -479,7 +479,7 @@ def test_the_shadow_map_is_where_the_picture_is_in_shadow():
     high = np.array([0.0, np.cos(np.radians(70.0)), np.sin(np.radians(70.0))])
     radiance, view = render_view(site.scene, camera, low, supersample=False)
     origins, directions = camera.unproject(pixel_grid(*camera.image_size))
-    hits = cast(site.scene, origins, directions)
+    hits = cast(site.scene, origins, directions, ray_spacing=pixel_angle(camera))
     ambient_only = shade(site.scene, hits, directions, low, np.zeros(len(directions), bool))
     shadow = view.shadow.ravel()
     assert shadow.any()
