@@ -1,24 +1,32 @@
-"""Shared fixtures: a store on a local folder and one on a real S3 API (moto's server), and
-a real Prefect server for the flow tests.
+"""Shared fixtures: a store on a local folder and one on a real S3 API (moto's server), a
+real Prefect server for the flow tests, and rendered synthetic drops.
 
 The S3 server runs once per session on a free local port; each test gets its own prefix
-in one bucket, so tests never see each other's files.
+in one bucket, so tests never see each other's files. The Prefect server also runs once per
+session, and a drop is rendered once per session for each set of options asked for: each
+caller gets a copy of its own.
 """
 
 from __future__ import annotations
 
+import contextlib
+import inspect
+import shutil
 import socket
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import boto3
 import pytest
 from moto.server import ThreadedMotoServer
 
 from storage import ArtifactStore, open_store
+
+if TYPE_CHECKING:
+    from synth.generate import SynthOptions
 
 BUCKET = "rover-vision-test"
 CREDENTIALS = {"access_key": "testing", "secret_key": "testing", "region": "us-east-1"}
@@ -80,16 +88,106 @@ def store(request: pytest.FixtureRequest, tmp_path: Path) -> ArtifactStore:
     return open_store(s3.uri(), **s3.options)
 
 
-@pytest.fixture(scope="module")
-def prefect_server(tmp_path_factory):
-    """A real Prefect server for the module's flow runs (Prefect's test harness), with its
-    home in a temporary folder."""
-    from prefect.testing.utilities import prefect_test_harness
+class PrefectApi:
+    """The session's Prefect server: `with api.active():` runs the flows inside against it."""
 
-    home = tmp_path_factory.mktemp("prefect-home")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_HOME", str(home))
-        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with prefect_test_harness(server_startup_timeout=90):
-            yield
+    def __init__(self, home: Path):
+        from prefect.server.api.server import SubprocessASGIServer
+        from prefect.settings import PREFECT_SERVER_DATABASE_CONNECTION_URL, temporary_settings
+
+        self.env = {
+            "PREFECT_HOME": str(home),
+            "PREFECT_LOCAL_STORAGE_PATH": str(home / "results"),
+            "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+        }
+        database = f"sqlite+aiosqlite:///{home / 'prefect.db'}"
+        self.server = SubprocessASGIServer(port=_free_port())
+        with pytest.MonkeyPatch.context() as patch:  # started as Prefect's test harness does
+            for name, value in self.env.items():
+                patch.setenv(name, value)
+            with temporary_settings(updates={PREFECT_SERVER_DATABASE_CONNECTION_URL: database}):
+                self.server.start(timeout=90)
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        """What the harness sets around its flows; the log and event workers are drained at
+        the end, so that nothing of one test reaches the server during another."""
+        from prefect.context import _temporary_global_settings_context, get_settings_context
+        from prefect.server.api.server import SubprocessASGIServer
+        from prefect.settings import PREFECT_API_URL, temporary_settings
+
+        prior = SubprocessASGIServer._instances.get(None)
+        SubprocessASGIServer._instances[None] = self.server  # no second server in a flow run
+        try:
+            with pytest.MonkeyPatch.context() as patch:
+                for name, value in self.env.items():
+                    patch.setenv(name, value)
+                with (
+                    temporary_settings(updates={PREFECT_API_URL: self.server.api_url}),
+                    _temporary_global_settings_context(get_settings_context()),
+                ):
+                    try:
+                        yield
+                    finally:
+                        _drain_prefect_workers()
+        finally:
+            if prior is None:
+                SubprocessASGIServer._instances.pop(None, None)
+            else:
+                SubprocessASGIServer._instances[None] = prior
+
+
+def _drain_prefect_workers() -> None:
+    from prefect.events.worker import EventsWorker
+    from prefect.logging.handlers import APILogWorker
+    from prefect.utilities.asyncutils import run_coro_as_sync
+
+    async def drain() -> None:
+        with contextlib.suppress(RuntimeError):  # the log worker never started
+            result = APILogWorker.instance().drain()
+            if inspect.isawaitable(result):
+                await result
+        result = EventsWorker.drain_all()
+        if inspect.isawaitable(result):
+            await result
+
+    run_coro_as_sync(drain())
+
+
+@pytest.fixture(scope="session")
+def prefect_api(tmp_path_factory) -> Iterator[PrefectApi]:
+    """One real Prefect server for every flow test, with its home in a temporary folder: a
+    start and its database migrations take 15-25 s here, paid once instead of once a module."""
+    api = PrefectApi(tmp_path_factory.mktemp("prefect-home"))
+    try:
+        yield api
+    finally:
+        api.server.stop()
+
+
+@pytest.fixture
+def prefect_server(prefect_api: PrefectApi) -> Iterator[None]:
+    """The session's Prefect server for the test's flow runs."""
+    with prefect_api.active():
+        yield
+
+
+@pytest.fixture(scope="session")
+def synth_drop(tmp_path_factory) -> Callable[[SynthOptions], Path]:
+    """`synth_drop(options)`: a copy of its own of the drop rendered with `options`. Each set
+    of options is rendered once a session (5-60 s here), however many modules ask for it; a
+    copy takes a fraction of a second."""
+    from synth.generate import generate
+
+    rendered: dict[SynthOptions, Path] = {}
+
+    def drop(options: SynthOptions) -> Path:
+        if options not in rendered:
+            root = tmp_path_factory.mktemp("rendered")
+            generate(root, options)
+            rendered[options] = root
+        copy = tmp_path_factory.mktemp("drop")
+        shutil.copytree(rendered[options], copy, dirs_exist_ok=True)
+        return copy
+
+    return drop

@@ -30,17 +30,15 @@ import psutil
 import pytest
 
 from cli import prefect_server
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 REPO = Path(__file__).resolve().parents[1]
 COMMAND_S = 120  # a command on a fresh Prefect home took up to 25 s here, under load
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("drop")
-    generate(root, SynthOptions(sites=1, frames=2, seed=9, size=(128, 128)))
-    return root / "nav"
+def drop(synth_drop) -> Path:
+    return synth_drop(SynthOptions(sites=1, frames=2, seed=9, size=(128, 128))) / "nav"
 
 
 @pytest.fixture(scope="module")

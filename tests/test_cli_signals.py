@@ -18,7 +18,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 
@@ -56,18 +56,17 @@ def _flow_run_states(home: Path) -> list[tuple[str, list[str]]]:
 
 
 @pytest.mark.slow
-def test_sigterm_stops_training_worker_and_prefect_server(tmp_path):
-    generate(
-        tmp_path / "drop",
+def test_sigterm_stops_training_worker_and_prefect_server(synth_drop, tmp_path):
+    drop = synth_drop(
         SynthOptions(
             sites=3, frames=1, seed=3, size=(128, 128), val_fraction=0.34, test_fraction=0.34
-        ),
+        )
     )
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["PREFECT_HOME"] = str(tmp_path / "prefect")
     env["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "90"
     command = [sys.executable, "-m", "cli.main", "train-detector"]
-    command += ["--data", str(tmp_path / "drop" / "yolo" / "data.yaml")]
+    command += ["--data", str(drop / "yolo" / "data.yaml")]
     command += ["--out", str(tmp_path / "run"), "--epochs", "200", "--imgsz", "64", "--batch", "2"]
     log = tmp_path / "stderr.log"
     with log.open("w") as sink:  # the child holds its own copy of the file

@@ -4,6 +4,7 @@ keys and the same rows; and each run finds the other's work done."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import pytest
@@ -11,17 +12,34 @@ import pytest
 from flows.cluster import check_dask_address
 from schemas import ArtifactRef
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 PER_PAIR = ("enhanced", "detections", "matches", "match_rejections", "objects")
 SORT_BY = ("pair_id", "side", "detection", "object", "keypoint")
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("parts-drop")
-    generate(root, SynthOptions(sites=1, frames=5, seed=31, size=(256, 256)))
-    return root
+def drop(synth_drop) -> Path:
+    return synth_drop(SynthOptions(sites=1, frames=5, seed=31, size=(256, 256)))
+
+
+@pytest.fixture(scope="module")
+def parted_run(prefect_api, drop, tmp_path_factory) -> tuple[Path, dict]:
+    """A run in parts of 2 on the cluster (about 20 s here), made once: each test works on a
+    copy of its store."""
+    from flows.nightly import nightly
+
+    store = tmp_path_factory.mktemp("parted") / "store"
+    with prefect_api.active():
+        result = nightly(drop=str(drop), store=str(store), dask="local:2", part_pairs=2)
+    return store, result
+
+
+def _copy(parted_run: tuple[Path, dict], tmp_path: Path) -> tuple[Path, dict]:
+    """The shared run's store copied into the test's folder, and the run's result."""
+    store, result = parted_run
+    shutil.copytree(store, tmp_path / "store")
+    return tmp_path / "store", result
 
 
 def _rows(store, ref: dict) -> list[dict]:
@@ -31,43 +49,43 @@ def _rows(store, ref: dict) -> list[dict]:
 
 
 @pytest.mark.slow
-def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(prefect_server, drop, tmp_path):
+def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(
+    prefect_server, drop, parted_run, tmp_path
+):
     from flows.nightly import nightly
 
     whole = nightly(drop=str(drop), store=str(tmp_path / "whole"))
-    parted = nightly(
-        drop=str(drop), store=str(tmp_path / "parted"), dask="local:2", part_pairs=2
-    )
+    parted_store, parted = _copy(parted_run, tmp_path)
     assert parted["counts"] == whole["counts"] and parted["counts"]["pairs"] == 5
     assert whole["counts"]["objects"] > 0
     for name in PER_PAIR:
         assert parted[name]["key"] == whole[name]["key"], name
         assert parted[name]["stage"] == whole[name]["stage"], name
-        assert _rows(tmp_path / "parted", parted[name]) == _rows(tmp_path / "whole", whole[name])
-    store = open_store(str(tmp_path / "parted"))
+        assert _rows(parted_store, parted[name]) == _rows(tmp_path / "whole", whole[name])
+    store = open_store(str(parted_store))
     assert len(store.catalog("pairs.part")) == 3  # 5 pairs in parts of 2
     assert len(store.catalog("enhance")) == 1  # the stage's catalog holds the whole only
     # each finds the other's work: a run in one piece on the parted store writes nothing
-    again = nightly(drop=str(drop), store=str(tmp_path / "parted"))
+    again = nightly(drop=str(drop), store=str(parted_store))
     assert again["reused"] and again["objects"] == parted["objects"]
 
 
 @pytest.mark.slow
-def test_parts_done_before_a_crash_are_found(prefect_server, drop, tmp_path):
+def test_parts_done_before_a_crash_are_found(prefect_server, drop, parted_run, tmp_path):
     """A run whose parts were committed but never joined (it died) joins them; none is
     computed again, and the joined artifacts are those of a run in one piece."""
     from flows.nightly import nightly
     from flows.parts import stages_in_parts
 
-    store_uri = str(tmp_path / "store")
-    first = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=3)
+    path, first = _copy(parted_run, tmp_path)
+    store_uri = str(path)
     store = open_store(store_uri)
     for stage in ("enhance", "detect", "match", "match_rejections", "triangulate"):
         for row in store.catalog(stage).to_pylist():  # undo the joins: the parts stay
-            (tmp_path / "store" / "artifacts" / stage / row["key"] / "_manifest.parquet").unlink()
-    assert len(store.catalog("enhance")) == 0 and len(store.catalog("enhance.part")) == 2
+            (path / "artifacts" / stage / row["key"] / "_manifest.parquet").unlink()
+    assert len(store.catalog("enhance")) == 0 and len(store.catalog("enhance.part")) == 3
     parts_before = {row["key"]: row["created"] for row in store.catalog().to_pylist()}
-    again = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=3)
+    again = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=2)
     assert again["objects"] == first["objects"] and again["counts"] == first["counts"]
     assert again["reused"] is False  # the joins were written again
     for row in store.catalog().to_pylist():

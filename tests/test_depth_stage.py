@@ -4,31 +4,31 @@ aligned to the stereo and keypoint anchors, and the commands `depth` and `eval-d
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
-from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
 from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO
 from rovervision.depth.metrics import depth_scores
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import depth, detect, enhance, ingest, match
 from training.eval_depth import truth_range
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("depth-drop")
-    generate(root, SynthOptions(sites=1, frames=2, seed=23, size=(512, 512)))
-    return root
+def drop(synth_drop):
+    return synth_drop(SynthOptions(sites=1, frames=2, seed=23, size=(512, 512)))
 
 
-@pytest.fixture()
-def staged(drop, tmp_path):
-    store = open_store(str(tmp_path / "store"))
+@pytest.fixture(scope="module")
+def staged_once(drop, tmp_path_factory):
+    """The stages before depth, run once a module into a store the tests copy."""
+    root = tmp_path_factory.mktemp("depth-staged") / "store"
+    store = open_store(str(root))
     made = {"drop": str(drop)}
     for module, conf in (
         (ingest, ingest.IngestConfig()),
@@ -37,7 +37,15 @@ def staged(drop, tmp_path):
         (match, match.MatchStageConfig()),
     ):
         made |= module.run(conf, made, store).outputs
-    return store, {name: made[name] for name in depth.INPUTS}
+    return root, {name: made[name] for name in depth.INPUTS}
+
+
+@pytest.fixture()
+def staged(staged_once, tmp_path):
+    """A copy of the staged store for the test's own depth artifacts."""
+    root, inputs = staged_once
+    shutil.copytree(root, tmp_path / "store")
+    return open_store(str(tmp_path / "store")), inputs
 
 
 def test_every_left_frame_gets_a_fused_and_a_stereo_map(drop, staged):
@@ -137,27 +145,25 @@ def test_configs_that_cannot_work_are_refused():
 
 
 @pytest.mark.slow
-def test_depth_and_eval_depth_commands(drop, tmp_path, monkeypatch):
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+def test_depth_and_eval_depth_commands(prefect_server, drop, tmp_path):
     store, out = tmp_path / "store", tmp_path / "eval"
-    with prefect_test_harness(server_startup_timeout=90):
-        made = CliRunner().invoke(app, ["depth", str(drop), "--store", str(store)])
-        assert made.exit_code == 0, made.output
-        scored = CliRunner().invoke(
-            app,
-            [
-                "eval-depth",
-                "--drop",
-                str(drop),
-                "--truth",
-                str(drop / "truth"),
-                "--store",
-                str(store),
-                "--json",
-                str(out / "depth.json"),
-            ],
-        )
-        assert scored.exit_code == 0, scored.output
+    made = CliRunner().invoke(app, ["depth", str(drop), "--store", str(store)])
+    assert made.exit_code == 0, made.output
+    scored = CliRunner().invoke(
+        app,
+        [
+            "eval-depth",
+            "--drop",
+            str(drop),
+            "--truth",
+            str(drop / "truth"),
+            "--store",
+            str(store),
+            "--json",
+            str(out / "depth.json"),
+        ],
+    )
+    assert scored.exit_code == 0, scored.output
     previews = sorted((tmp_path / "depth-previews").glob("*.png"))
     assert len(previews) == 2
     summary = json.loads((out / "depth.json").read_text())

@@ -11,7 +11,7 @@ import pytest
 
 from rovervision.detect import NMS_IOU, Detector, DetectorConfig, decode, letterbox, to_grey8
 from rovervision.shipped import DETECTOR, MODELS_ENV, models_dir, shipped_model
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 CLASSES = ("crater", "rock", "artifact")
 
@@ -22,10 +22,10 @@ def model():
 
 
 @pytest.fixture(scope="module")
-def frames(tmp_path_factory):
+def frames(synth_drop):
     """A synthetic stereo pair at the real frame size (1024 x 1024)."""
-    root = tmp_path_factory.mktemp("detect-frames")
-    generate(root, SynthOptions(sites=1, frames=1, seed=11))
+    # seed 4's frame, as tests/test_match.py's: rendered once a session for all of them
+    root = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     left, right = sorted((root / "nav" / "data" / "calibrated").rglob("*.png"))
     return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in (left, right)]
 

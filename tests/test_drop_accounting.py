@@ -120,8 +120,7 @@ def test_accounting_counts_each_file_once():
 
 
 @pytest.mark.slow
-def test_a_drop_with_nothing_usable_warns_and_exits_3(tmp_path, monkeypatch):
-    from prefect.testing.utilities import prefect_test_harness
+def test_a_drop_with_nothing_usable_warns_and_exits_3(prefect_server, tmp_path):
     from typer.testing import CliRunner
 
     from cli.main import app
@@ -130,11 +129,9 @@ def test_a_drop_with_nothing_usable_warns_and_exits_3(tmp_path, monkeypatch):
     drop.mkdir()
     (drop / "README.txt").write_text("notes")
     (drop / "lost.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
-    with prefect_test_harness(server_startup_timeout=90):
-        result = CliRunner().invoke(
-            app, ["nightly", str(drop), "--store", str(tmp_path / "store")], terminal_width=200
-        )
+    result = CliRunner().invoke(
+        app, ["nightly", str(drop), "--store", str(tmp_path / "store")], terminal_width=200
+    )
     assert result.exit_code == 3, result.output
     assert (
         "warning: nothing in" in result.output and "1 files quarantined, 1 ignored" in result.output

@@ -20,17 +20,15 @@ from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
 from schemas import DROP_FILES
 from storage import open_store, read_quarantine
 from storage.drops import open_drop
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import ingest
 
 PRODUCTS, PAIRS = 6, 3  # what the synthetic drop below holds
 
 
 @pytest.fixture(scope="module")
-def base_drop(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("faults-drop")
-    generate(root, SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
-    return root
+def base_drop(synth_drop) -> Path:
+    return synth_drop(SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
 
 
 @pytest.fixture

@@ -29,31 +29,31 @@ from rovervision.fuse import (
 )
 from rovervision.fuse.cloud import voxel_merge
 from rovervision.place import FramePose
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 MAX_RANGE_M = 6.0
 STRIDE = 2
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory):
+def site(synth_drop):
     """Points of three rendered 512x512 frames of one site (true ranges, a stereo-like band
-    growing with range squared) and each frame's left camera centre."""
-    res = generate(
-        tmp_path_factory.mktemp("fuse"), SynthOptions(sites=1, frames=3, seed=41, size=(512, 512))
-    )
-    left = read_model(next((res.truth / "rig").glob("left.*")), units="m")
+    growing with range squared) and each frame's left camera centre. The drop is the one
+    tests/test_reconstruct.py renders: supersampling changes the pictures, not the truth."""
+    root = synth_drop(SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True))
+    truth, drop = root / "truth", root / "nav"
+    left = read_model(next((truth / "rig").glob("left.*")), units="m")
     clouds, viewpoints = [], {}
-    for row in pq.read_table(res.truth / "poses.parquet").to_pylist():
+    for row in pq.read_table(truth / "poses.parquet").to_pylist():
         pose = FramePose(
             row["left_product"],
             np.reshape(row["site_from_rover"], (3, 3)),
             np.array([row["x"], row["y"], row["z"]]),
         )
         camera = pose.camera(left)
-        with np.load(res.truth / "frames" / f"{row['left_product']}.npz") as truth:
-            range_m = truth["range"]
-        (image_path,) = res.drop.glob(f"data/calibrated/*/{row['left_product']}.png")
+        with np.load(truth / "frames" / f"{row['left_product']}.npz") as frame:
+            range_m = frame["range"]
+        (image_path,) = drop.glob(f"data/calibrated/*/{row['left_product']}.png")
         image = cv2.imread(str(image_path), cv2.IMREAD_UNCHANGED)
         depth = RangeMap.from_layers(range_m, 0.001 * range_m**2, STEREO)
         clouds.append(

@@ -15,14 +15,13 @@ from rovervision.detect import Detection
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.enhance import clahe
 from rovervision.match import REASONS, MatchConfig, box_keypoints, geometric_inliers, match_objects
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
+def pair(synth_drop):
     """Left and right CLAHE frames, the rig, and truth boxes of objects seen by both cameras."""
-    root = tmp_path_factory.mktemp("match")
-    generate(root, SynthOptions(sites=1, frames=1, seed=4))
+    root = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     rig = StereoRig(
         read_model(root / "truth" / "rig" / "left.cahv", units="m"),
         read_model(root / "truth" / "rig" / "right.cahv", units="m"),
@@ -64,15 +63,17 @@ def test_keypoints_come_from_the_box_in_full_image_pixels(pair):
     assert (found.xy[:, 0] >= box.x0 - 8).all() and (found.xy[:, 0] <= box.x1 + 8).all()
     assert (found.xy[:, 1] >= box.y0 - 8).all() and (found.xy[:, 1] <= box.y1 + 8).all()
     whole, _ = sift.detectAndCompute(left, None)  # the same keypoints as SIFT on the frame
-    whole_xy = np.array([k.pt for k in whole])
+    whole_xy = np.array([k.pt for k in whole], np.float32)
     inner = found.xy[
         (found.xy[:, 0] > box.x0 + 4)
         & (found.xy[:, 0] < box.x1 - 4)
         & (found.xy[:, 1] > box.y0 + 4)
         & (found.xy[:, 1] < box.y1 - 4)
     ]
-    nearest = np.min(np.linalg.norm(inner[:, None] - whole_xy[None], axis=2), axis=1)
-    assert np.median(nearest) < 0.5
+    # each one's nearest frame keypoint by OpenCV: the largest box spans the frame, and numpy's
+    # 11,000 x 16,000 distances took 20 s here
+    nearest = cv2.BFMatcher(cv2.NORM_L2).match(inner.astype(np.float32), whole_xy)
+    assert len(nearest) == len(inner) and np.median([m.distance for m in nearest]) < 0.5
 
 
 def test_a_long_crop_is_shrunk_and_its_keypoints_mapped_back():

@@ -16,7 +16,7 @@ from rovervision.detect import Detection
 from rovervision.match import MatchConfig, box_keypoints, match_objects
 from schemas import DETECTIONS
 from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest, match, triangulate
 
 DISPARITY_PX = 40
@@ -105,14 +105,14 @@ def _truth_detections(store, pairs_ref, enhanced_ref, truth: list[dict]):
 
 
 @pytest.mark.slow
-def test_the_match_table_holds_each_pixel_pair_once_and_objects_count_them(tmp_path):
-    """Seed 4's frame, whose boxes give 11 of their 188 mutual-best pixel pairs twice."""
-    generate(tmp_path / "drop", SynthOptions(sites=1, frames=1, seed=4))
+def test_the_match_table_holds_each_pixel_pair_once_and_objects_count_them(synth_drop, tmp_path):
+    """Seed 4's frame, whose boxes give 11 of their 188 mutual-best pixel pairs twice (the
+    drop tests/test_match.py renders)."""
+    drop = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     store = open_store(str(tmp_path / "store"))
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(tmp_path / "drop")}, store).outputs
-    pairs = pairs["pairs"]
+    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
     enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
-    truth = pq.read_table(tmp_path / "drop" / "truth" / "objects.parquet").to_pylist()
+    truth = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     detections = _truth_detections(store, pairs, enhanced, truth)
     inputs = {"pairs": pairs, "enhanced": enhanced, "detections": detections}
     matches = match.run(match.MatchStageConfig(), inputs, store).outputs["matches"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from typer.testing import CliRunner
 from cli.main import app
 from schemas import ArtifactRef
 from storage import open_store, read_quarantine
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 
 def _ref(data: dict) -> ArtifactRef:
@@ -19,10 +20,8 @@ def _ref(data: dict) -> ArtifactRef:
 
 
 @pytest.fixture(scope="module")
-def small_drop(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("flow-drop")
-    generate(root, SynthOptions(sites=1, frames=2, seed=9, size=(128, 128)))
-    return root
+def small_drop(synth_drop) -> Path:
+    return synth_drop(SynthOptions(sites=1, frames=2, seed=9, size=(128, 128)))
 
 
 def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_drop, tmp_path):
@@ -31,6 +30,7 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
     from flows.nightly import nightly
 
     store = tmp_path / "store"
+    earlier = Artifact.get("nightly-outcomes")  # the session's server: other modules' runs
     first = nightly(drop=str(small_drop), store=str(store))
     assert first["counts"]["images_enhanced"] == 4 and first["enhanced"]["stage"] == "enhance"
     assert first["detections"]["stage"] == "detect"
@@ -57,6 +57,7 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
     assert sorted(p for p in store.rglob("*") if p.is_file()) == files
     artifact = Artifact.get("nightly-outcomes")
     assert artifact is not None and "products_new" in str(artifact.data)
+    assert earlier is None or artifact.id != earlier.id  # this test's runs published it
 
 
 def test_a_run_resumed_after_ingest_says_what_it_wrote(prefect_server, small_drop, tmp_path):
@@ -94,7 +95,18 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     assert missing.exit_code == 2 and "nowhere: no such folder" in missing.output
 
 
-def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
+def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path, monkeypatch):
+    import synth.generate
+
+    asked, generate = [], synth.generate.generate
+
+    def smaller(root, options):
+        """The demo's drop at 256 x 256: at its full size, rendering and running it take
+        about a minute here, and nothing below looks at the size."""
+        asked.append(options)
+        return generate(root, dataclasses.replace(options, size=(256, 256)))
+
+    monkeypatch.setattr(synth.generate, "generate", smaller)
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert result.exit_code == 0, result.output
     assert "pairs" in result.output and "detections:" in result.output
@@ -102,6 +114,8 @@ def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path):
     assert (tmp_path / "demo" / "drop" / "preview.png").is_file()
     again = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert again.exit_code == 0 and "drop already ingested" in again.output
+    # what the README says the demo renders, once
+    assert asked == [SynthOptions(sites=1, frames=3, seed=0, preview=True, supersample=True)]
 
 
 def test_a_drop_copied_again_commits_no_empty_artifacts(prefect_server, small_drop, tmp_path):

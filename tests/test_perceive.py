@@ -13,13 +13,13 @@ from rovervision.camera import StereoRig, read_model
 from rovervision.detect import Detector
 from rovervision.perceive import perceive_pair
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("perceive")
-    generate(root, SynthOptions(sites=1, frames=1, seed=12))
+def drop(synth_drop):
+    # seed 4's frame, as tests/test_match.py's: rendered once a session for all of them
+    root = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     left, right = sorted((root / "nav" / "data" / "calibrated").rglob("*.png"))
     calibration = root / "nav" / "calibration"
     return (

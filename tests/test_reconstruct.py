@@ -10,12 +10,11 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import cross_check, depth, detect, enhance, fuse, ingest, match, place, terrain
 from tasks import triangulate as triangulate_stage
 from tasks.fuse import read_site_clouds, site_frames
@@ -23,16 +22,14 @@ from tasks.place import read_poses
 from tasks.terrain import read_terrain
 from training.eval_site import evaluate_site
 
-SIZE = (512, 512)
+# supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
+# differently in every view, and SfM finds too few matches between frames
+SITE = SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True)
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("site-drop")
-    # supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
-    # differently in every view, and SfM finds too few matches between frames
-    generate(root, SynthOptions(sites=1, frames=3, seed=41, size=SIZE, supersample=True))
-    return root
+def drop(synth_drop):
+    return synth_drop(SITE)
 
 
 @pytest.fixture(scope="module")
@@ -191,37 +188,35 @@ def test_wrong_options_are_refused_before_anything_starts(drop, tmp_path):
 
 
 @pytest.mark.slow
-def test_reconstruct_and_eval_site_commands(drop, tmp_path, monkeypatch):
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
+def test_reconstruct_and_eval_site_commands(prefect_server, drop, tmp_path):
     store, out, scores = tmp_path / "store", tmp_path / "out", tmp_path / "site.json"
     truth = ["--poses", "truth", "--truth", str(drop / "truth")]
-    with prefect_test_harness(server_startup_timeout=90):
-        made = CliRunner().invoke(
-            app, ["reconstruct", str(drop), "--store", str(store), "--out", str(out), *truth]
-        )
-        assert made.exit_code == 0, made.output
-        missing = CliRunner().invoke(
-            app,
-            ["reconstruct", str(drop), "--store", str(store), "--out", str(out), "--site", "x"],
-        )
-        assert missing.exit_code == 2 and "no site 'x'" in missing.output, missing.output
-        scored = CliRunner().invoke(
-            app,
-            [
-                "eval-site",
-                "--drop",
-                str(drop),
-                "--truth",
-                str(drop / "truth"),
-                "--store",
-                str(store),
-                "--json",
-                str(scores),
-                "--poses",
-                "truth",
-            ],
-        )
-        assert scored.exit_code == 0, scored.output
+    made = CliRunner().invoke(
+        app, ["reconstruct", str(drop), "--store", str(store), "--out", str(out), *truth]
+    )
+    assert made.exit_code == 0, made.output
+    missing = CliRunner().invoke(
+        app,
+        ["reconstruct", str(drop), "--store", str(store), "--out", str(out), "--site", "x"],
+    )
+    assert missing.exit_code == 2 and "no site 'x'" in missing.output, missing.output
+    scored = CliRunner().invoke(
+        app,
+        [
+            "eval-site",
+            "--drop",
+            str(drop),
+            "--truth",
+            str(drop / "truth"),
+            "--store",
+            str(store),
+            "--json",
+            str(scores),
+            "--poses",
+            "truth",
+        ],
+    )
+    assert scored.exit_code == 0, scored.output
     [folder] = [p for p in out.iterdir() if p.is_dir()]
     names = {p.name for p in folder.iterdir()}
     site = folder.name

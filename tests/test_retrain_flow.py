@@ -16,27 +16,23 @@ pytest.importorskip("onnx")
 
 
 @pytest.mark.slow
-def test_retrain_builds_trains_and_promotes_once(tmp_path, monkeypatch):
-    from prefect.testing.utilities import prefect_test_harness
-
+def test_retrain_builds_trains_and_promotes_once(prefect_server, tmp_path):
     from flows.retrain import retrain_distances
 
     generate(tmp_path / "drop", SynthOptions(sites=3, frames=4, seed=57, size=(256, 256)))
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     run = {
         "drop": str(tmp_path / "drop"),
         "store": str(tmp_path / "store"),
         "out": str(tmp_path / "networks"),
         "variants": ("physics",),
     }
-    with prefect_test_harness(server_startup_timeout=90):
-        first = retrain_distances(**run)
-        second = retrain_distances(**{**run, "drop": None})  # from the store alone
-        other = "0" * 64
-        refused = CliRunner().invoke(
-            app,
-            ["train-ann", "--store", run["store"], "--out", str(tmp_path / "o"), "--rig", other],
-        )
+    first = retrain_distances(**run)
+    second = retrain_distances(**{**run, "drop": None})  # from the store alone
+    other = "0" * 64
+    refused = CliRunner().invoke(
+        app,
+        ["train-ann", "--store", run["store"], "--out", str(tmp_path / "o"), "--rig", other],
+    )
     built = first["training_set"]
     (rig_id,) = built["rigs"]
     assert built["pairs"] == built["new_pairs"] == built["labelled"] == 12

@@ -24,7 +24,6 @@ import pytest
 from botocore.config import Config
 from botocore.exceptions import BotoCoreError, ClientError
 from prefect import flow
-from prefect.testing.utilities import prefect_test_harness
 
 from schemas import SchemaSpec, register
 from storage import open_store
@@ -303,17 +302,6 @@ def _failing_stage(name: str, failure: Exception, times: int, tries: list[int]) 
     return Stage(name, _NoConfig, (), run, lambda conf, inputs, store: "0" * 32)
 
 
-@pytest.fixture(scope="module")
-def prefect(tmp_path_factory) -> Iterator[None]:
-    home = tmp_path_factory.mktemp("prefect-home")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_HOME", str(home))
-        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with prefect_test_harness(server_startup_timeout=90):
-            yield
-
-
 def _run_in_flow(stage: Stage, store_uri: str) -> StageResult:
     @flow(name=f"{stage.name}-flow")
     def one_stage() -> StageResult:
@@ -323,7 +311,7 @@ def _run_in_flow(stage: Stage, store_uri: str) -> StageResult:
 
 
 @pytest.mark.slow
-def test_a_stage_that_finds_the_disk_full_is_tried_once(prefect, tmp_path):
+def test_a_stage_that_finds_the_disk_full_is_tried_once(prefect_server, tmp_path):
     tries: list[int] = []
     stage = _failing_stage("full-disk", PERMANENT["ENOSPC"](), 3, tries)
     with pytest.raises(OSError) as caught:
@@ -332,7 +320,7 @@ def test_a_stage_that_finds_the_disk_full_is_tried_once(prefect, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_stage_whose_connection_was_reset_is_tried_again(prefect, tmp_path):
+def test_a_stage_whose_connection_was_reset_is_tried_again(prefect_server, tmp_path):
     tries: list[int] = []
     stage = _failing_stage("reset-connection", TRANSIENT["connection reset"](), 1, tries)
     assert _run_in_flow(stage, str(tmp_path / "store")).counts == {"done": 1}

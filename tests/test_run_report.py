@@ -191,12 +191,13 @@ def browser(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(prefect_api, tmp_path_factory):
     """A small drop with one broken product, run nightly and then reconstructed (truth
     poses) under a real Prefect server; both reports written and published."""
     from prefect.artifacts import Artifact
-    from prefect.testing.utilities import prefect_test_harness
 
+    from flows.nightly import nightly
+    from flows.reconstruct import reconstruct
     from synth.generate import SynthOptions, generate
 
     root = tmp_path_factory.mktemp("report-runs")
@@ -204,31 +205,21 @@ def runs(tmp_path_factory):
     last_right = max((root / "drop" / "nav" / "data" / "calibrated").glob("*/*_ncr_*.png"))
     last_right.write_bytes(b"")  # quarantined; its left image is left without a pair
     drop, store, truth = str(root / "drop"), str(root / "store"), str(root / "drop" / "truth")
-    home = tmp_path_factory.mktemp("prefect-home")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_HOME", str(home))
-        patch.setenv("PREFECT_LOCAL_STORAGE_PATH", str(home / "results"))
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with prefect_test_harness(server_startup_timeout=90):
-            from flows.nightly import nightly
-            from flows.reconstruct import reconstruct
-
-            # each flow writes its report at its end (the truth found beside nav/) and
-            # publishes it
-            nightly_result = nightly(drop=drop, store=store)
-            nightly_at = nightly_result["report"]
-            written = os.stat(nightly_at).st_mtime_ns
-            again = nightly(drop=drop, store=store)  # finds every stage done
-            assert again["reused"] and again["report"] == nightly_at
-            assert os.stat(nightly_at).st_mtime_ns == written  # the same report: not rewritten
-            assert write_nightly_report(store, again, drop=drop, truth=truth) == nightly_at
-            assert os.stat(nightly_at).st_mtime_ns == written
-            site_result = reconstruct(drop=drop, store=store, poses="truth", truth=truth)
-            site_at = site_result["report"]
-            linked = {
-                name: str(Artifact.get(f"{name}-report").data)
-                for name in ("nightly", "reconstruct")
-            }
+    with prefect_api.active():
+        # each flow writes its report at its end (the truth found beside nav/) and publishes it
+        nightly_result = nightly(drop=drop, store=store)
+        nightly_at = nightly_result["report"]
+        written = os.stat(nightly_at).st_mtime_ns
+        again = nightly(drop=drop, store=store)  # finds every stage done
+        assert again["reused"] and again["report"] == nightly_at
+        assert os.stat(nightly_at).st_mtime_ns == written  # the same report: not rewritten
+        assert write_nightly_report(store, again, drop=drop, truth=truth) == nightly_at
+        assert os.stat(nightly_at).st_mtime_ns == written
+        site_result = reconstruct(drop=drop, store=store, poses="truth", truth=truth)
+        site_at = site_result["report"]
+        linked = {
+            name: str(Artifact.get(f"{name}-report").data) for name in ("nightly", "reconstruct")
+        }
     return {
         "nightly": (nightly_result, nightly_at),
         "reconstruct": (site_result, site_at),

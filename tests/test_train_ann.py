@@ -86,9 +86,8 @@ def test_unknown_variants_and_non_networks_are_refused(tmp_path, data):
         DistanceNetwork(junk)
 
 
-def test_flow_registers_promotes_once_and_writes_cards(data, tmp_path, monkeypatch):
+def test_flow_registers_promotes_once_and_writes_cards(prefect_server, data, tmp_path):
     import pyarrow as pa
-    from prefect.testing.utilities import prefect_test_harness
 
     from flows.train_ann import train_networks
     from schemas import TRAINING_SET
@@ -110,11 +109,9 @@ def test_flow_registers_promotes_once_and_writes_cards(data, tmp_path, monkeypat
         partition_by=IMAGE_PARTITIONS,
     ) as out:
         out.write(pa.Table.from_pylist(rows, schema=TRAINING_SET.schema))
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     run = {"store": store.uri, "training_set": out.ref.key, "out": str(tmp_path)}
-    with prefect_test_harness(server_startup_timeout=90):
-        first = train_networks(**run, variants=("physics",))
-        second = train_networks(**run, variants=("physics",))
+    first = train_networks(**run, variants=("physics",))
+    second = train_networks(**run, variants=("physics",))
     trained = first["physics"]
     assert trained["promoted"] and not second["physics"]["promoted"]  # same bytes: no change
     current = ModelRegistry(_Handle.store).current(loaded.rig_id, "distance-physics")

@@ -11,10 +11,9 @@ import json
 import cv2
 import numpy as np
 import pytest
-from prefect.testing.utilities import prefect_test_harness
 
 from rovervision.detect import Detector, DetectorConfig
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from training.train_detector import DetectorTrainConfig
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
@@ -22,18 +21,17 @@ onnx = pytest.importorskip("onnx")
 
 
 @pytest.mark.slow
-def test_tiny_training_flow_offline(tmp_path, monkeypatch):
+def test_tiny_training_flow_offline(prefect_server, synth_drop, tmp_path):
     from dataclasses import asdict
 
     from flows.train_detector import train_detector
 
-    generate(
-        tmp_path / "drop",
+    drop = synth_drop(
         SynthOptions(
             sites=3, frames=1, seed=3, size=(128, 128), val_fraction=0.34, test_fraction=0.34
-        ),
+        )
     )
-    data = tmp_path / "drop" / "yolo" / "data.yaml"
+    data = drop / "yolo" / "data.yaml"
     conf = DetectorTrainConfig(
         imgsz=64,
         epochs=1,
@@ -45,14 +43,9 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
         degrees=5.0,
         scale=0.3,
     )
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
-    with prefect_test_harness(server_startup_timeout=90):
-        result = train_detector(
-            data=str(data),
-            out=str(tmp_path / "run"),
-            conf=asdict(conf),
-            eval_synth=str(tmp_path / "drop"),
-        )
+    result = train_detector(
+        data=str(data), out=str(tmp_path / "run"), conf=asdict(conf), eval_synth=str(drop)
+    )
     assert result["network_attempts"] == []
     assert "export success" in (tmp_path / "run" / "worker.log").read_text()  # one can follow it
     assert result["torch_threads"] == 2  # Ultralytics alone would have used one
@@ -60,11 +53,10 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     metadata = {p.key: p.value for p in model.metadata_props}
     assert ast.literal_eval(metadata["names"]) == {0: "crater", 1: "rock", 2: "artifact"}
     assert ast.literal_eval(metadata["imgsz"]) == [64, 64]
-    assert str(tmp_path) not in metadata["description"]  # names no folder of this machine
-    assert (
-        str(tmp_path).encode()
-        not in (tmp_path / "run" / "run" / "weights" / "best.pt").read_bytes()
-    )
+    folders = (str(tmp_path), str(drop))
+    assert not any(f in metadata["description"] for f in folders)  # names no folder here
+    weights = (tmp_path / "run" / "run" / "weights" / "best.pt").read_bytes()
+    assert not any(f.encode() in weights for f in folders)
     assert {"metrics/mAP50(B)", "metrics/mAP50-95(B)"} <= set(result["metrics"])
     assert (tmp_path / "run" / "val").is_dir()  # the final validation stays inside the run
     args = (tmp_path / "run" / "run" / "args.yaml").read_text()
@@ -72,7 +64,7 @@ def test_tiny_training_flow_offline(tmp_path, monkeypatch):
     assert "optimizer: AdamW" in args and "lr0: 0.001" in args  # "auto" would ignore lr0
     assert "warmup_epochs: 1.0" in args and "warmup_bias_lr: 0.001" in args
     assert "close_mosaic: 0" in args and "degrees: 5.0" in args and "scale: 0.3" in args
-    pngs = sorted((tmp_path / "drop" / "yolo" / "images").rglob("*.png"))[:2]
+    pngs = sorted((drop / "yolo" / "images").rglob("*.png"))[:2]
     frames = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in pngs]
     detector = Detector(result["onnx"], DetectorConfig(score_threshold=0.001))
     together = detector.detect(frames)  # a batch of two: the export's batch is dynamic

@@ -11,13 +11,13 @@ import pytest
 from rovervision.camera import StereoRig, read_model
 from rovervision.enhance import clahe
 from rovervision.training_set import label_pair, split_of, true_points
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory):
-    root = tmp_path_factory.mktemp("training-set")
-    generate(root, SynthOptions(sites=1, frames=1, seed=7))
+def pair(synth_drop):
+    # seed 4's frame, as tests/test_match.py's: rendered once a session for all of them
+    root = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     rig = StereoRig(
         read_model(root / "truth" / "rig" / "left.cahv", units="m"),
         read_model(root / "truth" / "rig" / "right.cahv", units="m"),

@@ -4,21 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
 from schemas import ArtifactRef
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest, training_set
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("training-set-drop")
-    generate(root, SynthOptions(sites=1, frames=3, seed=8))
-    return root
+def drop(synth_drop):
+    return synth_drop(SynthOptions(sites=1, frames=3, seed=8))
 
 
 def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
@@ -65,22 +62,20 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
 
 
 @pytest.mark.slow
-def test_flow_and_cli(drop, tmp_path, monkeypatch):
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
-    with prefect_test_harness(server_startup_timeout=90):
-        result = CliRunner().invoke(
-            app,
-            [
-                "build-training-set",
-                "--drop",
-                str(drop),
-                "--store",
-                str(tmp_path / "store"),
-                "--truth",
-                str(drop / "truth"),
-            ],
-            terminal_width=120,
-        )
+def test_flow_and_cli(prefect_server, drop, tmp_path):
+    result = CliRunner().invoke(
+        app,
+        [
+            "build-training-set",
+            "--drop",
+            str(drop),
+            "--store",
+            str(tmp_path / "store"),
+            "--truth",
+            str(drop / "truth"),
+        ],
+        terminal_width=120,
+    )
     assert result.exit_code == 0, result.output
     assert "keypoints" in result.output
     store = open_store(str(tmp_path / "store"))

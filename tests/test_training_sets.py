@@ -64,9 +64,9 @@ def invoke(*args: str):
 
 
 @pytest.mark.slow
-def test_cli_builds_from_the_whole_store_and_labels_only_new_pairs(drops, tmp_path, monkeypatch):
-    from prefect.testing.utilities import prefect_test_harness
-
+def test_cli_builds_from_the_whole_store_and_labels_only_new_pairs(
+    prefect_server, drops, tmp_path, monkeypatch
+):
     store_uri = str(tmp_path / "store")
     store = open_store(store_uri)
     held = pair_ids(store, nightly_ingest(store, drops["a"])) | pair_ids(
@@ -75,26 +75,24 @@ def test_cli_builds_from_the_whole_store_and_labels_only_new_pairs(drops, tmp_pa
     truths = [arg for name in ("a", "b", "c") for arg in ("--truth", str(drops[name] / "truth"))]
     labelled = count_calls(monkeypatch, "label_pair")
     decoded = count_calls(monkeypatch, "decode_image")
-    monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
-    with prefect_test_harness(server_startup_timeout=90):
-        first = invoke("--store", store_uri, *truths, "--json", str(tmp_path / "1.json"))
-        assert first.exit_code == 0, first.output
-        after_two = len(labelled)
-        third = invoke(
-            "--drop",
-            str(drops["c"]),
-            "--store",
-            store_uri,
-            *truths,
-            "--json",
-            str(tmp_path / "2.json"),
-        )
-        assert third.exit_code == 0, third.output
-        again = invoke("--store", store_uri, *truths, "--json", str(tmp_path / "3.json"))
-        assert again.exit_code == 0, again.output
-        # a rig the store lacks, told by the flow after the drop is ingested
-        lacking = invoke("--drop", str(drops["c"]), "--store", store_uri, "--rig", "0" * 64)
-        assert lacking.exit_code == 2 and "no pair of rig" in lacking.output, lacking.output
+    first = invoke("--store", store_uri, *truths, "--json", str(tmp_path / "1.json"))
+    assert first.exit_code == 0, first.output
+    after_two = len(labelled)
+    third = invoke(
+        "--drop",
+        str(drops["c"]),
+        "--store",
+        store_uri,
+        *truths,
+        "--json",
+        str(tmp_path / "2.json"),
+    )
+    assert third.exit_code == 0, third.output
+    again = invoke("--store", store_uri, *truths, "--json", str(tmp_path / "3.json"))
+    assert again.exit_code == 0, again.output
+    # a rig the store lacks, told by the flow after the drop is ingested
+    lacking = invoke("--drop", str(drops["c"]), "--store", store_uri, "--rig", "0" * 64)
+    assert lacking.exit_code == 2 and "no pair of rig" in lacking.output, lacking.output
     one, two, three = (json.loads((tmp_path / f"{k}.json").read_text()) for k in (1, 2, 3))
 
     assert len(held) == 4 and after_two == 4 and "keypoints" in first.output

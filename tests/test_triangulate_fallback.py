@@ -11,7 +11,7 @@ from rovervision.distance_net import DistanceNetwork
 from rovervision.shipped import shipped_model
 from schemas import DETECTIONS, MATCHES, PAIRS
 from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import detect, enhance, ingest, match, triangulate
 
 UNSERVED_RIG = "0" * 64  # a rig id no network is registered or shipped for
@@ -42,13 +42,13 @@ def _copied(store, ref, spec, copies: dict[str, dict]):
 
 
 @pytest.fixture(scope="module")
-def three_rigs(tmp_path_factory):
+def three_rigs(synth_drop, tmp_path_factory):
     """One synthetic pair on the shipped network's rig, a copy of it (keypoints and all)
     on a rig no network serves, and a copy with no matches on another such rig."""
-    root = tmp_path_factory.mktemp("triangulate-fallback")
-    generate(root / "drop", SynthOptions(sites=1, frames=1, seed=3))
-    store = open_store(str(root / "store"))
-    made = {"drop": str(root / "drop")}
+    # seed 4's frame, as tests/test_match.py's: rendered once a session for all of them
+    drop = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
+    store = open_store(str(tmp_path_factory.mktemp("triangulate-fallback") / "store"))
+    made = {"drop": str(drop)}
     for stage, conf in (
         (ingest, ingest.IngestConfig()),
         (enhance, enhance.EnhanceConfig()),
