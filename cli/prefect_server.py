@@ -268,19 +268,45 @@ def _refresh_prefect_settings() -> None:
 # marking the runs of killed commands Crashed, through the server's REST API
 
 
-def _post(url: str, body: dict, timeout: float):
-    import urllib.request  # here: cli.main imports this module, and --help should be quick
+RETRYABLE = (429, 502, 503)  # what Prefect's own client retries: 503 is a locked database
+RETRIES = 5  # waits of 0.5, 1, 2, 4 and 8 s, as Prefect's client backs off
+
+
+def post_json(url: str, body: dict, timeout: float):
+    """POST `body` to Prefect's REST API and return the answer's JSON. The server answers
+    503 while its SQLite database is locked by another writer (its own services, another
+    command's runs): that answer, 429 and 502 are asked again after a wait, as Prefect's
+    client does, honouring the server's Retry-After."""
+    import urllib.error  # here: cli.main imports this module, and --help should be quick
+    import urllib.request
 
     # the server is on 127.0.0.1: an http_proxy of the environment must not be asked for it
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
-    request = urllib.request.Request(
-        url,
-        data=json.dumps(body).encode(),
-        headers={"Content-Type": "application/json"},
-        method="POST",
-    )
-    with opener.open(request, timeout=timeout) as response:
-        return json.loads(response.read() or b"null")
+    data = json.dumps(body).encode()
+
+    def ask():
+        request = urllib.request.Request(
+            url, data=data, headers={"Content-Type": "application/json"}, method="POST"
+        )
+        with opener.open(request, timeout=timeout) as response:
+            return json.loads(response.read() or b"null")
+
+    for attempt in range(RETRIES):
+        try:
+            return ask()
+        except urllib.error.HTTPError as error:
+            if error.code not in RETRYABLE:
+                raise
+            time.sleep(_retry_after(error.headers.get("Retry-After"), 0.5 * 2**attempt))
+    return ask()
+
+
+def _retry_after(header: str | None, default: float) -> float:
+    """Seconds the server asked to wait (Retry-After in seconds), else `default`."""
+    try:
+        return min(max(float(header), 0.0), 60.0) if header else default
+    except ValueError:  # an HTTP date: rare from Prefect; the back-off will do
+        return default
 
 
 def _crashed(what: str) -> dict:
@@ -300,7 +326,7 @@ def sweep_killed_runs(
     marked: list[str] = []
     seen: set[str] = set()
     while True:
-        runs = _post(
+        runs = post_json(
             f"{api_url}/flow_runs/filter",
             {
                 "flow_runs": {
@@ -324,12 +350,12 @@ def sweep_killed_runs(
                 f"The rover-vision command that ran it (pid {pid} on {host}) "
                 "was killed before the run ended"
             )
-            _post(f"{api_url}/flow_runs/{run['id']}/set_state", _crashed(message), timeout)
+            post_json(f"{api_url}/flow_runs/{run['id']}/set_state", _crashed(message), timeout)
             marked.append(run["id"])
         if len(runs) < PAGE:
             break
     while marked:
-        tasks = _post(
+        tasks = post_json(
             f"{api_url}/task_runs/filter",
             {
                 "task_runs": {
@@ -342,7 +368,7 @@ def sweep_killed_runs(
         )
         for task_run in tasks:
             message = "The command of its flow run was killed before the run ended"
-            _post(f"{api_url}/task_runs/{task_run['id']}/set_state", _crashed(message), timeout)
+            post_json(f"{api_url}/task_runs/{task_run['id']}/set_state", _crashed(message), timeout)
         if len(tasks) < PAGE:
             break
     return marked

@@ -15,16 +15,18 @@ temporary home, which the tests of this module share so that its database migrat
 from __future__ import annotations
 
 import contextlib
+import http.server
 import json
 import os
 import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
-import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from typing import ClassVar
 
 import psutil
 import pytest
@@ -158,13 +160,47 @@ def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crash
 
 
 def _post(url: str, body: dict):
-    """POST to Prefect's REST API (on 127.0.0.1: no proxy of the environment)."""
-    request = urllib.request.Request(
-        url, json.dumps(body).encode(), {"Content-Type": "application/json"}, method="POST"
-    )
-    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
-    with opener.open(request, timeout=60) as response:
-        return json.loads(response.read())
+    return prefect_server.post_json(url, body, timeout=60)
+
+
+class _BusyThenAnswering(http.server.BaseHTTPRequestHandler):
+    """Answers 503, as Prefect's server does while its database is locked, `busy` times."""
+
+    busy = 0
+    asked: ClassVar[list[bytes]] = []
+
+    def do_POST(self):
+        type(self).asked.append(self.rfile.read(int(self.headers["Content-Length"])))
+        busy = len(type(self).asked) <= type(self).busy
+        self.send_response(503 if busy else 200)
+        if busy:
+            self.send_header("Retry-After", "0")
+        self.send_header("Content-Type", "application/json")
+        self.end_headers()
+        self.wfile.write(b'{"exception_message": "Service Unavailable"}' if busy else b"[1]")
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.mark.parametrize("busy", [0, 3, prefect_server.RETRIES + 1])
+def test_a_busy_server_is_asked_again_as_prefects_client_does(busy: int):
+    """Prefect's server answers 503 while its SQLite database is locked; its client asks
+    again, and so must the sweep's requests: up to RETRIES times, then the error stands."""
+    handler = type("Handler", (_BusyThenAnswering,), {"busy": busy, "asked": []})
+    with http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler) as httpd:
+        threading.Thread(target=httpd.serve_forever, daemon=True).start()
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/api/flow_runs/filter"
+        try:
+            if busy > prefect_server.RETRIES:
+                with pytest.raises(OSError, match="503"):
+                    prefect_server.post_json(url, {"limit": 1}, timeout=10)
+                assert len(handler.asked) == prefect_server.RETRIES + 1
+            else:
+                assert prefect_server.post_json(url, {"limit": 1}, timeout=10) == [1]
+                assert handler.asked == [b'{"limit": 1}'] * (busy + 1)
+        finally:
+            httpd.shutdown()
 
 
 def _run_state(api: str, kind: str, run_id: str) -> dict:
