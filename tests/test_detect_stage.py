@@ -11,16 +11,15 @@ import pytest
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import detect, enhance, ingest
 from tasks.stage_inputs import decode_image
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("detect-drop")
-    generate(root, SynthOptions(sites=1, frames=3, seed=5, size=(256, 256)))
-    return root
+def drop(synth_drop):
+    # the drop tests/test_run_report.py renders: once a session for both
+    return synth_drop(SynthOptions(sites=1, frames=3, seed=9, size=(256, 256)))
 
 
 @pytest.fixture()

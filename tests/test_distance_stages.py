@@ -13,7 +13,7 @@ from rovervision.match import REASONS
 from rovervision.shipped import shipped_model
 from schemas import DETECTIONS, PAIRS
 from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest, match, triangulate
 
 
@@ -30,14 +30,13 @@ def _objects(conf, store, pairs, detections, matches):
 
 
 @pytest.fixture(scope="module")
-def staged(tmp_path_factory):
-    root = tmp_path_factory.mktemp("distance-stages")
-    generate(root / "drop", SynthOptions(sites=1, frames=2, seed=4))
-    store = open_store(str(root / "store"))
-    ingested = ingest.run(ingest.IngestConfig(), {"drop": str(root / "drop")}, store).outputs
+def staged(synth_drop, tmp_path_factory):
+    drop = synth_drop(SynthOptions(sites=1, frames=2, seed=4))
+    store = open_store(str(tmp_path_factory.mktemp("distance-stages") / "store"))
+    ingested = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
     inputs = {"pairs": ingested["pairs"]}
     enhanced = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
-    truth = pq.read_table(root / "drop" / "truth" / "objects.parquet").to_pylist()
+    truth = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     pairs = store.read_table(ingested["pairs"]).to_pylist()
     rows, truth_of = [], {}
     for pair in pairs:

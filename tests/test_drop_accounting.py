@@ -11,15 +11,14 @@ from rovervision.archive import accounting
 from schemas import DROP_FILES
 from storage import open_store
 from storage.drops import open_drop
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import ingest
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bundle")
-    generate(root, SynthOptions(sites=1, frames=2, seed=31, size=(128, 128)))
-    return root
+def bundle(synth_drop):
+    # the drop tests/test_nightly_flow.py renders: once a session for both
+    return synth_drop(SynthOptions(sites=1, frames=2, seed=9, size=(128, 128)))
 
 
 def _ingest(uri, store):

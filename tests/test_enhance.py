@@ -9,7 +9,7 @@ import pytest
 from rovervision.enhance import clahe
 from schemas import MANIFEST, get_spec
 from storage import layout, open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest
 from tasks.stage_inputs import IMAGE_COLUMNS, decode_image, pairs_of
 
@@ -34,11 +34,11 @@ def test_clahe_refuses_what_it_cannot_equalize():
 
 
 @pytest.fixture(scope="module")
-def ingested(tmp_path_factory):
-    root = tmp_path_factory.mktemp("enhance")
-    generate(root / "drop", SynthOptions(sites=1, frames=3, seed=6, size=(128, 128)))
-    store = open_store(str(root / "store"))
-    result = ingest.run(ingest.IngestConfig(), {"drop": str(root / "drop")}, store)
+def ingested(synth_drop, tmp_path_factory):
+    # the drop tests/test_drop_faults.py renders: once a session for both
+    drop = synth_drop(SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
+    store = open_store(str(tmp_path_factory.mktemp("enhance") / "store"))
+    result = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store)
     return store, result.outputs
 
 

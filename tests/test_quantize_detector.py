@@ -16,15 +16,14 @@ from rovervision.detect import Detector
 from rovervision.enhance import clahe
 from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from training.quantize_detector import calibration_files, head_float_nodes, quantize_detector
 
 
 @pytest.fixture(scope="module")
-def drop(tmp_path_factory):
-    root = tmp_path_factory.mktemp("quantize-drop")
-    generate(root, SynthOptions(sites=1, frames=2, seed=21))
-    return root
+def drop(synth_drop):
+    # the frames tests/test_distance_stages.py renders: once a session for both
+    return synth_drop(SynthOptions(sites=1, frames=2, seed=4))
 
 
 @pytest.fixture(scope="module")

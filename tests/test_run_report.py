@@ -191,20 +191,20 @@ def browser(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def runs(prefect_api, tmp_path_factory):
+def runs(prefect_api, synth_drop, tmp_path_factory):
     """A small drop with one broken product, run nightly and then reconstructed (truth
     poses) under a real Prefect server; both reports written and published."""
     from prefect.artifacts import Artifact
 
     from flows.nightly import nightly
     from flows.reconstruct import reconstruct
-    from synth.generate import SynthOptions, generate
+    from synth.generate import SynthOptions
 
-    root = tmp_path_factory.mktemp("report-runs")
-    generate(root / "drop", SynthOptions(sites=1, frames=3, seed=9, size=(256, 256)))
-    last_right = max((root / "drop" / "nav" / "data" / "calibrated").glob("*/*_ncr_*.png"))
+    root = synth_drop(SynthOptions(sites=1, frames=3, seed=9, size=(256, 256)))
+    last_right = max((root / "nav" / "data" / "calibrated").glob("*/*_ncr_*.png"))
     last_right.write_bytes(b"")  # quarantined; its left image is left without a pair
-    drop, store, truth = str(root / "drop"), str(root / "store"), str(root / "drop" / "truth")
+    store = str(tmp_path_factory.mktemp("report-runs") / "store")
+    drop, truth = str(root), str(root / "truth")
     with prefect_api.active():
         # each flow writes its report at its end (the truth found beside nav/) and publishes it
         nightly_result = nightly(drop=drop, store=store)

@@ -10,14 +10,14 @@ from test_ingest import declare_file, left_labels
 from test_training_sets import LABEL, nightly_ingest, pair_ids
 
 from storage import open_store, read_quarantine
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest
 from tasks.training_set import build_sets
 
 
-def test_a_scene_whose_new_image_is_lost_keeps_its_earlier_pair(tmp_path):
-    drop = tmp_path / "drop"
-    generate(drop, SynthOptions(sites=1, frames=2, seed=25, size=(256, 256)))
+def test_a_scene_whose_new_image_is_lost_keeps_its_earlier_pair(synth_drop, tmp_path):
+    # drop "a" of tests/test_training_sets.py: once a session for both
+    drop = synth_drop(SynthOptions(sites=1, frames=2, seed=21, size=(256, 256)))
     store = open_store(str(tmp_path / "store"))
     nightly_ingest(store, drop)
     before = build_sets(store, LABEL)

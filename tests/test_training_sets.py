@@ -15,7 +15,7 @@ import tasks.training_set as training_sets
 from cli.main import app
 from rovervision.training_set import LabelConfig, split_of
 from storage import open_store
-from synth.generate import SynthOptions, generate
+from synth.generate import SynthOptions
 from tasks import enhance, ingest
 from tasks.training_set import Filters, NoPairs, build_sets, sets_by_rig
 
@@ -23,16 +23,13 @@ LABEL = LabelConfig()
 
 
 @pytest.fixture(scope="module")
-def drops(tmp_path_factory):
+def drops(synth_drop):
     """Three drops of one rig (acquired on three days) and one of another rig."""
-    root = tmp_path_factory.mktemp("training-sets")
-    made = {}
-    for name, seed, rig in (("a", 21, "isro"), ("b", 22, "isro"), ("c", 23, "isro")) + (
-        ("other", 24, "cahvor"),
-    ):
-        generate(root / name, SynthOptions(sites=1, frames=2, seed=seed, size=(256, 256), rig=rig))
-        made[name] = root / name
-    return made
+    return {
+        name: synth_drop(SynthOptions(sites=1, frames=2, seed=seed, size=(256, 256), rig=rig))
+        for name, seed, rig in (("a", 21, "isro"), ("b", 22, "isro"), ("c", 23, "isro"))
+        + (("other", 24, "cahvor"),)
+    }
 
 
 def nightly_ingest(store, drop):
