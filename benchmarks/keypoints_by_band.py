@@ -32,6 +32,7 @@ import numpy as np
 
 from rovervision.distance_metrics import RANGE_BANDS_M, in_band
 from rovervision.enhance import clahe
+from rovervision.training_set import off_edges
 from storage import open_store
 from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, training_set
@@ -55,14 +56,13 @@ def training_keypoints(root: Path, store_dir: Path) -> tuple[list[str], np.ndarr
     ):
         made.update(stage.run(conf, made, store).outputs)
     ref = made["training_set"]
-    columns = ["pair_id", "rig_id", "truth_x_m", "truth_y_m", "truth_z_m", "truth_spread_m"]
+    columns = ["pair_id", "rig_id", "truth_x_m", "truth_y_m", "truth_z_m", "truth_jump_m"]
     rows = store.read_table(ref, columns=columns).to_pylist()
     origin = set_rig(store, ref, rows[0]["rig_id"]).left.center
     truth = np.array([[r[f"truth_{c}_m"] for c in "xyz"] for r in rows], float)
-    spread = np.array([r["truth_spread_m"] for r in rows], float)
+    jump = np.array([r["truth_jump_m"] for r in rows], float)
+    truth = off_edges(truth, jump, origin)  # as eval-distances leaves them out
     true_range = np.linalg.norm(truth - origin, axis=1)
-    with np.errstate(invalid="ignore"):
-        true_range[~(spread < 0.01 * true_range)] = np.nan  # as eval-distances leaves them out
     return [r["pair_id"] for r in rows], true_range
 
 

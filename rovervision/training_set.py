@@ -3,9 +3,9 @@
 SIFT over both whole images (so the field of view and the 0.5-20 m range are covered, not
 only the objects), mutual-best matched, checked by the camera models, and labelled with
 their CAHV least-squares (X, Y, Z). Where a synthetic drop's truth is at hand, each
-keypoint also gets its true point: the truth range along the left pixel's ray, taken at the
-nearest pixel, with the spread of the range over the 3x3 pixels around it, so evaluation
-can leave out keypoints that sit on a depth edge.
+keypoint also gets its true point: the truth range interpolated at the keypoint and laid along
+the left pixel's ray, with the jump in that range through the pixel cell it lies in, so that
+evaluation can leave out keypoints on a depth edge, where no interpolation is right.
 """
 
 from __future__ import annotations
@@ -104,13 +104,21 @@ def split_of(scene: str) -> str:
     return SPLITS[-1][0]
 
 
+EDGE_JUMP = 0.01  # a keypoint whose true range jumps by this share of itself is on an edge
+
+
 def true_points(
     px_left: np.ndarray, truth_range: np.ndarray, rig: StereoRig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The true 3D point of each left keypoint and the range spread (max - min) of the four
-    pixels around it. The range is interpolated between those pixel centres and laid along
-    the keypoint's own ray; a large spread means a depth edge, where no interpolation is
-    right. NaN where a neighbour sees the sky."""
+    """The true 3D point of each left keypoint, and the jump in true range through its cell.
+
+    The range is interpolated between the 4 pixel centres around the keypoint (its cell) and
+    laid along its own ray. The jump (`_jump`) is how far the range step across the cell
+    differs from the steps beside it: a rock's outline through the cell shows as the step's
+    size; ground seen far off at a grazing angle, whose range grows fast from row to row but
+    evenly, as nearly nothing. (The spread of the 4 ranges would call flat ground beyond
+    about 7 m an edge, and leave the far band its rocks.) Point NaN where one of the 4 sees
+    the sky; jump NaN where one of the 4x4 around it does."""
     height, width = truth_range.shape
     x = np.clip(px_left[:, 0], 0, width - 1)
     y = np.clip(px_left[:, 1], 0, height - 1)
@@ -118,14 +126,51 @@ def true_points(
     y0 = np.minimum(np.floor(y).astype(int), height - 2)
     fx, fy = x - x0, y - y0
     r = truth_range.astype(np.float64)
+    r[~(r > 0)] = np.nan  # sky: zero or not finite
     corners = np.stack([r[y0, x0], r[y0, x0 + 1], r[y0 + 1, x0], r[y0 + 1, x0 + 1]], axis=1)
     weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
-    with np.errstate(invalid="ignore"):
-        ranges = np.sum(corners * weights, axis=1)
-        spread = corners.max(axis=1) - corners.min(axis=1)
+    ranges = np.sum(corners * weights, axis=1)
     origins, directions = rig.left.unproject(px_left)
     points = origins + ranges[:, None] * directions
-    sky = ~np.all(np.isfinite(corners) & (corners > 0), axis=1)
-    points[sky] = np.nan
-    spread[sky] = np.nan
-    return points, spread
+    return points, _jump(r, y0, x0)
+
+
+def _jump(r: np.ndarray, y0: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """How far the range step across the keypoint's cell (rows y0, y0+1 and columns x0,
+    x0+1) differs from the steps beside it, on both sides (one where the image ends): a
+    step through the cell differs from both, a step beside it from one only, and even
+    ground, however steep its range, from neither. The largest over the cell's two rows
+    and two columns; NaN where a pixel of the 4x4 around it is NaN."""
+    height, width = r.shape
+    step = np.arange(-1, 3)
+    rows = np.clip(y0[:, None] + step, 0, height - 1)  # (N, 4)
+    cols = np.clip(x0[:, None] + step, 0, width - 1)
+    block = r[rows[:, :, None], cols[:, None, :]]  # (N, 4, 4): [keypoint, row, column]
+
+    def unlike_both_sides(steps: np.ndarray, before: np.ndarray, after: np.ndarray):
+        """steps: (N, 3, 2), the steps before, across and after the cell, for its 2 lines."""
+        ahead = np.abs(steps[:, 1] - steps[:, 0])
+        behind = np.abs(steps[:, 1] - steps[:, 2])
+        ahead = np.where(before[:, None], ahead, np.inf)  # no step before it: the image ends
+        behind = np.where(after[:, None], behind, np.inf)
+        both = np.minimum(ahead, behind)
+        return np.where(np.isinf(both), np.abs(steps[:, 1]), both).max(axis=1)
+
+    down = np.diff(block[:, :, 1:3], axis=1)  # (N, 3, 2): steps down the cell's 2 columns
+    across = np.diff(block[:, 1:3, :], axis=2).transpose(0, 2, 1)  # along its 2 rows
+    jump = np.maximum(
+        unlike_both_sides(down, y0 >= 1, y0 + 2 <= height - 1),
+        unlike_both_sides(across, x0 >= 1, x0 + 2 <= width - 1),
+    )
+    jump[np.isnan(block).any(axis=(1, 2))] = np.nan
+    return jump
+
+
+def off_edges(truth_xyz: np.ndarray, jump: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """`truth_xyz` with NaN rows for the keypoints on a depth edge (or with no known jump):
+    the true points evaluation may score against."""
+    kept = truth_xyz.copy()
+    true_range = np.linalg.norm(truth_xyz - origin, axis=1)
+    with np.errstate(invalid="ignore"):
+        kept[~(jump < EDGE_JUMP * true_range)] = np.nan
+    return kept

@@ -87,7 +87,7 @@ OBJECTS = register(
 TRAINING_SET = register(
     SchemaSpec(
         "training_set",
-        1,
+        2,  # 2: the jump in true range through a keypoint's cell, not the spread of its 4 pixels
         pa.schema(
             [
                 ("pair_id", pa.string()),
@@ -105,7 +105,7 @@ TRAINING_SET = register(
                 ("truth_x_m", pa.float64()),  # synthetic drops only: for evaluation, never training
                 ("truth_y_m", pa.float64()),
                 ("truth_z_m", pa.float64()),
-                ("truth_spread_m", pa.float64()),  # range spread of the 4 pixels around it
+                ("truth_jump_m", pa.float64()),  # range step through its cell, off its sides
                 *_PARTITIONS,
             ]
         ),

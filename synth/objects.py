@@ -216,11 +216,21 @@ def lander_parts(
     return parts
 
 
-def sample_rock_sizes(rng: np.random.Generator, count: int) -> np.ndarray:
-    """Rock sizes from 5 cm to 1.5 m, cumulative N(>D) ~ D^-2.5."""
-    d_min, d_max, slope = 0.05, 1.5, 2.5
+ROCK_MIN_M, ROCK_MAX_M, ROCK_SLOPE = 0.05, 1.5, 2.5
+
+
+def sample_rock_sizes(
+    rng: np.random.Generator, count: int, d_min: float = ROCK_MIN_M
+) -> np.ndarray:
+    """Rock sizes from `d_min` to 1.5 m, cumulative N(>D) ~ D^-2.5."""
     u = rng.uniform(size=count)
-    return d_min * (1 - u * (1 - (d_min / d_max) ** slope)) ** (-1 / slope)
+    return d_min * (1 - u * (1 - (d_min / ROCK_MAX_M) ** ROCK_SLOPE)) ** (-1 / ROCK_SLOPE)
+
+
+def share_at_least(size: float) -> float:
+    """The share of the rocks `sample_rock_sizes` draws that are `size` or larger."""
+    tail = size**-ROCK_SLOPE - ROCK_MAX_M**-ROCK_SLOPE
+    return float(tail / (ROCK_MIN_M**-ROCK_SLOPE - ROCK_MAX_M**-ROCK_SLOPE))
 
 
 def place_objects(
@@ -233,8 +243,15 @@ def place_objects(
     lander: bool = False,
     lander_bearing: float = 0.0,
     first_id: int = 1,
+    far_half_size: float = 25.0,
+    far_min_size: float = 0.1,
 ) -> ObjectMeshes:
-    """Rocks over the site (ejecta blocks around fresh craters) and optionally a lander."""
+    """Rocks over the site (ejecta blocks around fresh craters), optionally a lander, and
+    rocks of `far_min_size` and more out to `far_half_size`, as dense as the site's rocks of
+    those sizes: the far field that the distance network's 10-20 m keypoints lie on is
+    strewn with rocks as the near one is (smaller ones would be a few pixels across there,
+    where the ground's own grain stands for them). The far rocks draw from a generator of
+    their own, so the site's other objects and everything drawn after them stay as they are."""
     sizes = list(sample_rock_sizes(rng, int(rng.poisson(rock_count))))
     centers = [rng.uniform(-half_size, half_size, 2) for _ in sizes]
     for crater in terrain.craters:
@@ -261,25 +278,32 @@ def place_objects(
         material.append(np.full(len(f), mat, np.uint8))
         albedo.append(np.full(len(f), alb, np.float32))
 
-    centers = np.array(centers).reshape(-1, 2)
-    grounds = terrain.height_at(centers[:, 0], centers[:, 1])
-    for size, (x, y), ground in zip(sizes, centers, grounds):
-        if abs(x) > half_size or abs(y) > half_size:
-            continue
-        if (
-            size > 0.15
-            and np.min(np.hypot(keep_clear[:, 0] - x, keep_clear[:, 1] - y)) < size + 0.6
-        ):
-            continue  # the rover drives around big rocks
-        local, f = rock_mesh(rng, size)
-        rotation = _rotation_z(rng.uniform(0, 2 * np.pi)) @ _rotation_x(rng.normal(0, 0.15))
-        half_height = np.ptp(local[:, 2]) / 2
-        burial = rng.uniform(0.2, 0.6)
-        center = np.array([x, y, ground + half_height * (1 - 2 * burial)])
-        v = local @ rotation.T + center
-        add(v, f, next_id, STONE, float(rng.uniform(0.13, 0.24)))
-        objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
-        next_id += 1
+    def add_rocks(
+        rng: np.random.Generator, sizes, centers: np.ndarray, half: float, inner: float = 0.0
+    ) -> None:
+        """Rocks of `sizes` at `centers` inside |x|, |y| <= half (and outside the square of
+        half-size `inner`), partly buried, clear of the rover's path."""
+        nonlocal next_id
+        grounds = terrain.height_at(centers[:, 0], centers[:, 1])
+        for size, (x, y), ground in zip(sizes, centers, grounds):
+            if abs(x) > half or abs(y) > half or (abs(x) <= inner and abs(y) <= inner):
+                continue
+            if (
+                size > 0.15
+                and np.min(np.hypot(keep_clear[:, 0] - x, keep_clear[:, 1] - y)) < size + 0.6
+            ):
+                continue  # the rover drives around big rocks
+            local, f = rock_mesh(rng, size)
+            rotation = _rotation_z(rng.uniform(0, 2 * np.pi)) @ _rotation_x(rng.normal(0, 0.15))
+            half_height = np.ptp(local[:, 2]) / 2
+            burial = rng.uniform(0.2, 0.6)
+            center = np.array([x, y, ground + half_height * (1 - 2 * burial)])
+            v = local @ rotation.T + center
+            add(v, f, next_id, STONE, float(rng.uniform(0.13, 0.24)))
+            objects.append(SiteObject(next_id, ROCK, tuple(v.mean(axis=0)), float(size)))
+            next_id += 1
+
+    add_rocks(rng, sizes, np.array(centers).reshape(-1, 2), half_size)
     stones = int(rng.poisson(GRAVEL_PER_M2 * (2 * GRAVEL_HALF_M) ** 2))
     spots = path[0] + rng.uniform(-GRAVEL_HALF_M, GRAVEL_HALF_M, (stones, 2))
     for (x, y), ground in zip(spots, terrain.height_at(spots[:, 0], spots[:, 1])):
@@ -305,6 +329,13 @@ def place_objects(
         objects.append(
             SiteObject(next_id, ARTIFACT, tuple(centre), float(np.ptp(all_v[:, :2], axis=0).max()))
         )
+    if far_half_size > half_size:
+        (far,) = rng.spawn(1)  # draws nothing from `rng`
+        density = rock_count * share_at_least(far_min_size) / (2 * half_size) ** 2
+        count = int(far.poisson(density * (2 * far_half_size) ** 2))
+        sizes = sample_rock_sizes(far, count, d_min=far_min_size)
+        centers = far.uniform(-far_half_size, far_half_size, (count, 2))
+        add_rocks(far, sizes, centers, far_half_size, inner=half_size)
     v = np.concatenate(vertices) if vertices else np.zeros((0, 3))
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.uint32)
     return ObjectMeshes(

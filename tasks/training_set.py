@@ -41,7 +41,7 @@ STAGE = "training_set"
 # 2: assembled from per-pair label artifacts, split by scene; its params name the rig
 STAGE_VERSION = 2
 LABELS = "training_labels"
-LABELS_VERSION = 1
+LABELS_VERSION = 2  # 2: truth_jump_m, not truth_spread_m
 _PAIR_COLUMNS = [
     "pair_id",
     "left_product_id",
@@ -315,9 +315,9 @@ def _rows(images: list[dict], rig: StereoRig, pair: PairPlan, conf: LabelConfig)
     ranges = np.linalg.norm(labelled.xyz - rig.left.center, axis=1)
     truth_range = _truth_range(pair.truth, images[0]["product_id"])
     if truth_range is not None:
-        true_xyz, spread = true_points(labelled.px_left, truth_range, rig)
+        true_xyz, jump = true_points(labelled.px_left, truth_range, rig)
     else:
-        true_xyz, spread = np.full((n, 3), np.nan), np.full(n, np.nan)
+        true_xyz, jump = np.full((n, 3), np.nan), np.full(n, np.nan)
     where = {name: images[0][name] for name in IMAGE_PARTITIONS}
     columns = {
         "x_left": labelled.px_left[:, 0],
@@ -332,12 +332,12 @@ def _rows(images: list[dict], rig: StereoRig, pair: PairPlan, conf: LabelConfig)
         "truth_x_m": true_xyz[:, 0],
         "truth_y_m": true_xyz[:, 1],
         "truth_z_m": true_xyz[:, 2],
-        "truth_spread_m": spread,
+        "truth_jump_m": jump,
     }
     rows = []
     for k in range(n):
         row = {name: float(values[k]) for name, values in columns.items()}
-        for name in ("truth_x_m", "truth_y_m", "truth_z_m", "truth_spread_m"):
+        for name in ("truth_x_m", "truth_y_m", "truth_z_m", "truth_jump_m"):
             if np.isnan(row[name]):
                 row[name] = None
         rows.append(

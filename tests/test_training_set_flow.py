@@ -7,6 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from rovervision.training_set import EDGE_JUMP
 from schemas import ArtifactRef
 from storage import open_store
 from synth.generate import SynthOptions
@@ -43,10 +44,8 @@ def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
         ]
     )
     ranges = np.array([r["range_m"] for r in rows])
-    spread = np.array(
-        [r["truth_spread_m"] if r["truth_spread_m"] is not None else np.nan for r in rows]
-    )
-    smooth = spread < 0.01 * ranges
+    jump = np.array([r["truth_jump_m"] if r["truth_jump_m"] is not None else np.nan for r in rows])
+    smooth = jump < EDGE_JUMP * ranges
     error = np.linalg.norm(cahv - true, axis=1)[smooth] / ranges[smooth]
     assert np.median(error) < 0.01
     again = label(str(drop / "truth"))

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rovervision.camera import StereoRig
+from rovervision.training_set import off_edges
 
 
 @dataclass(frozen=True)
@@ -23,8 +24,7 @@ class TrainingData:
     """A training-set artifact as arrays: splits, the rig, and (synthetic) true points."""
 
     splits: dict[str, Split]
-    truth: dict[str, np.ndarray]  # split -> (N, 3) true points (NaN where unknown)
-    spread: dict[str, np.ndarray]  # split -> (N,) truth range spread (NaN where unknown)
+    truth: dict[str, np.ndarray]  # split -> (N, 3) true points (NaN unknown or on an edge)
     rig: StereoRig
     rig_id: str
 
@@ -52,16 +52,16 @@ def load_training_data(store, ref, rig_id: str | None = None) -> TrainingData:
             [[np.nan if r[n] is None else r[n] for n in names] for r in rows], float
         ).reshape(-1, len(names))
 
-    splits, truth, spread = {}, {}, {}
+    splits, truth = {}, {}
     for name in ("train", "val", "test"):
         rows = [r for r in table if r["split"] == name]
         splits[name] = Split(
             column(rows, ["x_left", "y_left", "x_right", "y_right"]),
             column(rows, ["x_m", "y_m", "z_m"]),
         )
-        truth[name] = column(rows, ["truth_x_m", "truth_y_m", "truth_z_m"])
-        spread[name] = column(rows, ["truth_spread_m"])[:, 0]
-    return TrainingData(splits, truth, spread, rig, rig_id)
+        true_xyz = column(rows, ["truth_x_m", "truth_y_m", "truth_z_m"])
+        truth[name] = off_edges(true_xyz, column(rows, ["truth_jump_m"])[:, 0], rig.left.center)
+    return TrainingData(splits, truth, rig, rig_id)
 
 
 def score_network(network, data: TrainingData, split: str = "test") -> dict:
@@ -72,10 +72,7 @@ def score_network(network, data: TrainingData, split: str = "test") -> dict:
     part = data.splits[split]
     origin = data.rig.left.center
     predicted = network.predict(part.pixels[:, :2], part.pixels[:, 2:])
-    truth = data.truth[split].copy()
-    true_range = np.linalg.norm(truth - origin, axis=1)
-    with np.errstate(invalid="ignore"):
-        truth[~(data.spread[split] < 0.01 * true_range)] = np.nan
+    truth = data.truth[split]
     return {
         "vs_cahv": summary_cm(distance_errors(predicted, part.xyz, origin)),
         "vs_truth": summary_cm(distance_errors(predicted, truth, origin)),

@@ -28,14 +28,13 @@ from storage import ArtifactStore
 from training.ann_data import Split, TrainingData, load_training_data
 
 
-def _joined(data: TrainingData, splits: tuple[str, ...]) -> tuple[Split, np.ndarray, np.ndarray]:
+def _joined(data: TrainingData, splits: tuple[str, ...]) -> tuple[Split, np.ndarray]:
     return (
         Split(
             np.concatenate([data.splits[s].pixels for s in splits]),
             np.concatenate([data.splits[s].xyz for s in splits]),
         ),
         np.concatenate([data.truth[s] for s in splits]),
-        np.concatenate([data.spread[s] for s in splits]),
     )
 
 
@@ -46,11 +45,8 @@ def keypoint_scores(
     `per_point` holds every keypoint's error (NaN where unknown), so the range bands can
     pick theirs by true range; `errors` are those the paper's 1-10 m figures use, each
     picked by its own reference's range."""
-    test, truth, spread = _joined(data, splits)
+    test, truth = _joined(data, splits)  # truth: NaN on depth edges
     origin = data.rig.left.center
-    with np.errstate(invalid="ignore"):
-        edge = ~(spread < 0.01 * ranges(truth, origin))
-    truth[edge] = np.nan
     true_range, cahv_range = ranges(truth, origin), ranges(test.xyz, origin)
     cahv_vs_truth = range_errors(test.xyz, truth, origin)
     per_point = {"cahv_vs_truth": cahv_vs_truth, "cahv_vs_truth_pct": cahv_vs_truth / true_range}
