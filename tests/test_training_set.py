@@ -1,4 +1,4 @@
-"""Whole-frame keypoints labelled by CAHV, split by pair, checked against the truth."""
+"""Whole-frame keypoints labelled by CAHV, split by scene, checked against the truth."""
 
 from __future__ import annotations
 

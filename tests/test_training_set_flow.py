@@ -1,4 +1,4 @@
-"""The training-set stage and flow: a synthetic drop to labelled keypoints, split by pair."""
+"""The training-set stage and flow: a synthetic drop to labelled keypoints, split by scene."""
 
 from __future__ import annotations
 

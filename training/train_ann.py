@@ -211,7 +211,7 @@ the rig frame, for the rig {data.rig_id}.
 
 ## Data
 {source}: keypoints train {counts["train"]}, val {counts["val"]}, test {counts["test"]}, split by
-pair, labelled by CAHV least squares on each pair's own camera models.
+scene (no scene in two splits), labelled by CAHV least squares on each pair's own camera models.
 
 ## Training
 `rover-vision train-ann --variant {variant}`: MAE, NAdam 1e-3, early stopping with patience 10:
