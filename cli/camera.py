@@ -10,6 +10,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from cli.common import fail
+
 if TYPE_CHECKING:  # numpy and the camera models load when a command runs, not for `--help`
     import numpy as np
 
@@ -32,8 +34,7 @@ def _load(path: Path, units: str) -> CameraModel:
     try:
         return read_model(path, units=units)  # type: ignore[arg-type]
     except (CameraModelError, ValueError) as err:
-        console.print(f"[red]error:[/red] {err}")
-        raise typer.Exit(2) from None
+        fail(str(err))  # one line, unwrapped, whatever the path's length
 
 
 def _vector(vec: np.ndarray) -> str:

@@ -57,12 +57,17 @@ def test_camera_rig_prints_the_baseline_and_rig_id():
     assert "0.242059 m" in result.output
 
 
-def test_bad_model_file_is_a_clear_error(tmp_path):
-    bad = tmp_path / "left.cahv"
+@pytest.mark.parametrize("depth", [0, 6])
+def test_bad_model_file_is_a_clear_error(tmp_path, depth: int):
+    """One line naming the file, however long its path (the console is 80 columns here)."""
+    folder = tmp_path.joinpath(*["a-long-folder-name"] * depth)
+    folder.mkdir(parents=True, exist_ok=True)
+    bad = folder / "left.cahv"
     bad.write_text("C = 1 2\n")
     result = runner.invoke(app, ["camera", "show", str(bad), "--units", "m"])
     assert result.exit_code == 2
-    assert "left.cahv" in result.output and "C needs 3 numbers" in result.output
+    (line,) = result.output.splitlines()
+    assert str(bad) in line and "C needs 3 numbers" in line
 
 
 def test_units_are_required():
