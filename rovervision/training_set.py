@@ -117,7 +117,7 @@ def true_points(
     differs from the steps beside it: a rock's outline through the cell shows as the step's
     size; ground seen far off at a grazing angle, whose range grows fast from row to row but
     evenly, as nearly nothing. (The spread of the 4 ranges would call flat ground beyond
-    about 7 m an edge, and leave the far band its rocks.) Point NaN where one of the 4 sees
+    about 7 m an edge, and leave the far band little but rocks.) Point NaN where one of the 4 sees
     the sky; jump NaN where one of the 4x4 around it does."""
     height, width = truth_range.shape
     x = np.clip(px_left[:, 0], 0, width - 1)
