@@ -278,11 +278,13 @@ def place_objects(
         material.append(np.full(len(f), mat, np.uint8))
         albedo.append(np.full(len(f), alb, np.float32))
 
+    clear_of: list[tuple[np.ndarray, float]] = []  # (centre, radius): the lander, once placed
+
     def add_rocks(
         rng: np.random.Generator, sizes, centers: np.ndarray, half: float, inner: float = 0.0
     ) -> None:
         """Rocks of `sizes` at `centers` inside |x|, |y| <= half (and outside the square of
-        half-size `inner`), partly buried, clear of the rover's path."""
+        half-size `inner`), partly buried, clear of the rover's path and of `clear_of`."""
         nonlocal next_id
         grounds = terrain.height_at(centers[:, 0], centers[:, 1])
         for size, (x, y), ground in zip(sizes, centers, grounds):
@@ -293,6 +295,8 @@ def place_objects(
                 and np.min(np.hypot(keep_clear[:, 0] - x, keep_clear[:, 1] - y)) < size + 0.6
             ):
                 continue  # the rover drives around big rocks
+            if any(np.hypot(x - c[0], y - c[1]) < r + size / 2 for c, r in clear_of):
+                continue
             local, f = rock_mesh(rng, size)
             rotation = _rotation_z(rng.uniform(0, 2 * np.pi)) @ _rotation_x(rng.normal(0, 0.15))
             half_height = np.ptp(local[:, 2]) / 2
@@ -326,9 +330,10 @@ def place_objects(
             add(v, f, next_id, mat, alb)
         all_v = np.concatenate([p[0] for p in parts])
         centre = (all_v.min(axis=0) + all_v.max(axis=0)) / 2
-        objects.append(
-            SiteObject(next_id, ARTIFACT, tuple(centre), float(np.ptp(all_v[:, :2], axis=0).max()))
-        )
+        reach = float(np.ptp(all_v[:, :2], axis=0).max())
+        objects.append(SiteObject(next_id, ARTIFACT, tuple(centre), reach))
+        next_id += 1
+        clear_of.append((centre[:2], reach / 2))
     if far_half_size > half_size:
         (far,) = rng.spawn(1)  # draws nothing from `rng`
         density = rock_count * share_at_least(far_min_size) / (2 * half_size) ** 2

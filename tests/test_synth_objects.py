@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import synth.terrain as terrain_module
-from synth.objects import ROCK, place_objects, sample_rock_sizes, share_at_least
+from synth.objects import ARTIFACT, ROCK, place_objects, sample_rock_sizes, share_at_least
 from synth.terrain import make_terrain
 
 
@@ -51,3 +51,18 @@ def test_the_share_of_large_rocks_is_that_of_the_drawn_sizes():
     for size in (0.05, 0.1, 0.4):
         assert share_at_least(size) == pytest.approx(np.mean(sizes >= size), rel=0.03)
     assert sample_rock_sizes(np.random.default_rng(0), 1000, d_min=0.1).min() >= 0.1
+
+
+def test_every_object_has_its_own_id_and_the_far_rocks_leave_the_lander_alone(terrain):
+    """The far rocks come after the lander: they number on from it (a rock had taken the
+    lander's id, and the truth tables called the lander a rock), and none lies in it."""
+    path = np.zeros((1, 2))
+    placed = place_objects(np.random.default_rng(3), terrain, path, lander=True, first_id=5)
+    ids = [o.instance_id for o in placed.objects]
+    assert len(set(ids)) == len(ids) and min(ids) == 5
+    assert set(np.unique(placed.instance)) == set(ids)  # every triangle is an object's
+    (lander,) = [o for o in placed.objects if o.cls == ARTIFACT]
+    xy, size = _rocks(placed)
+    far = np.abs(xy).max(axis=1) > 14.5
+    gap = np.hypot(*(xy[far] - np.array(lander.centroid[:2])).T) - size[far] / 2
+    assert gap.min() >= lander.size_m / 2 - 0.3  # a rock's centroid sits a little off its draw
