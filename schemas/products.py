@@ -16,7 +16,7 @@ _PARTITIONS = [
 PRODUCTS = register(
     SchemaSpec(
         "products",
-        2,
+        3,
         pa.schema(
             [
                 ("product_id", pa.string()),
@@ -44,10 +44,16 @@ PRODUCTS = register(
                 # the label's own camera model (JPL text, metres), so a product that pairs in a
                 # later drop is triangulated with it; null where the drop's rig calibration applies
                 ("camera_model", pa.string()),
+                # the frame geometry of a Mars 2020 feed product (x, y, w, h on the sensor,
+                # binning, "Full" or "Thumbnail"), so a tile that pairs in a later drop pairs
+                # with its own frame's tile; null where the label gives none
+                ("subframe_rect", pa.list_(pa.int32(), 4)),
+                ("scale_factor", pa.float64()),
+                ("sample_type", pa.string()),
                 *_PARTITIONS,
             ]
         ),
-        added=((2, ("camera_model",)),),
+        added=((2, ("camera_model",)), (3, ("subframe_rect", "scale_factor", "sample_type"))),
     )
 )
 

@@ -43,8 +43,9 @@ from tasks._stage import Inputs, Progress, Stage, StageResult
 
 STAGE = "ingest"
 # 2: pairs carry their camera models; 3: CPU-independent rig and model ids; 4: one products row
-# per product id, links out of the drop refused; 5: products keep their label's camera model
-STAGE_VERSION = 5
+# per product id, links out of the drop refused; 5: products keep their label's camera model;
+# 6: products keep their frame geometry, and a left pairs only with a right of its frame
+STAGE_VERSION = 6
 CHUNK_PRODUCTS = 64
 
 
@@ -118,8 +119,9 @@ def _history(store: ArtifactStore, own_keys: set[str]) -> tuple[list[dict], dict
 
 
 def _record_from_row(row: dict) -> ProductRecord:
-    """The record of an earlier drop's product, with its label's camera model."""
-    model = row["camera_model"]
+    """The record of an earlier drop's product, with its label's camera model and frame
+    geometry (so it pairs with its own frame's partner)."""
+    model, rect = row["camera_model"], row["subframe_rect"]
     return ProductRecord(
         product_id=row["product_id"],
         lid=row["lid"],
@@ -140,6 +142,9 @@ def _record_from_row(row: dict) -> ProductRecord:
         image_path=row["source_uri"],
         label_path=row["label_uri"],
         model=parse_model(model, units="m", source=row["label_uri"]) if model else None,
+        subframe_rect=tuple(rect) if rect is not None else None,
+        scale_factor=row["scale_factor"],
+        sample_type=row["sample_type"],
     )
 
 
@@ -175,6 +180,9 @@ def _product_row(
         "status": status,
         "version": version,
         "camera_model": _model_text(record.model) if record.model else None,
+        "subframe_rect": record.subframe_rect,
+        "scale_factor": record.scale_factor,
+        "sample_type": record.sample_type,
         "mission": record.mission,
         "instrument": record.instrument,
         "acquisition_date": record.start_time.date().isoformat(),

@@ -108,6 +108,9 @@ def test_the_real_right_navcam_record_with_a_generated_png(tmp_path):
         image_path=f"{FOLDER}/{NRF}.png",
         label_path=label,
         model=model,
+        subframe_rect=(2545, 1, 2576, 1936),  # the upper-right quadrant tile, binned 2x
+        scale_factor=2.0,
+        sample_type="Full",
     )
     assert isinstance(record.model, CAHVORE)
     assert (record.model.model_type, record.model.linearity) == (2, 0.0)
@@ -394,6 +397,7 @@ def nest(flat: dict) -> dict:
             "camera_model_type": flat["camera_model_type"],
         },
         "caption": flat["caption"],
+        "sample_type": flat["sample_type"],
         "date_taken_utc": flat["date_taken_utc"],
         "site": flat["site"],
         "drive": str(flat["drive"]),
@@ -423,6 +427,9 @@ def test_the_real_nested_pair_with_generated_pngs(tmp_path):
             image_path=f"{FOLDER}/{name}.png",
             label_path=label,
             model=model,
+            subframe_rect=(1, 1, 5120, 3840),  # the whole sensor, binned 4x
+            scale_factor=4.0,
+            sample_type="Full",
         )
         assert isinstance(record.model, CAHVORE)
         # the models are in the binned PNG's own pixels: principal point near its centre
@@ -495,6 +502,55 @@ def test_the_flattened_pair_pairs_as_the_nested_one(tmp_path):
         [(p.left.product_id, p.right.product_id) for p in make_pairs(r)[0]] for r in (nested, flat)
     ]
     assert ids[0] == ids[1] == [(PAIR_LEFT, PAIR_RIGHT)]
+
+
+@pytest.mark.parametrize(
+    ("rect", "scale", "sample_type", "expected"),
+    [
+        (" ( 2545, 1,2576,1936 ) ", " 2 ", "Thumbnail", ((2545, 1, 2576, 1936), 2.0, "Thumbnail")),
+        (None, None, None, (None, None, None)),  # removed
+        ("(1,1,2576)", "two", "", (None, None, None)),
+        ("(1,1,2576,1936.5)", "0", "x" * 100, (None, None, None)),
+        ([1, 1, 2576, 1936], "nan", 3, ((1, 1, 2576, 1936), None, None)),  # either form
+        ({}, "1e999", ["Full"], (None, None, None)),
+    ],
+)
+def test_the_nested_frame_geometry_is_optional(tmp_path, rect, scale, sample_type, expected):
+    """What does not parse is None: the product is read, and pairs by time alone."""
+    meta = real_nested(PAIR_LEFT)
+    for keys, value in (
+        (("extended", "subframeRect"), rect),
+        (("extended", "scaleFactor"), scale),
+        (("sample_type",), sample_type),
+    ):
+        meta = edited(meta, keys, value)
+    drop, label = write_nested(tmp_path, PAIR_LEFT, meta, pair_png())
+    record = read_m2020(label, drop)
+    assert (record.subframe_rect, record.scale_factor, record.sample_type) == expected
+
+
+@pytest.mark.parametrize(
+    ("rect", "scale", "expected"),
+    [
+        ([2545.0, 1.0, 2576.0, 1936.0], 2, ((2545, 1, 2576, 1936), 2.0)),
+        ([2545, 1, 2576, 1936], 2.0, ((2545, 1, 2576, 1936), 2.0)),
+        ([1.0, 1.0, 2576.0], 0, (None, None)),
+        ([1.0, 1.0, 2576.0, 1936.5], True, (None, None)),
+        ([1, 1, 1e308, 1], -2, (None, None)),
+        ([True, 1, 2576, 1936], [2], (None, None)),
+        ("(2545,1,2576,1936)", "2", ((2545, 1, 2576, 1936), 2.0)),  # the feed's strings
+    ],
+)
+def test_the_flattened_frame_geometry_is_optional(tmp_path, rect, scale, expected):
+    drop, label = write(
+        tmp_path, NRF, with_fields(NRF, subframe_rect=rect, scale_factor=scale), rgb_png()[0]
+    )
+    record = read_m2020(label, drop)
+    assert (record.subframe_rect, record.scale_factor, record.sample_type) == (*expected, "Full")
+    drop, label = write(
+        tmp_path, NRF, with_fields(NRF, subframe_rect=None, scale_factor=None), rgb_png()[0]
+    )
+    assert read_m2020(label, drop).subframe_rect is read_m2020(label, drop).scale_factor is None
 
 
 def test_the_nested_sol_670_record_is_refused_as_the_flattened_one(tmp_path):

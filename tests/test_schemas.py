@@ -19,6 +19,7 @@ import pytest
 from schemas import (
     MANIFEST,
     MODEL_REGISTRY,
+    PRODUCTS,
     QUARANTINE,
     ArtifactRef,
     FileEntry,
@@ -320,6 +321,17 @@ def test_a_version_that_changed_columns_ends_what_is_read() -> None:
 def test_added_columns_are_checked(added, why) -> None:
     with pytest.raises(ValueError, match=why):
         SchemaSpec("test_spec_bad", 3, GROWN.schema, added=added)
+
+
+def test_products_files_of_every_version_stay_readable() -> None:
+    """Ingest reads every products file a store holds: each version since 1 only added columns
+    (2 the label's camera model, 3 the frame geometry)."""
+    assert PRODUCTS.readable_versions() == (3, 2, 1)
+    added = set(PRODUCTS.schema.names) - set(PRODUCTS.schema_at(2).names)
+    assert added == {"subframe_rect", "scale_factor", "sample_type"}
+    assert PRODUCTS.schema.field("subframe_rect").type == pa.list_(pa.int32(), 4)
+    v2 = SchemaSpec("products", 2, PRODUCTS.schema_at(2))
+    assert check_file_schema(_file_schema(v2), "f.parquet") == (PRODUCTS, 2)
 
 
 REF = ArtifactRef("detect", "0" * 32, "detections", 1, 12)

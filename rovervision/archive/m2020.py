@@ -20,26 +20,34 @@ Where each field is read from, flattened | nested:
   ``camera.camera_model_type`` where given (CAHV, CAHVOR, CAHVORE);
 - declared width and height: ``dimension`` | ``extended.dimension``, the string "(w,h)";
 - start_time: ``date_taken_utc`` | ``date_taken_utc`` ("2024-09-25T23:29:17.666", UTC);
-- named in the model_size_mismatch message only: ``subframe_rect`` and ``scale_factor`` |
-  ``extended.subframeRect`` and ``extended.scaleFactor``;
+- subframe_rect and scale_factor: ``subframe_rect`` and ``scale_factor`` |
+  ``extended.subframeRect`` and ``extended.scaleFactor``, the rectangle (x, y, w, h) on the
+  sensor and the binning (``[1.0, 1.0, 2576.0, 1936.0]`` and ``2`` as mars-raw-utils writes
+  them, ``"(1,1,2576,1936)"`` and ``"2"`` as the feed does; either form in either layout),
+  also named in the model_size_mismatch message;
+- sample_type: ``sample_type`` | ``sample_type`` ("Full", "Thumbnail"). This and the two
+  above are optional: one missing or not parsing (the rectangle not four whole numbers, the
+  scale not a positive number, the type not a short name) is None, never a refusal;
 - product_id: the PNG's stem; width and height: the PNG's own (which must equal the declared
   dimension); bit_depth 8, mission ``m2020``, processing ``raw``;
 - station and mobility_id: None in both layouts, so pairing groups a mission's NavCam (or
-  HazCam) images together and pairs a left with the right taken at or just after its time (a
-  real NavCam pair has the same ``date_taken_utc``);
+  HazCam) images together and pairs a left with the right of the same frame geometry taken at
+  or just after its time (a real NavCam pair has the same ``date_taken_utc``, and so do the
+  quadrant tiles of one frame, told apart by their subframe rectangle);
 - not read: ``imageid``, ``sol``, ``site``, ``drive``, ``sclk``, ``attitude``, ``xyz``, mast
   azimuth and elevation, ``camera_vector`` and ``camera_position`` (they repeat the model's A and
   C), ``filter_name``, ``image_files``/``link`` (URLs), ``caption``, ``credit``, ``title``,
-  ``date_taken_mars``, ``date_received``, ``sample_type``; mars-raw-utils' own flags
+  ``date_taken_mars``, ``date_received``; mars-raw-utils' own flags
   (``decompand``, ``debayer``...).
 
 The feed's numbers are not reliable (notes/camera-models.md, pitfalls 3 and 4): the sol-670
 NavCam record says 1288x968 at scale 1 while its CAHVORE model is in full-resolution
 (5120-wide) pixels. So the model is taken exactly as written and checked against the
 PNG's real size, read from its header; the subframe rectangle and scale factor never
-move or rescale it (nothing establishes how the ground system applied them) and only
-appear in the refusal's message, to show what the feed claims. The browse PNGs are 8-bit
-RGB (or grey); RGB is turned grey with OpenCV's luminance weights.
+move or rescale it (nothing establishes how the ground system applied them): they tell
+which frame a product is, for pairing, and appear in the refusal's message, to show what
+the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
+luminance weights.
 
 Which files are records (``accepts``, from the first 4096 bytes): a ``*-metadata.json`` that
 opens a JSON object; a ``*.json`` whose head is a JSON object with the top-level key
@@ -52,6 +60,7 @@ checksum list, an array, a feed page listing records under ``images``) is not a 
 from __future__ import annotations
 
 import json
+import math
 import posixpath
 import re
 from dataclasses import dataclass
@@ -80,6 +89,9 @@ FEED_KEYS = frozenset({"camera", "extended", "image_files"})  # with "imageid": 
 NESTED_KEYS = ("camera", "extended")  # a record with either is in the nested layout
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"  # an empty IEND chunk, as every PNG ends
 _DIMENSION = re.compile(r"\(\s*(\d{1,9})\s*,\s*(\d{1,9})\s*\)")
+_RECT = re.compile(r"\(\s*(\d{1,9})\s*,\s*(\d{1,9})\s*,\s*(\d{1,9})\s*,\s*(\d{1,9})\s*\)")
+_SAMPLE_TYPE = re.compile(r"[A-Za-z][A-Za-z0-9 _-]{0,31}")
+_MAX_RECT = 10**9  # the bound on a rectangle's numbers, as the regexes' 9 digits
 _SPACE = re.compile(r"[ \t\n\r]*")
 _GREY, _RGB = 0, 2  # PNG colour types
 
@@ -95,6 +107,7 @@ class Layout:
     dimension: tuple[str, ...]
     subframe: tuple[str, ...]
     scale: tuple[str, ...]
+    sample_type: tuple[str, ...]
     time: tuple[str, ...]
 
 
@@ -106,6 +119,7 @@ FLATTENED = Layout(
     dimension=("dimension",),
     subframe=("subframe_rect",),
     scale=("scale_factor",),
+    sample_type=("sample_type",),
     time=("date_taken_utc",),
 )
 NESTED = Layout(
@@ -116,6 +130,7 @@ NESTED = Layout(
     dimension=("extended", "dimension"),
     subframe=("extended", "subframeRect"),
     scale=("extended", "scaleFactor"),
+    sample_type=("sample_type",),
     time=("date_taken_utc",),
 )
 
@@ -220,6 +235,9 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
         image_path=image_path,
         label_path=label_path,
         model=model,
+        subframe_rect=_subframe_rect(_optional(meta, layout.subframe)),
+        scale_factor=_scale_factor(_optional(meta, layout.scale)),
+        sample_type=_sample_type(_optional(meta, layout.sample_type)),
     )
     return record, image
 
@@ -331,6 +349,48 @@ def _dimension(meta: dict[str, Any], layout: Layout, path: str) -> tuple[int, in
     width, height = int(match.group(1)), int(match.group(2))
     check_declared_size(width, height, path)
     return width, height
+
+
+def _subframe_rect(value: Any) -> tuple[int, int, int, int] | None:
+    """(x, y, w, h) from "(1,1,2576,1936)" (nested) or [1.0, 1.0, 2576.0, 1936.0] (flattened);
+    None where it is not four whole numbers from 0 to below 10**9."""
+    if isinstance(value, str):
+        match = _RECT.fullmatch(value.strip())
+        numbers = [int(part) for part in match.groups()] if match else []
+    elif isinstance(value, list) and all(_whole(part) for part in value):
+        numbers = [int(part) for part in value]
+    else:
+        return None
+    if len(numbers) != 4:
+        return None
+    x, y, w, h = numbers
+    return x, y, w, h
+
+
+def _whole(value: Any) -> bool:
+    """A JSON number that is a whole number from 0 to below 10**9 (mars-raw-utils writes 1.0);
+    the range is checked first, so NaN, infinities and huge integers fail it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    return 0 <= value < _MAX_RECT and value == int(value)
+
+
+def _scale_factor(value: Any) -> float | None:
+    """The binning, "2" (nested) or 2 (flattened); None where it is no positive number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        return None
+    try:
+        scale = float(value)
+    except (ValueError, OverflowError):
+        return None
+    return scale if math.isfinite(scale) and scale > 0 else None
+
+
+def _sample_type(value: Any) -> str | None:
+    """The feed's kind of product ("Full", "Thumbnail"); None where it is no short name."""
+    if not isinstance(value, str) or _SAMPLE_TYPE.fullmatch(value.strip()) is None:
+        return None
+    return value.strip()
 
 
 def _model(meta: dict[str, Any], layout: Layout, size: tuple[int, int], path: str) -> CameraModel:

@@ -1,5 +1,12 @@
 """Stereo pairs from products: the right image follows the left by 30-43 s on Pragyan, and
-mobility ids repeat across acquisitions, so pairs are made by camera, mobility id and time."""
+mobility ids repeat across acquisitions, so pairs are made by camera, mobility id and time.
+
+Mars 2020 feed products are often quadrant tiles of one frame, taken at the same times and
+told apart only by their frame geometry (subframe rectangle, scale, sample type), so a left
+pairs only with a right of the same frame. A part of the geometry one of the two lacks does
+not tell them apart: products without any (Chandrayaan-3, PDS3, sidecars, and the products
+a store recorded before it kept the geometry) pair by time alone.
+"""
 
 from __future__ import annotations
 
@@ -33,14 +40,36 @@ def _key(record: ProductRecord) -> tuple:
     )
 
 
+def _frame(record: ProductRecord) -> tuple:
+    return (record.subframe_rect, record.scale_factor, record.sample_type)
+
+
+def _same_frame(left: ProductRecord, right: ProductRecord) -> bool:
+    """Whether two products can be the eyes of one frame: each part of the frame geometry
+    that both give is the same."""
+    return all(a is None or b is None or a == b for a, b in zip(_frame(left), _frame(right)))
+
+
+def _frame_text(record: ProductRecord) -> str:
+    """The frame geometry for a message: ' of subframe (1,1,2576,1936) at scale 2 (Full)'."""
+    rect, scale, sample_type = _frame(record)
+    parts = [
+        f"subframe ({','.join(map(str, rect))})" if rect is not None else "",
+        f"at scale {scale:g}" if scale is not None else "",
+        f"({sample_type})" if sample_type is not None else "",
+    ]
+    text = " ".join(part for part in parts if part)
+    return f" of {text}" if text else ""
+
+
 def make_pairs(
     records: Sequence[ProductRecord], window_s: float = DEFAULT_WINDOW_S
 ) -> tuple[list[Pair], list[tuple[ProductRecord, ProductError]]]:
     """Pairs, and each unpaired product with why (orphan or ambiguous_pair).
 
-    A left pairs with the right of its group taken 0 to window_s after it; when several
-    fit, they pair only if each is the other's nearest in time, and a right that two lefts
-    claim equally is ambiguous for both.
+    A left pairs with the right of its group and frame taken 0 to window_s after it; when
+    several fit, they pair only if each is the other's nearest in time, and a right that two
+    lefts claim equally is ambiguous for both.
     """
     groups: dict[tuple, dict[str, list[ProductRecord]]] = {}
     for record in records:
@@ -52,7 +81,8 @@ def make_pairs(
         rights = sorted(group["right"], key=lambda r: (r.start_time, r.product_id))
 
         def fits(left: ProductRecord, right: ProductRecord) -> bool:
-            return 0.0 <= (right.start_time - left.start_time).total_seconds() <= window_s
+            delay = (right.start_time - left.start_time).total_seconds()
+            return 0.0 <= delay <= window_s and _same_frame(left, right)
 
         def nearest(candidates: list[ProductRecord], anchor: ProductRecord) -> list[ProductRecord]:
             gaps = [abs((c.start_time - anchor.start_time).total_seconds()) for c in candidates]
@@ -92,7 +122,8 @@ def make_pairs(
             else:
                 error = ProductError(
                     "orphan",
-                    f"{record.image_path}: no {side} image of mobility id {record.mobility_id} within {window_s:g} s",
+                    f"{record.image_path}: no {side} image of mobility id {record.mobility_id}"
+                    f"{_frame_text(record)} within {window_s:g} s",
                 )
             unpaired.append((record, error))
     pairs.sort(key=lambda p: (p.left.start_time, p.left.product_id))

@@ -100,3 +100,8 @@ class ProductRecord:
     roll_deg: float | None = None
     pitch_deg: float | None = None
     model: CameraModel | None = None  # the label's own camera model, where it carries one
+    # The frame geometry a Mars 2020 feed record gives: the two quadrant tiles of one frame
+    # share times and differ only here, so pairing matches a left and right on it.
+    subframe_rect: tuple[int, int, int, int] | None = None  # (x, y, w, h) on the sensor
+    scale_factor: float | None = None  # the binning: 2 for a 2x-binned tile
+    sample_type: str | None = None  # the feed's kind of product: "Full", "Thumbnail"
