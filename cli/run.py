@@ -313,6 +313,7 @@ def print_depth(result: dict, store: str, previews: Path | None) -> None:
 
     from rovervision.depth import RangeMap
     from rovervision.depth.preview import preview
+    from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
     from schemas import ArtifactRef
     from storage import open_store
     from tasks.depth import read_map
@@ -331,6 +332,13 @@ def print_depth(result: dict, store: str, previews: Path | None) -> None:
                 fit += f" ({row['align_inliers']}/{row['align_points']} points, residual {row['align_residual']:.3f})"
         table.add_row(row["product_id"], row["map"], f"{row['valid_share']:.1%}", fit)
     console.print(table)
+    for row in rows:
+        if row["map"] == "stereo" and row["valid_share"] < NEARLY_EMPTY_SHARE:
+            console.print(
+                f"[bold yellow]warning:[/bold yellow] {row['product_id']}: stereo measured "
+                f"{row['valid_share']:.1%} of the frame (the pair's images or rig do not match)",
+                soft_wrap=True,
+            )
     if previews is None:
         return
     previews.mkdir(parents=True, exist_ok=True)

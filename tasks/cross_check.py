@@ -15,6 +15,7 @@ import numpy as np
 import pyarrow as pa
 
 from rovervision.camera.triangulate import triangulate
+from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
 from rovervision.place.colmap import triangulate_known
 from schemas import CHECKS, ArtifactRef, artifact_key
 from storage import ArtifactStore
@@ -25,7 +26,7 @@ from tasks.place import read_poses
 from tasks.stage_inputs import pair_rigs
 
 STAGE = "cross_check"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: the stereo coverage check
 INPUTS = (
     "pairs",
     "matches",
@@ -51,6 +52,9 @@ class CrossCheckConfig:
     object_range_relative: float = 0.02  # objects' stage-5 range against the fused map
     stereo_mono_relative: float = 0.05  # median |mono - stereo| / stereo
     sfm_cloud_median_m: float = 0.02  # SfM points to the nearest fused point
+    # share of the frame stereo leaves unmeasured: above this the map is as good as empty (a
+    # wrong rig or a right image of another frame), whatever placement and fusion then say
+    stereo_unmeasured: float = 1.0 - NEARLY_EMPTY_SHARE
 
 
 def key(conf: CrossCheckConfig, inputs: Inputs, store: ArtifactStore) -> str:
@@ -146,6 +150,21 @@ def object_checks(conf, site, pair_id, objects, keypoints, fused) -> list[dict]:
     ]
 
 
+def stereo_coverage_check(conf, site, pair_id, stereo) -> list[dict]:
+    """The share of the frame without a stereo range: a map nearly empty fails."""
+    if stereo is None:
+        return [
+            check_row(site, pair_id, "stereo_unmeasured", None, conf.stereo_unmeasured, "ratio")
+        ]
+    missing = float(np.mean(~np.isfinite(stereo)))
+    detail = f"{np.isfinite(stereo).mean():.1%} of the frame has a stereo range"
+    return [
+        check_row(
+            site, pair_id, "stereo_unmeasured", missing, conf.stereo_unmeasured, "ratio", detail
+        )
+    ]
+
+
 def stereo_mono_check(conf, site, pair_id, stereo, mono) -> list[dict]:
     """Median relative difference of the aligned monocular map from stereo where both hold."""
     if stereo is None or mono is None:
@@ -233,6 +252,7 @@ def run(
             rows += object_checks(
                 conf, site, pair_id, objects.get(pair_id, []), found, maps.get("fused")
             )
+            rows += stereo_coverage_check(conf, site, pair_id, maps.get("stereo"))
             mono = next((maps[name] for name in MONO_MAPS if name in maps), None)
             rows += stereo_mono_check(conf, site, pair_id, maps.get("stereo"), mono)
         points = np.array(sparse.get(site, []), float).reshape(-1, 3)

@@ -36,7 +36,9 @@ from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
 
 STAGE = "depth"
-STAGE_VERSION = 2  # 2: the monocular map corrected by the stereo pixels around it
+# 2: the monocular map corrected by the stereo pixels around it; 3: aligned views that cover
+# any subframe, sub-pixel disparity by least squares with its own error
+STAGE_VERSION = 3
 INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")
 MONO_SOURCES = ("depth-anything", "mono")
@@ -204,7 +206,9 @@ def run(
     by_pair: dict[str, list[dict]] = {}
     for row in store.read_table(matches).to_pylist():
         by_pair.setdefault(row["pair_id"], []).append(row)
-    stereo_by_rig: dict[StereoRig, StereoDepth] = {}
+    # the last rig's grids only: pairs of one rig come together, and a drop of real frames,
+    # each with its own models, would otherwise hold every frame's grids to the end
+    stereo: StereoDepth | None = None
     total = store.manifest(enhanced).rows // 2
     with store.writer(
         STAGE,
@@ -219,7 +223,8 @@ def run(
         for pair in pairs_of(store, enhanced):
             rig = rigs.get(pair[0]["pair_id"])
             if len(pair) == 2 and rig is not None:
-                stereo = stereo_by_rig.setdefault(rig, StereoDepth(rig, conf.stereo))
+                if stereo is None or stereo.rig != rig:
+                    stereo = StereoDepth(rig, conf.stereo)
                 keypoints = _keypoint_anchors(by_pair.get(pair[0]["pair_id"], []), rig)
                 rows += _frame_rows(conf, pair, rig, stereo, model, keypoints)
             done += 1

@@ -149,20 +149,44 @@ def test_epipolar_pair_puts_points_on_one_row(kind):
             + 10.0 * linear.model.unproject(np.column_stack([col, row]).astype(float))[1]
         )
         np.testing.assert_allclose(linear.source_map[row, col], expected, atol=2e-3)
-        # the aligned image shows (nearly) only what the original saw
-        m = linear.source_map
-        seen = (
-            (m[..., 0] >= -0.5)
-            & (m[..., 0] <= SIZE[0] - 0.5)
-            & (m[..., 1] >= -0.5)
-            & (m[..., 1] <= SIZE[1] - 0.5)
+        # every pixel of the original lies inside the aligned view
+        at = linear.model.project(
+            original.unproject(pixel_grid(SIZE, step=16))[1] * 10.0 + original.center
         )
-        assert seen.mean() > 0.99
+        width, height = linear.model.image_size
+        assert np.all((at >= 0) & (at <= np.array([width - 1, height - 1])))
+
+
+def test_the_aligned_views_cover_a_quadrant_tile_wherever_its_axis_lies():
+    """The upper-left quadrant of a sensor, as the Mars 2020 feed delivers its tiles: the
+    model's principal point lies at the tile's lower right corner."""
+    full = [with_distortion(m, "CAHVORE", 2, 0.0) for m in stereo_cahv()]
+    tiles = [m.shifted(0, 0, image_size=(SIZE[0] // 2, SIZE[1] // 2)) for m in full]
+    for tile in tiles:
+        assert tile.hc > 0.9 * tile.image_size[0] and tile.vc > 0.9 * tile.image_size[1]
+    pair = linearize_pair(*tiles)
+    width, height = pair.left.model.image_size
+    for linear, tile in ((pair.left, tiles[0]), (pair.right, tiles[1])):
+        assert linear.model.hs == pytest.approx(np.mean([t.hs for t in tiles]), rel=1e-9)
+        grid = pixel_grid(tile.image_size, step=8)
+        origins, rays = tile.unproject(grid)
+        at = linear.model.project(origins + 10.0 * rays)
+        assert np.all((at >= 0) & (at <= np.array([width - 1, height - 1])))
+        # and the aligned view holds little the tile did not see (its two cameras' union)
+        seen = linear.source_map
+        inside = (seen[..., 0] >= 0) & (seen[..., 1] >= 0)
+        inside &= (seen[..., 0] <= tile.image_size[0] - 1) & (
+            seen[..., 1] <= tile.image_size[1] - 1
+        )
+        assert inside.mean() > 0.6
+    points, _, _ = visible(*full, known_points())
+    rows = [m.model.project(points)[:, 1] for m in (pair.left, pair.right)]
+    np.testing.assert_allclose(rows[0], rows[1], atol=1e-9)
 
 
 def test_resampling_the_isro_pair_makes_rows_epipolar():
     left, right = isro_rig()
-    pair = linearize_pair(left, right, image_size=(512, 512))
+    pair = linearize_pair(left, right, scale=0.5)
     # a synthetic scene: a few bright points 2-15 m ahead, drawn into both original images
     rng = np.random.default_rng(5)
     points = left.center + rng.uniform([2, -2, -1.2], [15, 2, 0.3], (40, 3))
@@ -174,25 +198,29 @@ def test_resampling_the_isro_pair_makes_rows_epipolar():
                 image[y - 2 : y + 3, x - 2 : x + 3] = 255
         images.append(image)
     rect_left, rect_right = pair.resample(*images)
-    assert rect_left.shape == rect_right.shape == (512, 512)
+    width, height = pair.left.model.image_size
+    assert rect_left.shape == rect_right.shape == (height, width)
+    assert 0.5 * 1024 < width < 0.6 * 1024  # half the original's scale, its edges included
     pl, pr = pair.left.model.project(points), pair.right.model.project(points)
     for (xl, yl), (xr, yr) in zip(np.round(pl).astype(int), np.round(pr).astype(int)):
-        if 3 <= xl < 509 and 3 <= yl < 509 and 3 <= xr < 509:
+        if 3 <= xl < width - 3 and 3 <= yl < height - 3 and 3 <= xr < width - 3:
             assert yl == yr
             assert rect_left[yl, xl] > 100 and rect_right[yr, xr] > 100
 
 
 def test_a_margin_widens_the_aligned_views_at_the_same_scale():
     left, right = isro_rig()
-    plain = linearize_pair(left, right, image_size=(512, 512))
-    wide = linearize_pair(left, right, image_size=(512, 512), margin=0.1)
-    pad = 51
+    plain = linearize_pair(left, right, scale=0.5)
+    wide = linearize_pair(left, right, scale=0.5, margin=0.1)
     for narrow, wider in ((plain.left, wide.left), (plain.right, wide.right)):
-        assert wider.model.image_size == (512 + 2 * pad, 512 + 2 * pad)
         np.testing.assert_allclose(wider.model.hs, narrow.model.hs)
-        # the plain view is the wide one's centre, pixel for pixel
+        (w0, h0), (w1, h1) = narrow.model.image_size, wider.model.image_size
+        assert w1 > 1.15 * w0 and h1 > 1.15 * h0
+        # the plain view is the wide one's middle, pixel for pixel
+        dx = round(wider.model.hc - narrow.model.hc)
+        dy = round(wider.model.vc - narrow.model.vc)
         np.testing.assert_allclose(
-            wider.source_map[pad : pad + 512, pad : pad + 512], narrow.source_map, atol=1e-3
+            wider.source_map[dy : dy + h0, dx : dx + w0], narrow.source_map, atol=1e-3
         )
     points = left.center + np.array([[6.0, 0.5, -0.8], [3.0, -1.0, -1.0]])
     rows = [m.model.project(points)[:, 1] for m in (wide.left, wide.right)]

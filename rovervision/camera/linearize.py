@@ -8,6 +8,7 @@ in both images (what SGBM and epipolar checks need). Remap grids resample the im
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -17,6 +18,9 @@ from rovervision.camera.models import CAHV, CameraModel, CameraModelError
 
 # Edge rays wider than this from the axis are clipped (as VisionWorkbench's linearizer).
 _WIDEST_EDGE_ANGLE = 3 * np.pi / 4
+# A pair's aligned window reaches at most this far from its axis: a planar view stretches
+# without bound towards 90 degrees, and no NavCam frame is that wide.
+_WIDEST_PAIR_ANGLE = np.radians(70.0)
 
 
 @dataclass(frozen=True)
@@ -130,45 +134,96 @@ def linearize_model(
     return LinearizedCamera(aligned, _source_map(aligned, model, range_m))
 
 
+def _centre_ray(model: CameraModel) -> np.ndarray:
+    """The ray of the image's centre pixel: where the image looks, wherever its model's
+    optical axis lies (a quadrant tile of a larger sensor has it near a corner)."""
+    width, height = _input_size(model)
+    _, ray = model.unproject(np.array([[(width - 1) / 2.0, (height - 1) / 2.0]]))
+    return ray[0]
+
+
+def _border_pixels(model: CameraModel, per_edge: int = 64) -> np.ndarray:
+    """Pixels along the image's four edges, corners included."""
+    width, height = _input_size(model)
+    xs = np.linspace(0.0, width - 1.0, per_edge)
+    ys = np.linspace(0.0, height - 1.0, per_edge)
+    return np.concatenate(
+        [
+            np.column_stack([xs, np.zeros_like(xs)]),
+            np.column_stack([xs, np.full_like(xs, height - 1.0)]),
+            np.column_stack([np.zeros_like(ys), ys]),
+            np.column_stack([np.full_like(ys, width - 1.0), ys]),
+        ]
+    )
+
+
+def _window(
+    models: tuple[CameraModel, ...], frame: np.ndarray, focal: np.ndarray
+) -> tuple[float, float, float, float]:
+    """The (left, top, right, bottom) aligned-image coordinates, relative to the principal
+    point, that hold every border ray of `models` (rays wider than _WIDEST_PAIR_ANGLE from the
+    axis are taken at that angle)."""
+    limit = np.tan(_WIDEST_PAIR_ANGLE)
+    tangents = []
+    for model in models:
+        _, rays = model.unproject(_border_pixels(model))
+        local = rays @ frame.T  # (x, y, z) in the aligned frame
+        forward = np.maximum(local[:, 2], 1e-9)
+        tangents.append(np.clip(local[:, :2] / forward[:, None], -limit, limit))
+    uv = np.concatenate(tangents) * focal
+    return (
+        float(uv[:, 0].min()),
+        float(uv[:, 1].min()),
+        float(uv[:, 0].max()),
+        float(uv[:, 1].max()),
+    )
+
+
 def linearize_pair(
     left: CameraModel,
     right: CameraModel,
     *,
-    image_size: tuple[int, int] | None = None,
+    scale: float = 1.0,
     range_m: float = 10.0,
     margin: float = 0.0,
 ) -> EpipolarPair:
     """Epipolar-aligned CAHV models for a stereo pair, with the grids to resample to them.
 
-    Both look along the mean of the two axes made perpendicular to the baseline, with
-    rows along the baseline; the scale is the larger of the two cameras' (so neither
-    output shows anything its original did not see). image_size defaults to the left's.
-    `margin` widens both outputs by that share of their size on every side at the same
-    scale, so that they hold the originals' edges too (where the two cameras are turned
-    apart, the edges of one lie outside the other's aligned view); what no original pixel
-    covers resamples to black.
+    Both look along the mean of the two images' centre rays made perpendicular to the
+    baseline, with rows along the baseline, at the originals' mean focal length times
+    `scale`. Their common window holds every pixel of both originals, wherever the optical
+    axis lies in them (a subframe or a quadrant tile has it off centre or outside): a point
+    either camera saw is in both aligned views, and what no original pixel covers resamples
+    to black. `margin` widens the window by that share of its size on every side.
     """
-    out_size = image_size or _input_size(left)
+    if scale <= 0:
+        raise CameraModelError(f"the aligned views' scale must be positive, not {scale}")
+    _input_size(left), _input_size(right)
     baseline = right.center - left.center
     if np.linalg.norm(baseline) < 1e-9:
         raise CameraModelError("the two cameras share a centre: no baseline to rectify along")
     x_axis = _unit(baseline)
     if x_axis @ (left.h_prime + right.h_prime) < 0:
         x_axis = -x_axis
-    mean_axis = _unit(left.unit_axis + right.unit_axis)
+    mean_axis = _unit(_centre_ray(left) + _centre_ray(right))
     z_axis = _unit(mean_axis - (mean_axis @ x_axis) * x_axis)
     y_axis = np.cross(z_axis, x_axis)
     if y_axis @ (left.v_prime + right.v_prime) < 0:
         y_axis = -y_axis
-    scales = np.maximum(
-        _fov_scales(left, z_axis, x_axis, y_axis, out_size),
-        _fov_scales(right, z_axis, x_axis, y_axis, out_size),
-    )
-    pad = (round(margin * out_size[0]), round(margin * out_size[1]))
-    wide = (out_size[0] + 2 * pad[0], out_size[1] + 2 * pad[1])
+    focal = scale * np.array([(left.hs + right.hs) / 2.0, (left.vs + right.vs) / 2.0])
+    frame = np.stack([x_axis, y_axis, z_axis])
+    x_min, y_min, x_max, y_max = _window((left, right), frame, focal)
+    pad_x, pad_y = margin * (x_max - x_min), margin * (y_max - y_min)
+    x_min, x_max, y_min, y_max = x_min - pad_x, x_max + pad_x, y_min - pad_y, y_max + pad_y
+    hc, vc = -math.floor(x_min), -math.floor(y_min)  # whole pixels: rows stay on the grid
+    size = (math.ceil(x_max + hc) + 1, math.ceil(y_max + vc) + 1)
     aligned = [
-        _aligned_cahv(m.center, z_axis, x_axis, y_axis, scales, out_size).shifted(
-            -pad[0], -pad[1], image_size=wide
+        CAHV(
+            c=m.center,
+            a=z_axis,
+            h=focal[0] * x_axis + hc * z_axis,
+            v=focal[1] * y_axis + vc * z_axis,
+            image_size=size,
         )
         for m in (left, right)
     ]

@@ -1,22 +1,26 @@
-"""Stereo range: OpenCV's semi-global matching on the epipolar-aligned pair, back on the left
-image's own pixels.
+"""Stereo range: OpenCV's semi-global matching on the epipolar-aligned pair, refined to
+sub-pixel by least squares, back on the left image's own pixels.
 
+The aligned views (`linearize_pair`) hold every pixel of both images wherever the model's
+optical axis lies, so a subframe or a quadrant tile of a larger sensor is matched whole.
 SGBM's cost grows with width x height x disparities, and the near field needs a wide search
 (about 280 px at 0.7 m on Pragyan's 0.24 m baseline at 1024 px) that the far field, a few
-tens of pixels, does not. So the pair is matched twice, each time resampled onto two aligned
-CAHV models (`linearize_pair`): at half size over the whole range, and at full size over
-the far range only, whose finer pixels the far field's small disparities need; a row of the
-frame takes the full-size ranges where the half-size ones show it holds nothing nearer.
-SGBM's own left-right check (disp12MaxDiff), uniqueness test and speckle filter drop unsure
-matches, and its parabola fit gives the sub-pixel disparity. Each disparity map, affine in
-the image for a plane, is interpolated onto the original left pixels, and each pixel's
-point comes from triangulating the two aligned rays, so its range is along its own ray.
+tens of pixels, does not. So the pair is matched twice: at half size over the whole range,
+and at full size over the far range only, whose finer pixels the far field's small
+disparities need; a row of the frame takes the full-size ranges where the half-size ones show
+it holds nothing nearer. SGBM's own left-right check (disp12MaxDiff), uniqueness test and
+speckle filter drop unsure matches; matches beside a disparity jump go too. Each disparity
+is then refined by least squares over a window (`subpixel.refine`), which removes SGBM's
+pull towards whole pixels and gives the disparity's own error: the band is that error, never
+below `sigma_px`. Each disparity map, affine in the image for a plane, is interpolated onto
+the original left pixels, and each pixel's point comes from triangulating the two aligned
+rays, so its range is along its own ray.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import cv2
@@ -27,8 +31,12 @@ from rovervision.camera.linearize import EpipolarPair
 from rovervision.camera.triangulate import triangulate_rays
 from rovervision.depth.maps import STEREO, RangeMap
 from rovervision.depth.sky import sky_mask
+from rovervision.depth.subpixel import SubpixelConfig, refine
 
 _FIXED_POINT = 16  # OpenCV's disparities are integers in 1/16 px
+# A stereo map measuring less of its frame than this is as good as empty: a wrong rig, or a
+# right image of another frame (the cross-check fails it, the depth command warns)
+NEARLY_EMPTY_SHARE = 0.05
 
 
 @dataclass(frozen=True)
@@ -38,16 +46,18 @@ class StereoConfig:
     scale: float = 0.5  # the whole range is matched at this share of the frame's size
     min_range_m: float = 0.7  # the nearest range searched: sets that search's width
     fine_min_range_m: float | None = 6.0  # the far range matched at full size (None: not)
-    margin: float = 0.06  # the aligned views widened by this share a side (linearize_pair)
     block_px: int = 5  # SGBM block at the matching resolution
     uniqueness: int = 10  # percent by which the best cost must beat the second
     lr_max_diff_px: int = 1  # left-right consistency, px at the matching resolution
     speckle_px: int = 100  # connected regions smaller than this are dropped...
     speckle_range_px: int = 2  # ...when their disparities vary by at most this
-    max_gap_ratio: float = 0.03  # interpolation across larger relative range jumps is refused
+    max_gap_ratio: float = 0.03  # interpolation across larger relative range jumps is refused...
+    max_gap_px: float = 0.5  # ...and across jumps of more than this (matching px)
     edge_px: int = 7  # matches within this window of a disparity jump...
-    edge_ratio: float = 0.1  # ...of more than this share are dropped (SGBM fattens edges)
-    sigma_px: float = 0.25  # disparity error (one sigma, matching px): the error band
+    edge_ratio: float = 0.1  # ...of more than this share are dropped (SGBM fattens edges)...
+    edge_min_px: float = 1.0  # ...and of more than this (a far field's few px would drop all)
+    sigma_px: float = 0.25  # the least disparity error (one sigma, matching px) of the band
+    subpixel: SubpixelConfig = field(default_factory=SubpixelConfig)
     max_range_m: float = 80.0  # beyond this a disparity of a few px says little
 
 
@@ -56,16 +66,12 @@ class _Matching:
 
     def __init__(self, stereo: StereoDepth, scale: float, min_range_m: float) -> None:
         self.stereo, self.conf, self.rig = stereo, stereo.conf, stereo.rig
-        width, height = stereo.size
-        self.match_size = (max(16, round(width * scale)), max(16, round(height * scale)))
-        self.shrink = self.match_size[0] / width
+        self.shrink = scale
         self.min_range_m = min_range_m
 
     @cached_property
     def pair(self) -> EpipolarPair:
-        return linearize_pair(
-            self.rig.left, self.rig.right, image_size=self.match_size, margin=self.conf.margin
-        )
+        return linearize_pair(self.rig.left, self.rig.right, scale=self.shrink)
 
     @property
     def focal_px(self) -> float:
@@ -82,7 +88,9 @@ class _Matching:
 
     @cached_property
     def matcher(self) -> cv2.StereoSGBM:
-        widest = self.focal_px * self.rig.baseline / self.min_range_m
+        # no disparity is wider than the aligned view; SGBM's buffers grow with the search
+        width = self.pair.left.model.image_size[0]
+        widest = min(self.focal_px * self.rig.baseline / self.min_range_m, width)
         block = self.conf.block_px
         return cv2.StereoSGBM.create(
             minDisparity=0,
@@ -110,8 +118,9 @@ class _Matching:
             masks.append(cv2.erode(inside.astype(np.uint8), kernel) > 0)
         return masks[0], masks[1]
 
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Disparity (matching px, float32) on the aligned left image; NaN where unmatched."""
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Disparity and its standard error (matching px, float32) on the aligned left image;
+        NaN where unmatched."""
         images = []
         for image, camera in ((left, self.pair.left), (right, self.pair.right)):
             image = _grey8(image)
@@ -124,7 +133,10 @@ class _Matching:
         wide = [cv2.copyMakeBorder(im, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for im in images]
         raw = self.matcher.compute(wide[0], wide[1])[:, pad:].astype(np.float32) / _FIXED_POINT
         raw[raw <= 0] = np.nan
-        return _drop_edges(self._seen_by_both(raw), self.conf.edge_px, self.conf.edge_ratio)
+        kept = _drop_edges(
+            self._seen_by_both(raw), self.conf.edge_px, self.conf.edge_ratio, self.conf.edge_min_px
+        )
+        return refine(images[0], images[1], kept, self.conf.subpixel)
 
     def _seen_by_both(self, disparity: np.ndarray) -> np.ndarray:
         """Matches whose blocks lie inside both originals: a block on the edge of the black
@@ -140,7 +152,9 @@ class _Matching:
 
     def ranges(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Range along each original left pixel's ray (NaN: none), and its error band."""
-        near = _interpolate(self.disparity(left, right), self.back, self.conf.max_gap_ratio)
+        disparity, sigma = self.disparity(left, right)
+        near = _interpolate(disparity, self.back, self.conf.max_gap_ratio, self.conf.max_gap_px)
+        sigma = cv2.remap(sigma, self.back, None, cv2.INTER_NEAREST, borderValue=np.nan)
         flat = near.ravel()
         keep = np.isfinite(flat)
         at = self.back.reshape(-1, 2)[keep].astype(np.float64)
@@ -153,7 +167,9 @@ class _Matching:
         ranges[keep] = np.einsum("ij,ij->i", points - origins[keep], directions[keep])
         ranges = ranges.reshape(near.shape)
         ranges[(ranges <= 0) | (ranges > self.conf.max_range_m)] = np.nan
-        band = ranges**2 * self.conf.sigma_px / (self.focal_px * self.rig.baseline)
+        # the fit's own error, or sigma_px where that is smaller (calibration, rectification)
+        sigma_px = np.fmax(sigma, self.conf.sigma_px)
+        band = ranges**2 * sigma_px / (self.focal_px * self.rig.baseline)
         return ranges, band
 
 
@@ -202,19 +218,24 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def _drop_edges(disparity: np.ndarray, window: int, ratio: float) -> np.ndarray:
+def _drop_edges(disparity: np.ndarray, window: int, ratio: float, min_jump_px: float) -> np.ndarray:
     """The disparity without the matches near a jump: block matching gives the background
     beside an object the object's disparity, for up to a block's width."""
     measured = np.isfinite(disparity)
     kernel = np.ones((window, window), np.uint8)
     high = cv2.dilate(np.where(measured, disparity, 0).astype(np.float32), kernel)
     low = -cv2.dilate(np.where(measured, -disparity, -np.inf).astype(np.float32), kernel)
-    return np.where(high - low > ratio * low, np.nan, disparity).astype(np.float32)
+    jump = np.maximum(ratio * low, min_jump_px)
+    return np.where(high - low > jump, np.nan, disparity).astype(np.float32)
 
 
-def _interpolate(values: np.ndarray, grid: np.ndarray, max_gap_ratio: float) -> np.ndarray:
+def _interpolate(
+    values: np.ndarray, grid: np.ndarray, max_gap_ratio: float, max_gap_px: float
+) -> np.ndarray:
     """`values` (NaN: none) sampled at `grid` (x, y per pixel): bilinear where the four
-    neighbours are all measured and agree within `max_gap_ratio`, else NaN (no points made up
+    neighbours are all measured and agree within `max_gap_ratio` of the smallest or within
+    `max_gap_px` (the disparity's noise, where a far field's disparities are small), else NaN
+    (no points made up
     between a rock and the ground behind it)."""
     height, width = values.shape
     x, y = grid[..., 0], grid[..., 1]
@@ -227,7 +248,8 @@ def _interpolate(values: np.ndarray, grid: np.ndarray, max_gap_ratio: float) -> 
     )
     with np.errstate(invalid="ignore"):
         low, high = corners.min(axis=0), corners.max(axis=0)
-        ok = inside & np.isfinite(low) & np.isfinite(high) & (high - low <= max_gap_ratio * low)
+        gap = np.maximum(max_gap_ratio * low, max_gap_px)
+        ok = inside & np.isfinite(low) & np.isfinite(high) & (high - low <= gap)
     top = corners[0] * (1 - fx) + corners[1] * fx
     bottom = corners[2] * (1 - fx) + corners[3] * fx
     return np.where(ok, top * (1 - fy) + bottom * fy, np.nan).astype(np.float32)

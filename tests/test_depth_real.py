@@ -1,0 +1,88 @@
+"""Dense stereo on real Mars 2020 NavCam quadrant tiles, as the raw-image feed delivers them:
+the model's optical axis lies near a corner of the tile. No ground truth: the dense ranges
+are checked against the sparse keypoints' triangulation and against a wrong right image."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from rovervision.camera import StereoRig, parse_component_list, triangulate
+from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoDepth
+from rovervision.enhance import clahe
+from tasks.cross_check import CrossCheckConfig, stereo_coverage_check
+
+PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
+TILE = "sol0718_0730679543_043"  # a 2x-binned upper-left quadrant, rocks at every range
+OTHER = "sol0903_0747115033_395"
+
+
+def _load(name: str) -> dict[str, tuple[np.ndarray, object]]:
+    folder = PAIRS / name
+    if not folder.is_dir():
+        pytest.skip("the real Mars 2020 pairs are in the project's shared folder, absent here")
+    out = {}
+    for label in sorted(folder.glob("*.json")):
+        record = json.loads(label.read_text())
+        side = "left" if "LEFT" in record["camera"]["instrument"] else "right"
+        image = cv2.imread(str(label.with_suffix(".png")), cv2.IMREAD_GRAYSCALE)
+        model = parse_component_list(
+            record["camera"]["camera_model_component_list"],
+            units="m",
+            image_size=(image.shape[1], image.shape[0]),
+        )
+        out[side] = (clahe(image), model)
+    return out
+
+
+@pytest.fixture(scope="module")
+def tile():
+    pair = _load(TILE)
+    rig = StereoRig(pair["left"][1], pair["right"][1])
+    depth = StereoDepth(rig)
+    return pair, rig, depth, depth.range_map(pair["left"][0], pair["right"][0])
+
+
+def test_a_quadrant_tile_gets_a_dense_map(tile):
+    _, rig, depth, found = tile
+    assert rig.left.hc > 0.9 * rig.left.image_size[0]  # the axis near the tile's corner
+    below = (depth.rays[1][:, 2] > 0).reshape(found.range_m.shape)  # nav frame: z down
+    # measured: 0.77 of the frame, 0.86 of what lies below the horizon
+    assert found.valid.mean() > 0.65
+    assert found.valid[below].mean() > 0.75
+
+
+def test_dense_ranges_agree_with_the_sparse_keypoints(tile):
+    pair, rig, _, found = tile
+    sift = cv2.SIFT_create(nfeatures=4000)
+    (kl, dl), (kr, dr) = (sift.detectAndCompute(pair[s][0], None) for s in ("left", "right"))
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(dl, dr, k=2)
+    good = [m for m, n in knn if m.distance < 0.7 * n.distance]
+    left = np.array([kl[m.queryIdx].pt for m in good])
+    right = np.array([kr[m.trainIdx].pt for m in good])
+    points, miss = triangulate(rig.left, rig.right, left, right)
+    sparse = np.linalg.norm(points - rig.left.center, axis=1)
+    cols, rows = np.rint(left).astype(int).T
+    dense = found.range_m[rows, cols]
+    use = np.isfinite(dense) & (miss < 0.01 * sparse) & (sparse > 1.0) & (sparse < 40.0)
+    assert use.sum() > 300
+    gap = np.abs(dense[use] - sparse[use]) / sparse[use]
+    # measured: median 0.0022 and p95 0.0106 of range, over 2041 keypoints (bounds 1.5x)
+    assert np.median(gap) < 0.0033
+    assert np.percentile(gap, 95) < 0.016
+
+
+def test_a_right_image_of_another_frame_fails_the_coverage_check(tile):
+    pair, _, depth, found = tile
+    other = _load(OTHER)["right"][0]
+    wrong = depth.range_map(pair["left"][0], other)
+    assert wrong.valid.mean() < NEARLY_EMPTY_SHARE  # measured 0.008
+    conf = CrossCheckConfig()
+    (failed,) = stereo_coverage_check(conf, "site", "pair", wrong.range_m)
+    (passed,) = stereo_coverage_check(conf, "site", "pair", found.range_m)
+    assert not failed["passed"] and failed["check"] == "stereo_unmeasured"
+    assert passed["passed"]
