@@ -25,6 +25,7 @@ def write_site_files(store: str, result: dict, out: Path) -> dict[str, list[Path
     from rovervision.terrain import (
         hazard_png,
         height_png,
+        height_sigma_png,
         hillshade_png,
         ortho_png,
         write_site_terrain,
@@ -63,6 +64,7 @@ def write_site_files(store: str, result: dict, out: Path) -> dict[str, list[Path
         files = written.setdefault(site, [])
         files += write_site_terrain(folder, site, dem, hazards)
         files.append(height_png(dem, folder / "dem.png"))
+        files.append(height_sigma_png(dem, folder / "dem-sigma.png"))
         files.append(hillshade_png(dem, folder / "hillshade.png"))
         files.append(ortho_png(dem, folder / "ortho.png"))
         files.append(hazard_png(hazards, dem, folder / "hazards.png"))

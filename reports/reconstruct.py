@@ -131,8 +131,30 @@ def _depth_parts(order: list[str], maps: dict[str, str]) -> list[html.Html]:
     return parts
 
 
+def _verdicts(dem, hazards) -> html.Html:
+    """The shares of the judged cells the hazard map calls safe, a hazard, or cannot tell
+    (a band straddles a limit), and the DEM's median height sigma."""
+    import numpy as np
+
+    from rovervision.terrain import HAZARD, SAFE, UNKNOWN
+
+    judged = np.isfinite(hazards.slope_deg)
+    if not judged.any():
+        return html.paragraph("No cell has enough DEM around it for a hazard verdict.", note=True)
+    verdict = hazards.traversability[judged]
+    shares = {code: 100.0 * np.mean(verdict == code) for code in (SAFE, HAZARD, UNKNOWN)}
+    sigma = dem.height_sigma[np.isfinite(dem.height_sigma)]
+    median = f"{np.median(sigma) * 1000:.1f} mm" if sigma.size else "not known"
+    return html.paragraph(
+        f"Of the {judged.sum()} cells with enough DEM around them, {shares[SAFE]:.1f} % are "
+        f"safe, {shares[HAZARD]:.1f} % a hazard and {shares[UNKNOWN]:.1f} % undecided "
+        f"(a measure's band straddles its limit); median height sigma {median}."
+    )
+
+
 def _picture_parts(site: str, order: list[str], poses, rigs, clouds, terrain) -> list[html.Html]:
-    """The cloud from above and from the first left camera, the DEM, hillshade, hazards."""
+    """The cloud from above and from the first left camera, the DEM, its height sigma,
+    hillshade, hazards, and the shares of the hazard verdicts."""
     pictures = []
     if site in clouds:
         first = next((p for p in order if poses[p]["pose"] is not None), None)
@@ -153,6 +175,9 @@ def _picture_parts(site: str, order: list[str], poses, rigs, clouds, terrain) ->
         rendered = site_views.terrain_uris(*terrain[site])
         pictures.append(html.figure(rendered["dem"], "DEM heights", "DEM heights (m)"))
         pictures.append(
+            html.figure(rendered["sigma"], "DEM height sigma", "DEM height sigma (mm), one sigma")
+        )
+        pictures.append(
             html.figure(
                 rendered["hillshade"], "DEM hillshade", "hillshade, lit from the north-west"
             )
@@ -166,7 +191,8 @@ def _picture_parts(site: str, order: list[str], poses, rigs, clouds, terrain) ->
         )
     parts = [html.heading("Cloud and terrain")]
     if pictures:
-        return [*parts, html.gallery(pictures)]
+        parts.append(html.gallery(pictures))
+        return parts + ([_verdicts(*terrain[site])] if site in terrain else [])
     return [*parts, html.paragraph("The site was not fused: no cloud, no terrain.")]
 
 

@@ -1,5 +1,6 @@
 """The pictures of one reconstructed site, as image bytes for the page: the fused depth maps,
-the cloud from above and from the rover, the DEM, its hillshade and the hazard map.
+the cloud from above and from the rover, the DEM, its height sigma, its hillshade and the
+hazard map.
 
 They are the renderings `rover-vision reconstruct` writes as files (rovervision.fuse.views,
 rovervision.terrain.images, rovervision.depth.preview), so the report shows what the command
@@ -48,16 +49,19 @@ def cloud_uris(cloud, camera=None) -> dict[str, str]:
 
 
 def terrain_uris(dem, hazards) -> dict[str, str]:
-    """The DEM's heights (with a colour bar), hillshade and hazard map as data: URIs."""
-    from rovervision.terrain import hazard_png, height_png, hillshade_png
+    """The DEM's heights and height sigmas (with colour bars), hillshade and hazard map as
+    data: URIs."""
+    from rovervision.terrain import hazard_png, height_png, height_sigma_png, hillshade_png
 
     with tempfile.TemporaryDirectory(prefix="rover-vision-report-") as folder:
         where = Path(folder)
         height = _read(height_png(dem, where / "dem.png"))
+        sigma = _read(height_sigma_png(dem, where / "dem-sigma.png"))
         shade = _read(hillshade_png(dem, where / "hillshade.png"))
         hazard = _read(hazard_png(hazards, dem, where / "hazards.png"))
     return {
         "dem": html.image_uri(height),
+        "sigma": html.image_uri(sigma),
         "hillshade": html.image_uri(html.fit(shade, MAX_PX), jpeg_quality=JPEG_QUALITY),
         "hazards": html.image_uri(html.fit(hazard, MAX_PX)),
     }

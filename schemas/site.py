@@ -74,7 +74,7 @@ TERRAIN = register(
         pa.schema(
             [
                 ("site_id", pa.string()),
-                ("layer", pa.string()),  # height, count, spread, ortho, filled, slope_deg, ...
+                ("layer", pa.string()),  # height, height_sigma, count, ... (tasks/terrain.py)
                 ("dtype", pa.string()),  # numpy dtype of `data`, little-endian
                 ("rows", pa.int32()),
                 ("cols", pa.int32()),

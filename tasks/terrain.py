@@ -1,9 +1,13 @@
-"""Stage terrain: each fused site's cloud gridded into a DEM (with its count, spread and
-orthoimage) and the hazard layers for a Pragyan-size rover, all on one north-up grid.
+"""Stage terrain: each fused site's cloud gridded into a DEM (with its height sigma, count,
+spread and orthoimage) and the hazard layers for a Pragyan-size rover with their bands, all on
+one north-up grid.
 
 Points are weighted by the inverse variance of their error band, so a stereo point outweighs
-a monocular one in the same cell. Writes `terrain`: one row per site and layer, raw arrays
-with the grid's origin and cell; the reconstruct command writes them out as GeoTIFF and PNG.
+a monocular one in the same cell; each band, along the point's ray, is first projected onto
+the height of the ground (`vertical_band`), its ray running from the camera centre of the
+frame that saw it, which the poses and the pairs' rigs give. Writes `terrain`: one row per
+site and layer, raw arrays with the grid's origin and cell; the reconstruct command writes
+them out as GeoTIFF and PNG.
 """
 
 from __future__ import annotations
@@ -13,17 +17,32 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import pyarrow as pa
 
-from rovervision.terrain import Dem, DemConfig, HazardConfig, HazardMaps, grid_dem, hazard_maps
+from rovervision.fuse import SiteCloud
+from rovervision.terrain import (
+    Dem,
+    DemConfig,
+    HazardConfig,
+    HazardMaps,
+    grid_dem,
+    hazard_maps,
+    vertical_band,
+)
 from schemas import TERRAIN, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.fuse import read_site_clouds
+from tasks.fuse import read_site_clouds, site_frames
+from tasks.place import read_poses
+from tasks.stage_inputs import pair_rigs
 
 STAGE = "terrain"
-STAGE_VERSION = 1
-INPUTS = ("site_models",)
-DEM_LAYERS = ("height", "count", "spread", "ortho", "filled")
+# 2: a height sigma, bands of the hazard measures and verdicts that heed them; the poses and
+# pairs as inputs, for the points' rays
+STAGE_VERSION = 2
+INPUTS = ("site_models", "poses", "pairs")
+DEM_LAYERS = ("height", "height_sigma", "count", "spread", "ortho", "filled")
 HAZARD_LAYERS = ("slope_deg", "step_m", "roughness_m", "traversability", "reasons")
+BAND_LAYERS = ("slope_band_deg", "step_band_m", "roughness_band_m")
+ADDED_LAYERS = ("height_sigma", *BAND_LAYERS)  # stage 2's: version 1 artifacts lack them
 MIN_ERROR_M = 0.001  # bands below a millimetre weigh as a millimetre
 
 
@@ -36,20 +55,35 @@ class TerrainConfig:
 
 
 def key(conf: TerrainConfig, inputs: Inputs, store: ArtifactStore) -> str:
-    """The terrain key: the config and the site models."""
-    return artifact_key("terrain", STAGE_VERSION, asdict(conf), [inputs["site_models"].key])
+    """The terrain key: the config, the site models and the poses and rigs their rays need."""
+    return artifact_key("terrain", STAGE_VERSION, asdict(conf), [inputs[n].key for n in INPUTS])
 
 
-def site_terrain(cloud, conf: TerrainConfig) -> tuple[Dem, HazardMaps]:
-    """A site's DEM and hazard maps from its fused cloud."""
-    error = np.maximum(np.nan_to_num(cloud.error_m, nan=1.0), MIN_ERROR_M)
-    dem = grid_dem(cloud.xyz, cloud.intensity, conf.dem, weights=1.0 / error**2)
+def camera_centres(order: list[str], poses: dict, rigs: dict) -> np.ndarray:
+    """The left camera centre (F, 3) of each of a site's frames, numbered by their place in
+    `order` as the fuse stage numbers them; NaN for a frame without a pose or a rig."""
+    centres = np.full((len(order), 3), np.nan)
+    for frame, pair_id in enumerate(order):
+        pose, rig = poses[pair_id]["pose"], rigs.get(pair_id)
+        if pose is not None and rig is not None:
+            centres[frame] = pose.camera(rig.left).center
+    return centres
+
+
+def site_terrain(
+    cloud: SiteCloud, centres: np.ndarray, conf: TerrainConfig
+) -> tuple[Dem, HazardMaps]:
+    """A site's DEM and hazard maps from its fused cloud (with normals, as the fuse stage
+    makes it) and its frames' camera centres; a point with no band or no ray weighs as 1 m."""
+    band = vertical_band(cloud.xyz, cloud.error_m, centres[cloud.frame], cloud.normals)
+    error = np.maximum(np.nan_to_num(band, nan=1.0), MIN_ERROR_M)
+    dem = grid_dem(cloud.xyz, cloud.intensity, conf.dem, error_m=error)
     return dem, hazard_maps(dem, conf.hazards)
 
 
 def _layer_rows(site: str, dem: Dem, hazards: HazardMaps) -> list[dict]:
     layers = {name: getattr(dem, name) for name in DEM_LAYERS}
-    layers |= {name: getattr(hazards, name) for name in HAZARD_LAYERS}
+    layers |= {name: getattr(hazards, name) for name in (*HAZARD_LAYERS, *BAND_LAYERS)}
     rows = []
     for name, array in layers.items():
         array = np.ascontiguousarray(array)
@@ -71,7 +105,8 @@ def _layer_rows(site: str, dem: Dem, hazards: HazardMaps) -> list[dict]:
 
 
 def read_terrain(store: ArtifactStore, terrain: ArtifactRef) -> dict[str, tuple[Dem, HazardMaps]]:
-    """site_id -> its DEM and hazard maps, as the stage made them."""
+    """site_id -> its DEM and hazard maps, as the stage made them; the layers an artifact of
+    stage version 1 lacks (the height sigma and the bands) read as NaN: not known."""
     grids: dict[str, dict] = {}
     for row in store.read_table(terrain).to_pylist():
         grid = grids.setdefault(
@@ -79,10 +114,13 @@ def read_terrain(store: ArtifactStore, terrain: ArtifactRef) -> dict[str, tuple[
         )
         array = np.frombuffer(row["data"], np.dtype(row["dtype"]))
         grid[row["layer"]] = array.reshape(row["rows"], row["cols"])
+    for grid in grids.values():
+        for name in ADDED_LAYERS:
+            grid.setdefault(name, np.full(grid["height"].shape, np.nan, np.float32))
     return {
         site: (
             Dem(**{n: grid[n] for n in (*DEM_LAYERS, "x0", "y0", "cell_m")}),
-            HazardMaps(**{n: grid[n] for n in HAZARD_LAYERS}),
+            HazardMaps(**{n: grid[n] for n in (*HAZARD_LAYERS, *BAND_LAYERS)}),
         )
         for site, grid in grids.items()
     }
@@ -97,16 +135,19 @@ def run(
     conf: TerrainConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
 ) -> StageResult:
     """The terrain layers of every fused site; returns at once if made before."""
-    models = inputs["site_models"]
-    terrain_key = artifact_key("terrain", STAGE_VERSION, asdict(conf), [models.key])
+    input_refs = [inputs[n] for n in INPUTS]
+    terrain_key = artifact_key("terrain", STAGE_VERSION, asdict(conf), [r.key for r in input_refs])
     if store.exists("terrain", terrain_key):
         return _result(store.ref("terrain", terrain_key), store, reused=True)
-    clouds = read_site_clouds(store, models)
+    clouds = read_site_clouds(store, inputs["site_models"])
+    poses = read_poses(store, inputs["poses"])
+    rigs = pair_rigs(store, inputs["pairs"])
+    frames = site_frames(poses)
     with store.writer(
-        "terrain", TERRAIN, stage_version=STAGE_VERSION, params=asdict(conf), inputs=[models]
+        "terrain", TERRAIN, stage_version=STAGE_VERSION, params=asdict(conf), inputs=input_refs
     ) as out:
         for done, (site, cloud) in enumerate(sorted(clouds.items()), start=1):
-            dem, hazards = site_terrain(cloud, conf)
+            dem, hazards = site_terrain(cloud, camera_centres(frames[site], poses, rigs), conf)
             out.write(pa.Table.from_pylist(_layer_rows(site, dem, hazards), schema=TERRAIN.schema))
             if progress:
                 progress(done, len(clouds))

@@ -7,6 +7,7 @@ import pytest
 import rasterio
 
 from rovervision.terrain import (
+    SAFE,
     DemConfig,
     grid_dem,
     hazard_maps,
@@ -21,12 +22,14 @@ SITE = "B12-20230823T031500"
 
 @pytest.fixture(scope="module")
 def dem():
-    """A 1.2 x 0.8 m patch of a gentle slope off the origin, one corner left unknown."""
+    """A 1.2 x 0.8 m patch of a gentle slope off the origin with 3 mm of noise (the points'
+    bands), one corner left unknown."""
     rng = np.random.default_rng(2)
     xy = rng.uniform((1.0, -0.6), (2.2, 0.2), (60_000, 2))
     xy = xy[(xy[:, 0] < 2.0) | (xy[:, 1] > -0.4)]
-    xyz = np.column_stack([xy, 0.03 * xy[:, 0] + 1.0])
-    return grid_dem(xyz, rng.uniform(0, 1, len(xyz)), DemConfig(half_extent_m=None))
+    xyz = np.column_stack([xy, 0.03 * xy[:, 0] + 1.0 + rng.normal(0, 0.003, len(xy))])
+    intensity, bands = rng.uniform(0, 1, len(xyz)), np.full(len(xyz), 0.003)
+    return grid_dem(xyz, intensity, DemConfig(half_extent_m=None), bands)
 
 
 def test_layers_transform_frame_and_nodata_survive_the_round_trip(dem, tmp_path):
@@ -55,7 +58,9 @@ def test_layers_transform_frame_and_nodata_survive_the_round_trip(dem, tmp_path)
         assert "point2dem" in tags["HOW_MADE"]
 
 
-def test_a_site_writes_its_measurements_as_float32_and_its_classes_as_uint8(dem, tmp_path):
+def test_a_site_writes_its_measurements_and_bands_as_float32_and_its_classes_as_uint8(
+    dem, tmp_path
+):
     maps = hazard_maps(dem)
     measured, classes = write_site_terrain(tmp_path, SITE, dem, maps)
     assert measured.name == f"{SITE}-terrain.tif" and classes.name == f"{SITE}-classes.tif"
@@ -68,14 +73,28 @@ def test_a_site_writes_its_measurements_as_float32_and_its_classes_as_uint8(dem,
         "slope_deg",
         "step_m",
         "roughness_m",
+        "height_sigma_m",
+        "slope_band_deg",
+        "step_band_m",
+        "roughness_band_m",
     ]
     np.testing.assert_array_equal(values["count"], dem.count)
     np.testing.assert_array_equal(values["slope_deg"], maps.slope_deg)
+    layers = {
+        "height_sigma_m": dem.height_sigma,
+        "slope_band_deg": maps.slope_band_deg,
+        "step_band_m": maps.step_band_m,
+        "roughness_band_m": maps.roughness_band_m,
+    }
+    for name, band in layers.items():
+        np.testing.assert_array_equal(values[name], band)  # NaN where NaN
+        assert np.isfinite(band).sum() > 1000 and np.isnan(band).any()
     codes, grid, frame = read_geotiff(classes)
     assert list(codes) == ["filled", "traversability", "reasons"]
     assert all(band.dtype == np.uint8 for band in codes.values())
     np.testing.assert_array_equal(codes["traversability"], maps.traversability)
     np.testing.assert_array_equal(codes["filled"].astype(bool), dem.filled)
     assert grid.tags["SITE_ID"] == SITE and frame == site_frame(SITE)
+    assert (maps.traversability == SAFE).sum() > 1000  # the bands let the 3 mm noise pass
     with rasterio.open(classes) as src:
         assert src.nodata is None  # 0 is "unknown" among the codes

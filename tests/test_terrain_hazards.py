@@ -1,7 +1,9 @@
-"""Hazard maps for a Pragyan-size rover: slope, steps, roughness, the verdicts, and their PNG."""
+"""Hazard maps for a Pragyan-size rover: slope, steps, roughness, their bands from the DEM's
+height sigmas, the verdicts, and their PNG."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
@@ -24,12 +26,14 @@ from rovervision.terrain.images import LEGEND_HEIGHT_PX, LEGEND_MIN_WIDTH_PX, UN
 
 CELL = 0.02
 N = 151  # 3 x 3 m, the origin at cell (75, 75)
+SURE = 0.001  # the DEM's floor on a cell's height sigma
 
 
-def _dem(height: np.ndarray) -> Dem:
+def _dem(height: np.ndarray, sigma: float = SURE) -> Dem:
     shape = height.shape
     return Dem(
         height=height.astype(np.float32),
+        height_sigma=np.full(shape, sigma, np.float32),
         count=np.ones(shape, np.int32),
         spread=np.zeros(shape, np.float32),
         ortho=np.full(shape, 0.5, np.float32),
@@ -47,6 +51,12 @@ def _xy() -> tuple[np.ndarray, np.ndarray]:
 
 def _col_at(x: float) -> int:
     return N // 2 + round(x / CELL)
+
+
+def _shares(maps) -> dict[int, float]:
+    """The share of the judged cells (those with measures) of each verdict."""
+    verdict = maps.traversability[np.isfinite(maps.slope_deg)]
+    return {code: float(np.mean(verdict == code)) for code in (UNKNOWN, SAFE, HAZARD)}
 
 
 def test_the_slope_of_a_tilted_plane_is_atan_of_its_gradient():
@@ -149,3 +159,78 @@ def test_the_hazard_png_colours_safe_green_hazards_red_and_unknown_grey(tmp_path
     assert green > red + 40 and green > blue + 40
     assert tuple(image[5, 75]) == UNKNOWN_BGR
     assert (image[N:] < 128).any()  # the legend's text and scale bar
+
+
+def test_noise_within_its_band_is_never_a_hazard():
+    sigma = 0.002
+    height = np.random.default_rng(13).normal(0.0, sigma, (N, N))
+    tight = HazardConfig(max_roughness_m=0.01)
+    # band_k 0 gives the verdicts before the bands: the noise reads as rough nearly everywhere
+    unbanded = hazard_maps(_dem(height, sigma), dataclasses.replace(tight, band_k=0))
+    assert _shares(unbanded)[HAZARD] > 0.99
+    assert (unbanded.reasons[unbanded.reasons > 0] == ROUGH).all()
+    maps = hazard_maps(_dem(height, sigma), tight)
+    assert _shares(maps)[HAZARD] == 0 and _shares(maps)[UNKNOWN] == 1  # 1 cm: cannot tell
+    assert _shares(hazard_maps(_dem(height, sigma)))[SAFE] == 1  # within 5 cm it can
+    # the peak-to-peak bands are what the noise reads as (measured: 1.0 % and 1.8 % apart)
+    for measure, band in (
+        (maps.roughness_m, maps.roughness_band_m),
+        (maps.step_m, maps.step_band_m),
+    ):
+        assert np.nanmedian(measure) == pytest.approx(np.nanmedian(band), rel=0.05)
+    assert np.nanmedian(maps.roughness_band_m) == pytest.approx(6.88 * sigma, rel=0.01)  # d2(2025)
+    assert np.nanmedian(maps.step_band_m) == pytest.approx(3.93 * sigma, rel=0.01)  # d2(25)
+
+
+def test_a_ten_centimetre_step_under_five_millimetres_of_noise_is_still_a_hazard():
+    x, _ = _xy()
+    height = np.where(x > 0, 0.1, 0.0) + np.random.default_rng(17).normal(0.0, 0.005, (N, N))
+    maps = hazard_maps(_dem(height, 0.005))
+    line = slice(20, -20), slice(_col_at(0.0), _col_at(0.0) + 2)
+    assert (maps.traversability[line] == HAZARD).all() and (maps.reasons[line] & STEP).all()
+    # measured at least 6.6 cm past twice the band, against the 5 cm limit
+    assert (maps.step_m[line] - 2 * maps.step_band_m[line]).min() > 0.06
+    for x_away in (-1.0, 1.0):  # a metre away the 5 mm noise leaves flat ground undecided
+        assert (maps.traversability[20:-20, _col_at(x_away)] == UNKNOWN).all()
+
+
+def test_a_step_near_its_limit_is_unknown_under_a_wide_band_and_a_hazard_under_a_narrow_one():
+    x, _ = _xy()
+    line = slice(20, -20), slice(_col_at(0.0), _col_at(0.0) + 2)
+    for sigma, verdict in ((0.005, UNKNOWN), (0.0005, HAZARD)):
+        noise = np.random.default_rng(19).normal(0.0, sigma, (N, N))
+        maps = hazard_maps(_dem(np.where(x > 0, 0.055, 0.0) + noise, sigma))
+        assert (maps.traversability[line] == verdict).all()
+        assert bool(maps.reasons[line].any()) == (verdict == HAZARD)
+
+
+def test_the_slope_band_is_the_plane_fits_gradient_error():
+    sigma, side = 0.01, 45
+    x, y = _xy()
+    true = math.degrees(math.atan(math.hypot(0.1, 0.05)))
+    errors, bands = [], []
+    for seed in range(4):
+        noise = np.random.default_rng(23 + seed).normal(0.0, sigma, (N, N))
+        maps = hazard_maps(_dem(0.1 * x + 0.05 * y + noise, sigma))
+        errors.append(maps.slope_deg[22:-22, 22:-22] - true)
+        bands.append(maps.slope_band_deg[22:-22, 22:-22])
+    # a full window: var b = var c = sigma^2 / (n sxx), sxx that of 45 evenly spaced cells
+    tan_band = math.sqrt(2 * sigma**2 / (side**2 * (side**2 - 1) / 12)) / CELL
+    expected = math.degrees(tan_band / (1 + 0.1**2 + 0.05**2))
+    assert np.asarray(bands) == pytest.approx(expected, rel=1e-3)  # at the measured slope
+    # the band bounds the gradient's error; a tilted plane's slope errs by its radial part
+    # alone, 1 / sqrt(2) of it (measured 0.72 over these 4 noise draws, 0.70 over 20)
+    rms = math.sqrt(np.mean(np.square(errors)))
+    assert rms / expected == pytest.approx(1 / math.sqrt(2), abs=0.08)
+
+
+def test_a_known_height_without_a_sigma_gets_no_verdict_within_its_windows():
+    dem = _dem(np.zeros((N, N)))
+    dem.height_sigma[100, 100] = np.nan
+    maps = hazard_maps(dem)
+    assert np.isinf(maps.step_band_m[100, 100]) and np.isinf(maps.roughness_band_m[100, 80])
+    assert np.isfinite(maps.step_band_m[100, 97])  # beyond the wheel window, not the footprint
+    # the footprint windows around it (22 cells each way), widened to the strided centres
+    assert (maps.traversability[100, 76:124] == UNKNOWN).all()
+    assert maps.traversability[100, 75] == maps.traversability[100, 124] == SAFE
+    assert maps.traversability[40, 40] == SAFE

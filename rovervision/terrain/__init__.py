@@ -1,11 +1,12 @@
 """A site's terrain from its fused point cloud: a DEM gridded as ASP's point2dem grids one,
-hazard maps for a Pragyan-size rover, GeoTIFF files in the site frame and PNG renderings.
+with each cell's height sigma, hazard maps for a Pragyan-size rover that heed those sigmas,
+GeoTIFF files in the site frame and PNG renderings.
 
 numpy and OpenCV only at import; rasterio (the optional `site` extra) is imported by the
 GeoTIFF functions when they run.
 """
 
-from rovervision.terrain.dem import Dem, DemConfig, grid_dem
+from rovervision.terrain.dem import Dem, DemConfig, grid_dem, vertical_band
 from rovervision.terrain.geotiff import (
     RasterGrid,
     read_geotiff,
@@ -24,7 +25,14 @@ from rovervision.terrain.hazards import (
     HazardMaps,
     hazard_maps,
 )
-from rovervision.terrain.images import hazard_png, height_png, hillshade, hillshade_png, ortho_png
+from rovervision.terrain.images import (
+    hazard_png,
+    height_png,
+    height_sigma_png,
+    hillshade,
+    hillshade_png,
+    ortho_png,
+)
 
 __all__ = [
     "HAZARD",
@@ -42,11 +50,13 @@ __all__ = [
     "hazard_maps",
     "hazard_png",
     "height_png",
+    "height_sigma_png",
     "hillshade",
     "hillshade_png",
     "ortho_png",
     "read_geotiff",
     "site_frame",
+    "vertical_band",
     "write_geotiff",
     "write_site_terrain",
 ]

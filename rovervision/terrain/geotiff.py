@@ -9,7 +9,8 @@ A GeoTIFF's bands share one data type, so the layers go to two files: measuremen
 float32 with NaN for unknown, and class layers (traversability, reasons, filled) in uint8,
 where the codes stay exact, take a quarter of the space, read as categories in GIS tools,
 and "unknown" is the code 0 rather than NaN. Point counts go with the measurements: float32
-holds counts exactly up to 2^24.
+holds counts exactly up to 2^24. The height sigma and the hazard measures' bands follow the
+layers the files held before them, which so keep their band numbers.
 """
 
 from __future__ import annotations
@@ -147,8 +148,8 @@ def read_geotiff(path: str | Path) -> tuple[dict[str, np.ndarray], RasterGrid, s
 def write_site_terrain(
     directory: str | Path, site_id: str, dem: Dem, hazards: HazardMaps | None = None
 ) -> tuple[Path, Path]:
-    """A site's measurement and class layers as `<site>-terrain.tif` (float32) and
-    `<site>-classes.tif` (uint8) in `directory`; their paths."""
+    """A site's measurement layers, then their bands, as `<site>-terrain.tif` (float32), and
+    its class layers as `<site>-classes.tif` (uint8) in `directory`; their paths."""
     directory = Path(directory)
     frame = site_frame(site_id)
     tags = {"SITE_ID": site_id}
@@ -159,13 +160,20 @@ def write_site_terrain(
         "count": dem.count.astype(np.float32),
     }
     classes = {"filled": dem.filled}
+    bands = {"height_sigma_m": dem.height_sigma}
     if hazards is not None:
         measured |= {
             "slope_deg": hazards.slope_deg,
             "step_m": hazards.step_m,
             "roughness_m": hazards.roughness_m,
         }
+        bands |= {
+            "slope_band_deg": hazards.slope_band_deg,
+            "step_band_m": hazards.step_band_m,
+            "roughness_band_m": hazards.roughness_band_m,
+        }
         classes |= {"traversability": hazards.traversability, "reasons": hazards.reasons}
+    measured |= bands
     return (
         write_geotiff(directory / f"{site_id}-terrain.tif", measured, dem, frame, tags=tags),
         write_geotiff(directory / f"{site_id}-classes.tif", classes, dem, frame, tags=tags),

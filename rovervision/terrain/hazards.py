@@ -16,12 +16,28 @@ square as wide as the footprint is long.
   the largest of the four evaluated centres around it, so a rough spot's hazard may widen by
   up to one stride but is not smoothed away.
 
-A cell gets a verdict only if its own height is known (measured or hole-filled) and at least
-`min_coverage` of its footprint window is known; elsewhere it is unknown.
+Each measure has a band from the DEM's height sigmas, s being the root-mean-square sigma of
+the n known cells of the measure's window, their errors taken as independent:
+
+- slope: the rms error of the fitted gradient, sqrt(var b + var c) of the least-squares
+  plane through n cells of sigma s, in degrees; it bounds the error of the gradient's length.
+- step and roughness: noise biases a peak-to-peak up, and moves it by at most the noise's
+  own peak-to-peak, which is about d2(n) s, d2 the expected range of n standard normals (3.9
+  over a 25-cell wheel window, 6.9 over 2025 footprint cells). That is their band;
+  roughness's is taken perpendicular to the plane and widened as the roughness is.
+
+A test calls a cell a hazard only where its measure exceeds the limit by more than
+`band_k` bands, and safe only where the measure plus `band_k` bands is within the limit. A
+cell is a hazard if a test calls it one, safe if every test does, and unknown where a band
+straddles a limit and no test calls it a hazard: the data cannot tell. A cell gets no
+verdict either unless its own height is known (measured or hole-filled) and at least
+`min_coverage` of its footprint window is known.
 """
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -54,6 +70,10 @@ class HazardConfig:
     max_roughness_m: float = 0.05
     min_coverage: float = 0.5  # share of known cells in the footprint window for a verdict
     roughness_stride_cells: int = 4  # roughness is evaluated exactly at every 4th cell
+    # a verdict needs its measure 2 bands clear of the limit: noise moves a slope past twice
+    # its band (a Rayleigh tail) in 1.8 % of windows, a peak-to-peak past twice its band in
+    # about 1 of 200,000 full wheel windows (25 cells), and in fewer of larger windows
+    band_k: float = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +85,9 @@ class HazardMaps:
     roughness_m: np.ndarray  # float32, peak-to-peak deviation from the footprint plane
     traversability: np.ndarray  # uint8: UNKNOWN 0, SAFE 1, HAZARD 2
     reasons: np.ndarray  # uint8 bits of the failed tests: SLOPE 1, STEP 2, ROUGH 4
+    slope_band_deg: np.ndarray  # float32, each measure's band from the height sigmas
+    step_band_m: np.ndarray
+    roughness_band_m: np.ndarray
 
 
 def _odd_cells(length_m: float, cell_m: float) -> int:
@@ -80,9 +103,40 @@ def _box(image: np.ndarray, side: int) -> np.ndarray:
     )
 
 
-def _plane_fit(height: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _window_sigma(
+    variance: np.ndarray, unbanded: np.ndarray, count: np.ndarray, side: int
+) -> np.ndarray:
+    """The root-mean-square height sigma of each window's `count` known cells from their
+    `variance` (0 where unknown); inf where a known cell of the window has no sigma."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(np.maximum(_box(variance, side), 0.0) / count)
+    return np.where(_box(unbanded, side) > 0.5, np.inf, rms)
+
+
+@functools.lru_cache(maxsize=4)
+def _range_table(largest: int) -> np.ndarray:
+    """d2(n) for n = 0..largest: the expected range of n independent standard normals,
+    the integral of 1 - Phi^n - (1 - Phi)^n over the line (zero at both ends of this one)."""
+    x, dx = np.linspace(-8.5, 8.5, 851, retstep=True)
+    cdf = 0.5 * (1.0 + np.array([math.erf(v / math.sqrt(2.0)) for v in x]))
+    n = np.arange(largest + 1, dtype=np.float64)[:, None]
+    table = (1.0 - cdf**n - (1.0 - cdf) ** n).sum(axis=1) * dx
+    table[0] = 0.0
+    return table
+
+
+def _noise_range(count: np.ndarray, largest: int) -> np.ndarray:
+    """d2 of each window's known-cell count (at most `largest`)."""
+    n = np.clip(np.rint(count), 0, largest).astype(np.int64)
+    return _range_table(largest)[n]
+
+
+def _plane_fit(
+    height: np.ndarray, side: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Least-squares plane z = a + b col + c row over the known cells of each window:
-    (b, c) in metres per cell and the window's known-cell count."""
+    (b, c) in metres per cell, the window's known-cell count, and var b + var c for cells
+    of unit height variance, (sxx + syy) / (n det)."""
     known = np.isfinite(height)
     z = np.where(known, height, 0.0)
     k = known.astype(np.float64)
@@ -99,7 +153,8 @@ def _plane_fit(height: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray, n
         det = sxx * syy - sxy * sxy
         b = (syy * sxz - sxy * syz) / det
         c = (sxx * syz - sxy * sxz) / det
-    return b, c, n
+        gain = (sxx + syy) / (n * det)
+    return b, c, n, gain
 
 
 def _peak_to_peak(
@@ -151,16 +206,17 @@ def _step(height: np.ndarray, side: int) -> np.ndarray:
 
 
 def hazard_maps(dem: Dem, conf: HazardConfig = HazardConfig()) -> HazardMaps:
-    """Slope, step and roughness maps of `dem` and each cell's verdict for the rover.
-
-    Measured on this project's 2-core machine, shared with other jobs: 0.45-1.1 s for a
-    1001 x 1001 DEM of 2 cm cells (45-cell footprint window, roughness stride 4).
-    """
+    """Slope, step and roughness maps of `dem`, their bands, and each cell's verdict for the
+    rover. A known height without a sigma gives the windows holding it no band: no verdict."""
     height = dem.height.astype(np.float64)
     known = np.isfinite(height)
     height -= height[known].mean() if known.any() else 0.0  # small numbers keep moments exact
+    given = dem.height_sigma.astype(np.float64)
+    banded = known & np.isfinite(given)
+    variance = np.where(banded, given**2, 0.0)
+    unbanded = (known & ~banded).astype(np.float64)
     side = _odd_cells(max(conf.footprint_m), dem.cell_m)
-    b, c, known_in_window = _plane_fit(height, side)
+    b, c, known_in_window, gain = _plane_fit(height, side)
     covered = known & (known_in_window >= conf.min_coverage * side * side)
     b[~covered] = np.nan
     c[~covered] = np.nan
@@ -170,15 +226,30 @@ def hazard_maps(dem: Dem, conf: HazardConfig = HazardConfig()) -> HazardMaps:
     perpendicular = 1.0 / np.sqrt(1.0 + tan_slope[::stride, ::stride] ** 2)
     coarse = _peak_to_peak(height, b, c, side, stride) * perpendicular
     rough = _widen_back(coarse, stride, height.shape)
-    step = _step(height, _odd_cells(conf.wheel_diameter_m, dem.cell_m))
+    wheel = _odd_cells(conf.wheel_diameter_m, dem.cell_m)
+    step = _step(height, wheel)
+    footprint_sigma = _window_sigma(variance, unbanded, known_in_window, side)
+    with np.errstate(invalid="ignore"):  # 0 x inf: one cell, its sigma unknown, has no band
+        tan_band = np.sqrt(gain) * footprint_sigma / dem.cell_m
+        slope_band = np.degrees(tan_band / (1.0 + tan_slope**2))
+        noise = _noise_range(known_in_window[::stride, ::stride], side * side)
+        coarse_band = noise * footprint_sigma[::stride, ::stride] * perpendicular
+        rough_band = _widen_back(coarse_band, stride, height.shape)
+        known_in_wheel = _box(known.astype(np.float64), wheel)
+        noise = _noise_range(known_in_wheel, wheel * wheel)
+        step_band = noise * _window_sigma(variance, unbanded, known_in_wheel, wheel)
     judged = covered & np.isfinite(slope) & np.isfinite(rough) & np.isfinite(step)
-    reasons = (
-        np.where(slope > conf.max_slope_deg, SLOPE, 0)
-        | np.where(step > conf.max_step_m, STEP, 0)
-        | np.where(rough > conf.max_roughness_m, ROUGH, 0)
-    ).astype(np.uint8)
-    reasons[~judged] = 0
-    verdict = np.where(judged, np.where(reasons > 0, HAZARD, SAFE), UNKNOWN).astype(np.uint8)
+    reasons = np.zeros(height.shape, np.uint8)
+    safe = judged.copy()
+    tests = (
+        (slope, slope_band, conf.max_slope_deg, SLOPE),
+        (step, step_band, conf.max_step_m, STEP),
+        (rough, rough_band, conf.max_roughness_m, ROUGH),
+    )
+    for measure, band, limit, bit in tests:
+        reasons[judged & (measure - conf.band_k * band > limit)] |= bit
+        safe &= measure + conf.band_k * band <= limit
+    verdict = np.where(reasons > 0, HAZARD, np.where(safe, SAFE, UNKNOWN)).astype(np.uint8)
 
     def masked(values: np.ndarray) -> np.ndarray:
         return np.where(judged, values, np.nan).astype(np.float32)
@@ -189,4 +260,7 @@ def hazard_maps(dem: Dem, conf: HazardConfig = HazardConfig()) -> HazardMaps:
         roughness_m=masked(rough),
         traversability=verdict,
         reasons=reasons,
+        slope_band_deg=masked(slope_band),
+        step_band_m=masked(step_band),
+        roughness_band_m=masked(rough_band),
     )

@@ -125,7 +125,30 @@ def hazard_png(hazards: HazardMaps, dem: Dem, path: str | Path) -> Path:
 def height_png(dem: Dem, path: str | Path, size_px: tuple[int, int] = (800, 640)) -> Path:
     """The heights colour-mapped (viridis) with a colour bar and site-frame axes in metres,
     `size_px` (width, height) pixels."""
-    # imported here: matplotlib is slow to import and only this rendering uses it
+    return _mapped_png(dem.height, dem, path, "viridis", "height (m)", size_px)
+
+
+def height_sigma_png(dem: Dem, path: str | Path, size_px: tuple[int, int] = (800, 640)) -> Path:
+    """The heights' one-sigma bands in millimetres, colour-mapped (magma) as `height_png`;
+    the scale stops at the 99th percentile, so that a few far cells do not wash out the rest."""
+    values = dem.height_sigma * 1000.0
+    known = values[np.isfinite(values)]
+    top = float(np.percentile(known, 99)) if known.size else None
+    return _mapped_png(values, dem, path, "magma", "height sigma (mm)", size_px, top)
+
+
+def _mapped_png(
+    values: np.ndarray,
+    dem: Dem,
+    path: str | Path,
+    cmap: str,
+    label: str,
+    size_px: tuple[int, int],
+    vmax: float | None = None,
+) -> Path:
+    """`values` on the DEM's grid colour-mapped (up to `vmax` if given) with a colour bar
+    `label`led, unknown slate."""
+    # imported here: matplotlib is slow to import and only these renderings use it
     from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -144,13 +167,14 @@ def height_png(dem: Dem, path: str | Path, size_px: tuple[int, int] = (800, 640)
     )
     slate = tuple(c / 255 for c in reversed(UNKNOWN_BGR))
     shown = axes.imshow(
-        np.ma.masked_invalid(dem.height),
+        np.ma.masked_invalid(values),
         extent=extent,
         origin="upper",
-        cmap=colormaps["viridis"].with_extremes(bad=slate),
+        cmap=colormaps[cmap].with_extremes(bad=slate),
+        vmax=vmax,
         interpolation="nearest",
     )
-    figure.colorbar(shown, ax=axes, label="height (m)")
+    figure.colorbar(shown, ax=axes, label=label)
     axes.set_xlabel("site x (m)")
     axes.set_ylabel("site y (m), north up")
     axes.set_aspect("equal")
