@@ -35,7 +35,7 @@ from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
 from tasks.training_set import truth_digest
 
 STAGE = "place"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: frames of one acquisition (the tiles of one frame) share its pose
 INPUTS = ("pairs", "products", "enhanced", "depth", "truth")
 POSE_SOURCES = ("odometry", "sfm", "truth")
 
@@ -163,20 +163,23 @@ def _truth_placement(poses: dict[str, FramePose], order: list[str]) -> Placement
     )
 
 
-def _frames(store, enhanced, pair_ids: set[str], rigs, attitude) -> list[SiteFrame]:
+def _frames(store, enhanced, pair_ids: set[str], rigs, attitude, times) -> list[SiteFrame]:
     frames = []
     for pair in pairs_of(store, enhanced):
         pair_id = pair[0]["pair_id"]
         if pair_id in pair_ids and len(pair) == 2 and rigs.get(pair_id) is not None:
             left, right = (decode_image(row) for row in pair)
             roll, pitch = attitude.get(pair_id, (None, None))
-            frames.append(SiteFrame(pair_id, left, right, rigs[pair_id], roll, pitch))
+            frames.append(
+                SiteFrame(pair_id, left, right, rigs[pair_id], roll, pitch, times.get(pair_id))
+            )
     return frames
 
 
-def _odometry(conf, store, inputs, order, rigs, attitude) -> Placement:
+def _odometry(conf, store, inputs, order, rigs, attitude, times) -> Placement:
     """The site's frames placed by odometry, in traverse order, through their fused maps."""
-    frames = {f.pair_id: f for f in _frames(store, inputs["enhanced"], set(order), rigs, attitude)}
+    frames = _frames(store, inputs["enhanced"], set(order), rigs, attitude, times)
+    frames = {f.pair_id: f for f in frames}
     maps = fused_maps(store, inputs["depth"], set(order))
     chain = [frames[pid] for pid in order if pid in frames and pid in maps]
     ranges = [(maps[f.pair_id].range_m, maps[f.pair_id].error_m) for f in chain]
@@ -274,9 +277,10 @@ def run(
         if known is not None:
             placement = _truth_placement(known, order)
         elif conf.poses == "sfm":
-            placement = place_site(_frames(store, enhanced, set(order), rigs, attitude), conf.place)
+            frames = _frames(store, enhanced, set(order), rigs, attitude, times)
+            placement = place_site(frames, conf.place)
         else:
-            placement = _odometry(conf, store, inputs, order, rigs, attitude)
+            placement = _odometry(conf, store, inputs, order, rigs, attitude, times)
         pose_rows += _pose_rows(site, order, pairs, placement, conf.poses)
         check_rows += _check_rows(site, placement)
         for (x, y, z), error in zip(placement.points, placement.point_errors):

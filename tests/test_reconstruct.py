@@ -174,6 +174,34 @@ def test_odometry_stops_at_a_frame_it_cannot_place(drop):
     assert placed.reason.startswith("registered check failed: 0.333")
 
 
+def test_frames_of_one_acquisition_share_its_pose(drop):
+    """The tiles of one Mars 2020 frame share their time: odometry between them (a few
+    columns of overlap) would fail, and their models are in one rover frame already."""
+    from datetime import datetime
+
+    import cv2
+
+    from rovervision.camera import StereoRig, read_model
+    from rovervision.place.odometry import place_by_odometry
+    from rovervision.place.sfm import SiteFrame
+
+    rig = StereoRig(
+        *(read_model(drop / "truth" / "rig" / f"{s}.cahv", units="m") for s in ("left", "right"))
+    )
+    left = cv2.imread(str(sorted(drop.glob("nav/data/calibrated/*/*_ncl_*.png"))[0]), -1)
+    blank = np.zeros_like(left)  # no feature to match: only the shared time places it
+    moment = datetime(2024, 4, 4, 1, 39, 4, 533000)
+    frames = [SiteFrame("tile01", left, left, rig, taken_at=moment)]
+    frames.append(SiteFrame("tile04", blank, blank, rig, taken_at=moment))
+    maps = [(np.full(left.shape, np.nan, np.float32),) * 2] * 2
+    placed = place_by_odometry(frames, maps)
+    assert placed.ok and list(placed.poses) == ["tile01", "tile04"]
+    np.testing.assert_array_equal(placed.poses["tile04"].rotation, placed.poses["tile01"].rotation)
+    np.testing.assert_array_equal(placed.poses["tile04"].position, placed.poses["tile01"].position)
+    later = [frames[0], SiteFrame("later", blank, blank, rig, taken_at=moment.replace(second=9))]
+    assert list(place_by_odometry(later, maps).poses) == ["tile01"]
+
+
 def test_wrong_options_are_refused_before_anything_starts(drop, tmp_path):
     runner = CliRunner()
     store, out = str(tmp_path / "store"), str(tmp_path / "out")

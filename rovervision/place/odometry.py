@@ -102,6 +102,12 @@ def _next_from(frame, following, camera, ranges, errors, features, conf: Odometr
     return np.linalg.inv(cam_from_rover_b) @ cam_from_rover_a, inliers
 
 
+def _one_acquisition(before: SiteFrame, frame: SiteFrame) -> bool:
+    """Both frames taken at the same moment (Mars 2020's tiles of one frame share their
+    time to the millisecond), so at one rover pose."""
+    return before.taken_at is not None and before.taken_at == frame.taken_at
+
+
 def place_by_odometry(
     frames: Sequence[SiteFrame],
     range_maps: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -132,6 +138,12 @@ def place_by_odometry(
 
     for index in range(1, len(frames)):
         before, frame = frames[index - 1], frames[index]
+        if _one_acquisition(before, frame):
+            # the tiles of one frame: their models are in the rover frame of one moment
+            poses[frame.pair_id] = dataclasses.replace(poses[before.pair_id], pair_id=frame.pair_id)
+            tie_points[frame.pair_id] = conf.place.min_tie_points
+            tie_points.setdefault(before.pair_id, conf.place.min_tie_points)
+            continue
         pair = (features[index - 1], features[index])
         step, inliers = _next_from(
             before, frame, camera_of(frame), *range_maps[index - 1], pair, conf

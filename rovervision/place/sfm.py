@@ -15,6 +15,7 @@ import time
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 import cv2
@@ -39,6 +40,7 @@ class SiteFrame:
     rig: StereoRig  # the pair's own models, rover frame, metres
     roll_deg: float | None = None  # inclinometer, from the labels
     pitch_deg: float | None = None
+    taken_at: datetime | None = None  # the left image's time, where the label gives it
 
 
 @dataclass(frozen=True)
