@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from cli.common import fail
+from cli.common import console, fail
 
 if TYPE_CHECKING:  # numpy and the camera models load when a command runs, not for `--help`
     import numpy as np
@@ -20,7 +19,6 @@ if TYPE_CHECKING:  # numpy and the camera models load when a command runs, not f
 app = typer.Typer(
     help="Inspect CAHV/CAHVOR/CAHVORE camera models and stereo rigs.", no_args_is_help=True
 )
-console = Console()
 
 UnitsOption = Annotated[
     str,

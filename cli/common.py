@@ -8,6 +8,7 @@ import importlib.util
 import logging
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -17,7 +18,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-console = Console()
+# Piped to a file or a log, a table keeps its full ids and unwrapped columns: rich would
+# otherwise lay it out for 80 columns
+console = Console(width=None if sys.stdout.isatty() else 4096)
 
 # options several commands take, written once
 DropArgument = Annotated[

@@ -12,12 +12,11 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from cli.checks import check_store
-from cli.common import fail
+from cli.common import console, fail
 
 if TYPE_CHECKING:
     from storage import ArtifactStore
@@ -26,7 +25,6 @@ if TYPE_CHECKING:
 app = typer.Typer(
     help="Look inside an artifact store (a folder or s3://bucket/prefix).", no_args_is_help=True
 )
-console = Console()
 
 StoreArgument = Annotated[str, typer.Argument(help="The store: a folder or s3://bucket/prefix.")]
 
