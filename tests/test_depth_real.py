@@ -56,6 +56,16 @@ def test_a_quadrant_tile_gets_a_dense_map(tile):
     assert found.valid[below].mean() > 0.75
 
 
+def test_the_pair_that_crashed_sgbm_gets_its_map():
+    """Sol 903 took the depth stage down with a segmentation fault in SGBM: an aligned view
+    around the tile's corner axis asked it for some 120,000 disparities."""
+    pair = _load(OTHER)
+    depth = StereoDepth(StereoRig(pair["left"][1], pair["right"][1]))
+    assert depth.whole.matcher.getNumDisparities() <= depth.whole.pair.left.model.image_size[0]
+    found = depth.range_map(pair["left"][0], pair["right"][0])
+    assert found.valid.mean() > 0.5  # measured 0.61
+
+
 def test_dense_ranges_agree_with_the_sparse_keypoints(tile):
     pair, rig, _, found = tile
     sift = cv2.SIFT_create(nfeatures=4000)
