@@ -73,7 +73,9 @@ class MonoConfig:
             raise ValueError(f"input size {self.input_size} must be a multiple of {step}")
 
 
-def _conv(cin: int, cout: int, kernel: int = 3) -> list[nn.Module]:
+def _conv(cin: int, cout: int, kernel: int = 3, batch_norm: bool = True) -> list[nn.Module]:
+    if not batch_norm:  # the exported graph's form: BatchNorm folded into the convolution
+        return [nn.Conv2d(cin, cout, kernel, padding=kernel // 2), nn.ReLU(inplace=True)]
     return [
         nn.Conv2d(cin, cout, kernel, padding=kernel // 2, bias=False),
         nn.BatchNorm2d(cout),
@@ -89,18 +91,22 @@ class MonoDepthNet(nn.Module):
     conv-BN-ReLU, upsampled bilinearly, added to that level's skip, then one 3x3 conv-BN-ReLU.
     """
 
-    def __init__(self, size: int, widths: tuple[int, ...]) -> None:
+    def __init__(self, size: int, widths: tuple[int, ...], batch_norm: bool = True) -> None:
         super().__init__()
         self.register_buffer("rows", torch.linspace(-1.0, 1.0, size).view(1, 1, size, 1))
         ins = (2, *widths[:-1])
+        bn = batch_norm
         self.down = nn.ModuleList(
-            nn.Sequential(*_conv(cin, cout), *_conv(cout, cout)) for cin, cout in zip(ins, widths)
+            nn.Sequential(*_conv(cin, cout, batch_norm=bn), *_conv(cout, cout, batch_norm=bn))
+            for cin, cout in zip(ins, widths)
         )
         fine = range(len(widths) - 2, -1, -1)
         self.lateral = nn.ModuleList(
-            nn.Sequential(*_conv(widths[i + 1], widths[i], 1)) for i in fine
+            nn.Sequential(*_conv(widths[i + 1], widths[i], 1, batch_norm=bn)) for i in fine
         )
-        self.fuse = nn.ModuleList(nn.Sequential(*_conv(widths[i], widths[i])) for i in fine)
+        self.fuse = nn.ModuleList(
+            nn.Sequential(*_conv(widths[i], widths[i], batch_norm=bn)) for i in fine
+        )
         self.head = nn.Conv2d(widths[0], 1, 1)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -206,9 +212,12 @@ def train(
     out: Path,
     training_set: str = "",
     max_steps: int | None = None,
+    start_from: nn.Module | None = None,
 ) -> MonoResult:
     """Train on `train_set`, stop early on `val_set`, export the best weights to `out`.
-    `max_steps` (batches in all) cuts a run short: for smoke tests."""
+    `max_steps` (batches in all) cuts a run short: for smoke tests. `start_from` is a network
+    to fine-tune (e.g. the shipped one, `training.adapt_mono.shipped_network`) instead of a
+    new one."""
     for name, split in (("training", train_set), ("validation", val_set)):
         if len(split) == 0:
             raise ValueError(f"the {name} set is empty")
@@ -218,7 +227,8 @@ def train(
             )
     torch.manual_seed(conf.seed)
     torch.set_num_threads(conf.threads)
-    model = MonoDepthNet(conf.input_size, conf.widths).to(memory_format=torch.channels_last)
+    model = start_from if start_from is not None else MonoDepthNet(conf.input_size, conf.widths)
+    model = model.to(memory_format=torch.channels_last)
     optimiser = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
     per_epoch = math.ceil(len(train_set) / conf.batch)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, conf.epochs * per_epoch)
