@@ -21,6 +21,7 @@ _WIDEST_EDGE_ANGLE = 3 * np.pi / 4
 # A pair's aligned window reaches at most this far from its axis: a planar view stretches
 # without bound towards 90 degrees, and no NavCam frame is that wide.
 _WIDEST_PAIR_ANGLE = np.radians(70.0)
+_GRID_STEP = 4  # a non-linear model's resampling map is solved on every 4th pixel
 
 
 @dataclass(frozen=True)
@@ -55,12 +56,42 @@ def _unit(vec: np.ndarray) -> np.ndarray:
     return vec / np.linalg.norm(vec)
 
 
+def _project_pixels(aligned: CAHV, original: CameraModel, xs, ys, range_m: float) -> np.ndarray:
+    """Where `original` sees the points `range_m` along the aligned pixels' rays (N, 2)."""
+    pixels = np.stack([np.ravel(xs), np.ravel(ys)], axis=1).astype(np.float64)
+    origins, directions = aligned.unproject(pixels)
+    return original.project(origins + range_m * directions)
+
+
 def _source_map(aligned: CAHV, original: CameraModel, range_m: float) -> np.ndarray:
+    """Per aligned pixel, the original pixel to sample (-1 where it sees none).
+
+    A non-linear model (CAHVOR, CAHVORE) projects by Newton iteration, so the map is solved
+    exactly on every `_GRID_STEP`-th pixel and interpolated bilinearly between (the map is
+    smooth: on a Mars 2020 NavCam tile its error is a few thousandths of a pixel at most); a
+    pixel beside one the original does not see is solved exactly, so the edge of the field of
+    view stays sharp.
+    """
     width, height = aligned.image_size
-    xs, ys = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    origins, directions = aligned.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
-    source = original.project(origins + range_m * directions)
-    return np.nan_to_num(source, nan=-1.0).reshape(height, width, 2).astype(np.float32)
+    if isinstance(original, CAHV):
+        xs, ys = np.meshgrid(np.arange(width), np.arange(height))
+        source = _project_pixels(aligned, original, xs, ys, range_m)
+        return np.nan_to_num(source, nan=-1.0).reshape(height, width, 2).astype(np.float32)
+    step = _GRID_STEP
+    cols, rows = -(-(width - 1) // step) + 1, -(-(height - 1) // step) + 1
+    gx, gy = np.meshgrid(np.arange(cols) * step, np.arange(rows) * step)
+    coarse = _project_pixels(aligned, original, gx, gy, range_m).reshape(rows, cols, 2)
+    seen = np.isfinite(coarse).all(axis=2)
+    xs, ys = np.meshgrid(
+        np.arange(width, dtype=np.float32) / step, np.arange(height, dtype=np.float32) / step
+    )
+    fine = cv2.remap(np.nan_to_num(coarse).astype(np.float32), xs, ys, cv2.INTER_LINEAR)
+    whole = cv2.remap(seen.astype(np.float32), xs, ys, cv2.INTER_LINEAR) > 1.0 - 1e-6
+    exact = ~whole
+    if exact.any():
+        at_y, at_x = np.nonzero(exact)
+        fine[at_y, at_x] = _project_pixels(aligned, original, at_x, at_y, range_m)
+    return np.nan_to_num(fine, nan=-1.0).astype(np.float32)
 
 
 def _input_size(model: CameraModel) -> tuple[int, int]:
