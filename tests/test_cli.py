@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 from camera_fixtures import ISRO
 from typer.testing import CliRunner
 
+import rovervision
 from cli.main import app
 
 runner = CliRunner()
@@ -29,7 +31,10 @@ def test_console_script_runs():
     script = Path(sys.executable).parent / "rover-vision"
     result = subprocess.run([str(script), "version"], capture_output=True, text=True, check=False)
     assert result.returncode == 0
-    assert result.stdout.strip() == "0.1.0"
+    assert result.stdout.strip() == rovervision.__version__
+    # the version is the newest release the changelog names
+    changelog = (Path(__file__).resolve().parents[1] / "CHANGELOG.md").read_text()
+    assert re.search(r"^## \[(\d+\.\d+\.\d+)\]", changelog, re.M)[1] == rovervision.__version__
 
 
 def test_camera_show_prints_the_internal_quantities():
