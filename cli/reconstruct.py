@@ -148,6 +148,12 @@ def print_reconstruction(result: dict, store: str, written: dict[str, list[Path]
         console.print(f"{site}: {files[0].parent}  ({', '.join(f.name for f in files)})")
     if "report" in result:
         console.print(f"report: {result['report']}", soft_wrap=True)
+    if "report_error" in result:
+        console.print(
+            f"[bold yellow]warning:[/bold yellow] the report was not written "
+            f"({result['report_error']}); the run's artifacts are committed",
+            soft_wrap=True,
+        )
     if not sites:
         console.print("[bold yellow]warning:[/bold yellow] the drop held no site to reconstruct")
 

@@ -96,6 +96,12 @@ def print_summary(result: dict, store: str) -> None:
     )
     if "report" in result:
         console.print(f"report: {result['report']}", soft_wrap=True)
+    if "report_error" in result:
+        console.print(
+            f"[bold yellow]warning:[/bold yellow] the report was not written "
+            f"({result['report_error']}); the run's artifacts are committed",
+            soft_wrap=True,
+        )
 
 
 def nothing_usable(counts: dict) -> bool:

@@ -8,7 +8,7 @@ from prefect.artifacts import create_table_artifact
 
 from flows.cluster import DEFAULT_PART_PAIRS
 from flows.parts import run_on_dask
-from reports import publish_report, write_nightly_report
+from reports import report_after_run, write_nightly_report
 from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from tasks import detect, enhance, ingest, match, triangulate
@@ -56,6 +56,7 @@ def nightly(
     # "reused" only when no stage wrote: a run resumed after a crash may find ingest committed
     # and still write every later stage
     done = {**refs, "counts": counts, "reused": all(result.reused for result in results)}
-    report = write_nightly_report(store, done, drop=drop, truth=truth_beside(drop))
-    publish_report("nightly", report)
-    return {**done, "report": report}
+    report = report_after_run(
+        "nightly", lambda: write_nightly_report(store, done, drop=drop, truth=truth_beside(drop))
+    )
+    return {**done, **report}

@@ -8,7 +8,7 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
-from reports import publish_report, write_reconstruct_report
+from reports import report_after_run, write_reconstruct_report
 from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from tasks import (
@@ -72,6 +72,8 @@ def reconstruct(
     )
     refs = {name: ref.to_dict() for name, ref in made.items() if name not in ("drop", "truth")}
     done = {**refs, "counts": counts, "reused": all(result.reused for result in results)}
-    report = write_reconstruct_report(store, done, drop=drop, truth=truth or truth_beside(drop))
-    publish_report("reconstruct", report)
-    return {**done, "report": report}
+    report = report_after_run(
+        "reconstruct",
+        lambda: write_reconstruct_report(store, done, drop=drop, truth=truth or truth_beside(drop)),
+    )
+    return {**done, **report}

@@ -5,7 +5,12 @@ Kept out of `rovervision/`, whose core stays free of Prefect, pyarrow and the st
 """
 
 from reports.nightly import write_nightly_report
-from reports.publish import publish_report
+from reports.publish import publish_report, report_after_run
 from reports.reconstruct import write_reconstruct_report
 
-__all__ = ["publish_report", "write_nightly_report", "write_reconstruct_report"]
+__all__ = [
+    "publish_report",
+    "report_after_run",
+    "write_nightly_report",
+    "write_reconstruct_report",
+]

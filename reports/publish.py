@@ -8,9 +8,10 @@ finds everything done finds its report already written and writes nothing.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -68,3 +69,21 @@ def publish_report(name: str, where: str) -> None:
     create_markdown_artifact(
         key=f"{name}-report", markdown=markdown, description=f"the {name} run's HTML report"
     )
+
+
+def report_after_run(name: str, write: Callable[[], str]) -> dict[str, str]:
+    """The run's report written and published, as {"report": where}; or, where writing it
+    fails, {"report_error": why} and a warning in the run's log. The report comes after the
+    stages have committed, so a problem in it never fails the run."""
+    try:
+        where = write()
+        publish_report(name, where)
+    except Exception as err:  # noqa: BLE001 - any failure of the report is the report's alone
+        why = f"{type(err).__name__}: {err}"
+        from prefect.exceptions import MissingContextError
+        from prefect.logging import get_run_logger
+
+        with contextlib.suppress(MissingContextError):  # outside a flow run: no run logger
+            get_run_logger().warning("the %s report was not written: %s", name, why)
+        return {"report_error": why}
+    return {"report": where}

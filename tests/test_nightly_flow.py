@@ -137,3 +137,20 @@ def test_a_drop_copied_again_commits_no_empty_artifacts(prefect_server, small_dr
         assert len(opened.catalog(stage)) == 1, stage  # the first run's only
     said = CliRunner().invoke(app, ["nightly", str(again_drop), "--store", str(store)])
     assert said.exit_code == 0 and "products known" in said.output
+
+
+def test_a_report_that_fails_never_fails_the_committed_run(prefect_server, small_drop, tmp_path):
+    """A `truth/` beside the drop that is not the drop's (here: its objects table broken) made
+    the report raise after every stage had committed, and the run exited 1."""
+    drop = tmp_path / "drop"
+    shutil.copytree(small_drop, drop)
+    (drop / "truth" / "objects.parquet").write_bytes(b"not a parquet file")
+    store = tmp_path / "store"
+    result = CliRunner().invoke(app, ["nightly", str(drop), "--store", str(store)])
+    assert result.exit_code == 0, result.output
+    assert "warning: the report was not written" in result.output
+    assert "objects.parquet" in result.output and "committed" in result.output
+    from flows.nightly import nightly
+
+    again = nightly(drop=str(drop), store=str(store))  # every stage found, nothing lost
+    assert again["reused"] and "report_error" in again and again["objects"]["stage"] == "triangulate"
