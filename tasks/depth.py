@@ -44,6 +44,7 @@ INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")
 MONO_SOURCES = ("depth-anything", "mono")
 SOURCE_CODES = {"depth-anything": DEPTH_ANYTHING, "mono": MONO}  # each source's `source` code
+MAP_LAYERS = ("range_m", "error_m", "source", "relative")  # a depth row's binary layers
 MIN_KEYPOINTS = 20  # a pair with fewer matched keypoints is searched to the stereo's own limit
 
 
@@ -60,7 +61,9 @@ class DepthConfig:
     align: AlignConfig = field(default_factory=AlignConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)
     threads: int = 2
-    chunk_pairs: int = 4
+    # rows are written once they hold this many bytes of maps: one real frame's maps are a
+    # few tens of MB, so a count of pairs would let a chunk's memory grow with the frames' size
+    chunk_mb: int = 48
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -229,18 +232,20 @@ def run(
         partition_by=IMAGE_PARTITIONS,
     ) as out:
         rows: list[dict] = []
-        done = 0
+        held = done = 0
         for pair in pairs_of(store, enhanced):
             rig = rigs.get(pair[0]["pair_id"])
             if len(pair) == 2 and rig is not None:
                 if stereo is None or stereo.rig != rig:
                     stereo = StereoDepth(rig, conf.stereo)
                 keypoints = _keypoint_anchors(by_pair.get(pair[0]["pair_id"], []), rig)
-                rows += _frame_rows(conf, pair, rig, stereo, model, keypoints)
+                made = _frame_rows(conf, pair, rig, stereo, model, keypoints)
+                rows += made
+                held += sum(len(r[layer] or b"") for r in made for layer in MAP_LAYERS)
             done += 1
-            if done % conf.chunk_pairs == 0:
+            if held >= conf.chunk_mb * 1_000_000:
                 out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))
-                rows = []
+                rows, held = [], 0
                 if progress:
                     progress(done, total)
         out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))

@@ -20,6 +20,7 @@ rays, so its range is along its own ray.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -66,7 +67,10 @@ class _Matching:
     """One matching of the pair: the aligned views at one size, over one range of disparity."""
 
     def __init__(self, stereo: StereoDepth, scale: float, min_range_m: float) -> None:
-        self.stereo, self.conf, self.rig = stereo, stereo.conf, stereo.rig
+        # weak: a cycle between the two would keep a frame's grids (hundreds of MB for a real
+        # frame with its own models) alive until the garbage collector's next full pass
+        self.stereo = weakref.proxy(stereo)
+        self.conf, self.rig = stereo.conf, stereo.rig
         self.shrink = scale
         self.min_range_m = min_range_m
         self._matchers: dict[int, cv2.StereoSGBM] = {}
