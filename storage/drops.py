@@ -12,6 +12,10 @@ own path already (and an ancestor would be a loop). A link to a file inside the 
 listed, as a second name of that file, because a label may name its image by that name; a
 product's file reached by both names makes the product come twice, and ingest keeps one.
 Pipes, sockets and devices are left out too, never opened. S3 listings hold no links.
+
+A local file name may be any bytes but "/" and NUL: a name that is not UTF-8 is held as
+`os.fsdecode` gives it (its undecodable bytes as surrogate escapes), so it is listed, hashed
+and read as the file system spells it, and `shown` writes it for tables and messages.
 """
 
 from __future__ import annotations
@@ -50,11 +54,13 @@ class Drop:
     def read(self, path: str) -> bytes:
         if path not in self.listing:
             raise FileNotFoundError(f"{self.uri_of(path)} is not in the drop")
-        with self.filesystem.open_input_stream(f"{self.root}/{path}") as stream:
+        # as bytes: pyarrow encodes a str path as strict UTF-8
+        with self.filesystem.open_input_stream(_name_bytes(f"{self.root}/{path}")) as stream:
             return stream.read()
 
     def uri_of(self, path: str) -> str:
-        return f"{self.uri}/{path}"
+        """Where a file of the drop is, as tables and messages show it (see `shown`)."""
+        return shown(f"{self.uri}/{path}")
 
     @property
     def digest(self) -> str:
@@ -65,7 +71,29 @@ class Drop:
             for path, size in sorted(self.listing.items())
         ]
         lines += [f"{path}\t{code}\t{why}" for path, (code, why) in sorted(self.left_out.items())]
-        return hashlib.sha256("\n".join(lines).encode()).hexdigest()
+        return hashlib.sha256(_name_bytes("\n".join(lines))).hexdigest()
+
+
+def is_utf8(name: str) -> bool:
+    """Whether a listed name is UTF-8 on its file system (a name that is not holds surrogate
+    escapes), so that a table can name the file for a later stage to read."""
+    try:
+        name.encode()
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def shown(name: str) -> str:
+    """A name as tables and messages write it: a UTF-8 name as it is, each byte of one that is
+    not UTF-8 as a \\xNN escape (b"notes-\\xff.txt" as notes-\\xff.txt), so a reader can
+    tell the file's own bytes; the surrogates `os.fsdecode` holds them as cannot be written."""
+    return _name_bytes(name).decode(errors="backslashreplace")
+
+
+def _name_bytes(name: str) -> bytes:
+    """A name's bytes on its file system (the inverse of `os.fsdecode` on POSIX)."""
+    return name.encode(errors="surrogateescape")
 
 
 def read_uri(uri: str) -> bytes:

@@ -38,7 +38,7 @@ from schemas import (
     entries_to_table,
 )
 from storage import IMAGE_PARTITIONS, ArtifactStore, lease
-from storage.drops import Drop, open_drop
+from storage.drops import Drop, is_utf8, open_drop, shown
 from tasks._stage import Inputs, Progress, Stage, StageResult
 
 STAGE = "ingest"
@@ -211,9 +211,8 @@ class _Outcomes:
 
     def refuse(self, path: str, error: ProductError, files: Iterable[str] = ()) -> None:
         """One quarantine row for `path`; it and `files` are refused with its code."""
-        self.entries.append(
-            QuarantineEntry(self.drop.uri_of(path), STAGE, error.code, error.message)
-        )
+        message = shown(error.message)  # it may name a file whose name is not UTF-8
+        self.entries.append(QuarantineEntry(self.drop.uri_of(path), STAGE, error.code, message))
         self.refused.update(dict.fromkeys((path, *files), error.code))
 
 
@@ -242,13 +241,29 @@ def _read_labels(
             outcomes.refuse(label_path, error)
             continue
         outcomes.claimed.update((stem(label_path), record.image_path))
+        read = frozenset({record.image_path, record.label_path, *files.read_bytes})
+        if not (is_utf8(record.image_path) and is_utf8(record.label_path)):
+            outcomes.refuse(label_path, _undecodable(record), read)
+            continue
         shas = tuple(
             hashlib.sha256(files.read(p)).hexdigest()
             for p in (record.image_path, record.label_path)
         )
-        read = frozenset({record.image_path, record.label_path, *files.read_bytes})
         readings.append(_Reading(record, shas, read))
     return readings
+
+
+def _undecodable(record: ProductRecord) -> ProductError:
+    """The refusal of a product whose image or label name is not UTF-8: the products table
+    names its files for later stages to read, and a table holds only UTF-8."""
+    names = dict.fromkeys(
+        shown(p) for p in (record.label_path, record.image_path) if not is_utf8(p)
+    )
+    return ProductError(
+        "undecodable_name",
+        f"{shown(record.label_path)}: product {record.product_id}: the name of "
+        f"{' and '.join(names)} is not UTF-8 (its bytes shown as \\xNN): rename it to ingest it",
+    )
 
 
 def _one_per_product(readings: list[_Reading], outcomes: _Outcomes) -> list[_Reading]:

@@ -9,6 +9,10 @@ So the store's catalogs of the stages themselves hold whole artifacts only, and 
 before a crash is found done. Joining writes no data: the whole artifact's manifest lists
 the parts' files, under the key the stage computes from the whole inputs, and it holds the
 same rows as the artifact of a run in one piece. A later run in one piece finds it done.
+
+A stage found whole (a run that died after it) still hands its parts to the parts of the
+next stage that must run: they are run again, found done, or made for the first time where
+a run in one piece made the whole (its whole is left as it is).
 """
 
 from __future__ import annotations
@@ -172,9 +176,14 @@ def run_in_parts(
     pairs = made[PAIRS_STAGE]
     part_made = [{**made, PAIRS_STAGE: ref} for ref in split_pairs(store, pairs, part_pairs)]
     whole_of = {ref[PAIRS_STAGE].key: pairs.key for ref in part_made}
+    whole_only: list[tuple[Stage, Any]] = []  # found whole, their parts not handed on yet
     for stage, conf in stages:
         done = _whole_if_done(stage, conf, made, store)
         if done is None:
+            for earlier, earlier_conf in whole_only:  # whose parts this stage's parts read
+                parts = _run_parts(earlier, earlier_conf, part_made, store_uri, shared, pairs.rows)
+                _hand_on(parts, part_made, made, whole_of)
+            whole_only = []
             done = _run_parts(stage, conf, part_made, store_uri, shared, pairs.rows)
             for index, result in enumerate(done):
                 part_made[index].update(result.outputs)
@@ -190,10 +199,25 @@ def run_in_parts(
             if not found.reused:
                 raise RuntimeError(f"the joined parts of {stage.name} are not its artifact")
             done = dataclasses.replace(found, reused=not wrote)
+        else:
+            whole_only.append((stage, conf))
         made.update(done.outputs)
         counts.update(done.counts)
         results.append(done)
     return made, counts, results
+
+
+def _hand_on(
+    parts: list[StageResult],
+    part_made: list[dict[str, Any]],
+    made: Mapping[str, Any],
+    whole_of: dict[str, str],
+) -> None:
+    """The parts of a stage found whole given to the next stages' parts, each mapped to the
+    whole artifact (`made`) for joining what is made from them."""
+    for index, result in enumerate(parts):
+        part_made[index].update(result.outputs)
+        whole_of.update({ref.key: made[name].key for name, ref in result.outputs.items()})
 
 
 def _whole_if_done(

@@ -94,6 +94,65 @@ def test_parts_done_before_a_crash_are_found(prefect_server, drop, parted_run, t
     assert stages_in_parts.name == "stages-in-parts"
 
 
+def _die_after_enhance(store: Path) -> None:
+    """The store as a run leaves it that died once enhance was committed: no artifact of a
+    later stage, whole or part."""
+    for stage in ("detect", "match", "match_rejections", "triangulate"):
+        for folder in (stage, f"{stage}.part"):
+            shutil.rmtree(store / "artifacts" / folder, ignore_errors=True)
+
+
+def _assert_same_artifacts(store: Path, result: dict, parted_run: tuple[Path, dict]) -> None:
+    """The artifacts of `result` are those of the clean run in parts: same keys, same rows."""
+    clean_store, clean = parted_run
+    assert result["counts"] == clean["counts"]
+    for name in PER_PAIR:
+        assert result[name]["key"] == clean[name]["key"], name
+        assert _rows(store, result[name]) == _rows(clean_store, clean[name]), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("dask", ["local:2", None], ids=["in-parts", "in-one-piece"])
+def test_a_run_in_parts_that_died_after_enhance_resumes(
+    prefect_server, drop, parted_run, tmp_path, dask
+):
+    """Issue 37: enhance found whole handed the parts of detect no `enhanced` (KeyError). Its
+    parts are found done and handed on; a resumed run in one piece takes the joined whole."""
+    from flows.nightly import nightly
+
+    path, _ = _copy(parted_run, tmp_path)
+    _die_after_enhance(path)
+    parts_before = {
+        row["key"]: row["created"] for row in open_store(str(path)).catalog().to_pylist()
+    }
+    again = nightly(drop=str(drop), store=str(path), dask=dask, part_pairs=2)
+    _assert_same_artifacts(path, again, parted_run)
+    assert again["reused"] is False
+    for row in open_store(str(path)).catalog("enhance.part").to_pylist():
+        assert parts_before[row["key"]] == row["created"]  # no part of enhance recomputed
+
+
+@pytest.mark.slow
+def test_a_run_in_one_piece_that_died_after_enhance_resumes_in_parts(
+    prefect_server, drop, parted_run, tmp_path
+):
+    """A whole enhance that no run in parts made: its parts are made for detect's parts, and
+    the whole stays as it was."""
+    from flows.nightly import nightly
+    from tasks import enhance, ingest
+
+    store_uri = str(tmp_path / "store")
+    store = open_store(store_uri)
+    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    again = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=2)
+    _assert_same_artifacts(tmp_path / "store", again, parted_run)
+    assert (
+        store.manifest(enhanced).created
+        == store.manifest(ArtifactRef.from_dict(again["enhanced"])).created
+    )
+
+
 @pytest.mark.parametrize(
     "address, message",
     [("local:0", "number of workers"), ("local:x", "number of workers"), ("nohost", "scheduler")],

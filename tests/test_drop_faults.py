@@ -318,3 +318,64 @@ def test_overlapping_drops_ingested_at_once_record_each_product_once(drop, tmp_p
         for row in store.read_table(store.ref("pairs", manifest["key"])).to_pylist()
     ]
     assert len(pairs) == len(set(pairs)) == PAIRS
+
+
+def _bytes_path(folder: Path, name: bytes) -> bytes:
+    """The path of `name` in `folder` as bytes: a name that is not UTF-8 has no str."""
+    return os.path.join(os.fsencode(str(folder)), name)
+
+
+def _shown(folder: Path, name: bytes) -> str:
+    """How a table names a file of `folder`: the bytes of its name that are not UTF-8 as \\xNN."""
+    return f"{folder}/{name.decode(errors='backslashreplace')}"
+
+
+def test_a_file_name_that_is_not_utf8_is_ignored_and_the_run_goes_on(
+    prefect_server, drop, tmp_path
+):
+    """Issue 37: the drop's digest could not encode the name, so the nightly run failed
+    before writing a byte, the file not named."""
+    from flows.nightly import nightly
+
+    with open(_bytes_path(_data(drop), b"notes-\xff.txt"), "wb") as notes:
+        notes.write(b"rover notes")
+    store_uri = str(tmp_path / "store")
+    result = nightly(drop=str(drop), store=store_uri)
+    counts = result["counts"]
+    assert counts["products_new"] == PRODUCTS and counts["pairs"] == PAIRS
+    assert counts["images_enhanced"] == PRODUCTS and counts["files_quarantined"] == 0
+    store = open_store(store_uri)
+    key = result["products"]["key"]
+    rows = store.read_file(f"drop_files/ingest/{key}.parquet", DROP_FILES.name).to_pylist()
+    accounts = {r["path"]: (r["outcome"], r["reason"]) for r in rows}
+    assert len(accounts) == len(rows) == _files_of(drop)
+    assert accounts[_shown(_data(drop), b"notes-\xff.txt")] == ("ignored", "not_a_product")
+    assert nightly(drop=str(drop), store=store_uri)["reused"]
+    # the digest hashes the name's bytes: another byte is another drop
+    os.rename(
+        _bytes_path(_data(drop), b"notes-\xff.txt"), _bytes_path(_data(drop), b"notes-\xfe.txt")
+    )
+    assert ingest.key(ingest.IngestConfig(), {"drop": str(drop)}, store) != key
+
+
+def test_a_product_whose_label_name_is_not_utf8_is_quarantined(drop, tmp_path):
+    """Later stages read a product by the names the products table holds, which are UTF-8:
+    a product whose label is named otherwise is refused, its label and image named."""
+    label = _labels(drop)[0]
+    image = label.with_suffix(".png")
+    folder = _data(drop) / "copy"
+    folder.mkdir()
+    odd = b"\xe9" + os.fsencode(label.name)  # a Latin-1 e-acute
+    os.rename(label, _bytes_path(folder, odd))
+    image.rename(folder / image.name)
+    result, store = _run(drop, tmp_path)
+    assert result.counts["products_new"] == PRODUCTS - 1
+    assert label.stem not in _product_ids(store, result)
+    accounts = _accounts(store, result, drop)
+    for name in (odd, os.fsencode(image.name)):
+        assert accounts[os.path.relpath(_shown(folder, name), drop)] == (
+            "quarantined",
+            "undecodable_name",
+        )
+    code, message = _quarantined(store)[odd.decode(errors="backslashreplace")]
+    assert code == "undecodable_name" and f"copy/\\xe9{label.name}" in message

@@ -12,6 +12,7 @@ from rovervision.camera import CameraModel
 QUARANTINE_CODES = {
     "missing_file": "a file the label names is not in the drop",
     "path_escape": "a file name walks out of the drop",
+    "undecodable_name": "a product's file name is not UTF-8, so no table can name it to read",
     "link_outside_drop": "a link in the drop leads out of it (never followed)",
     "broken_link": "a link in the drop leads to no file",
     "conflicting_copies": "one product id twice in a drop, with other bytes (both refused)",
