@@ -19,6 +19,9 @@ the same server itself (Prefect's app under uvicorn, with Prefect's settings for
 - every flow run of the command is tagged with its host, pid and start time, and a command
   that starts a server marks Crashed the PENDING or RUNNING runs whose command is gone (their
   unfinished task runs too), never a run of a command still running.
+- commands started at once (cron) share PREFECT_HOME's database, and each server's start-up
+  (migrations, block registration) holds a lock on PREFECT_HOME/rover-vision-server.lock, so
+  that no two run their migrations together (see `serve`).
 
 Only the standard library is imported at the top: the server process starts by importing
 this module, and `--help` imports cli.common.
@@ -42,6 +45,7 @@ TAG = "rover-vision"  # on every flow run a rover-vision command starts
 OWNER_PREFIX = "rover-vision-command:"  # then host:pid:start of the command
 UNFINISHED = ("PENDING", "RUNNING")
 LOG_PREFIX = "rover-vision-server-"  # PREFECT_HOME/rover-vision-server-<pid>.log
+START_LOCK = "rover-vision-server.lock"  # PREFECT_HOME/rover-vision-server.lock
 STOP_S = 10  # a server still there this long after SIGTERM gets SIGKILL
 SWEEP_WAIT_S = 30  # how long a command's exit waits for its sweep to finish
 PAGE = 200  # Prefect's default (and largest) page of runs
@@ -404,7 +408,20 @@ def _die_with(parent: int) -> None:
 
 def serve(fd: int, parent: int) -> None:
     """Run Prefect's server app on the listening socket `fd`, as Prefect's temporary server
-    runs it (uvicorn, the app factory, lifespan on), until SIGTERM or `parent`'s death."""
+    runs it (uvicorn, the app factory, lifespan on), until SIGTERM or `parent`'s death.
+
+    Commands started at once (two nightly runs from one cron line) each start a server on
+    PREFECT_HOME's one SQLite database, and Prefect runs its migrations in the app's start-up
+    with only a thread lock around them: two servers migrating a new database together
+    collide (`index ... already exists`) and one dies, and its command with it. A database of
+    each command's own (PREFECT_API_DATABASE_CONNECTION_URL on a temporary file) would avoid
+    that, but a command's runs would then be gone when it ends: the next command could no
+    longer mark Crashed the runs of a killed one (sweep_killed_runs), and nothing would be
+    left to look at. So the database stays shared, and each server holds an exclusive lock on
+    PREFECT_HOME/START_LOCK (flock: the kernel lets go of it when the process dies, however)
+    from just before its start-up (migrations, block registration, services) until it is
+    done; Prefect's import and the app's creation, the slow part, overlap the others'. Once
+    up, servers share the database as they did (SQLite's locks; 503s are asked again)."""
     _die_with(parent)
     import uvicorn
 
@@ -416,4 +433,26 @@ def serve(fd: int, parent: int) -> None:
         lifespan="on",
         timeout_graceful_shutdown=5,
     )
-    uvicorn.Server(config).run(sockets=[listener])
+    config.load()  # imports Prefect's server and creates the app: no database yet
+    home = Path(os.environ.get("PREFECT_HOME", Path.home() / ".prefect")).expanduser()
+    lock = start_lock(home)  # waited for with SIGTERM's default: a stop ends the wait
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets=None) -> None:
+            try:
+                await super().startup(sockets=sockets)  # the app's lifespan start-up first
+            finally:
+                lock.close()  # started or failed, the next server may start
+
+    Server(config).run(sockets=[listener])
+
+
+def start_lock(home: Path):
+    """Take the exclusive lock of a server's start-up on `home` (see `serve`), waiting while
+    another server holds it; returns the open lock file, whose closing lets go of it."""
+    import fcntl  # POSIX: no server of ours is started elsewhere (ensure_server)
+
+    home.mkdir(parents=True, exist_ok=True, mode=0o700)
+    lock = (home / START_LOCK).open("a")
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    return lock

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import json
 import os
 import re
 import subprocess
@@ -34,7 +35,9 @@ def test_console_script_runs():
     assert result.stdout.strip() == rovervision.__version__
     # the version is the newest release the changelog names
     changelog = (Path(__file__).resolve().parents[1] / "CHANGELOG.md").read_text()
-    assert re.search(r"^## \[(\d+\.\d+\.\d+)\]", changelog, re.M)[1] == rovervision.__version__
+    assert (
+        re.search(r"^## \[(\d+\.\d+\.\d+)\]", changelog, re.MULTILINE)[1] == rovervision.__version__
+    )
 
 
 def test_camera_show_prints_the_internal_quantities():
@@ -312,8 +315,6 @@ def test_help_imports_no_heavy_dependency():
 
 # wrong arguments are told at once: one line, exit status 2, before Prefect or a flow loads
 
-SCRIPT = Path(sys.executable).parent / "rover-vision"
-
 
 def _wrong_arguments(tmp_path: Path) -> dict[str, tuple[str, str]]:
     """(drop, store) of each kind of mistake, and the path the message must name."""
@@ -339,29 +340,54 @@ def _one_line_error(output: str, path: str) -> str:
     return lines[0]
 
 
+# what a wrong argument must not have loaded or started: Prefect (about 1.5 s) and its server,
+# the flows and their stages, the store, Open3D, torch
+HEAVY = ("prefect", "uvicorn", "flows", "tasks", "storage", "pyarrow", "open3d", "torch")
+
+# the console script's main() (cli.main.main, what `rover-vision` runs), which writes at exit
+# the modules that were loaded: ARGV = MODULES_FILE ARGS...
+MODULES_AT_EXIT = (
+    "import atexit, json, sys\n"
+    "out = sys.argv.pop(1)\n"
+    "def report():\n"
+    "    with open(out, 'w') as file:\n"
+    "        json.dump(sorted(sys.modules), file)\n"
+    "atexit.register(report)  # first registered: runs last\n"
+    "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
+    "from cli.main import main\n"
+    "main()\n"
+)
+
+
 @pytest.mark.parametrize("command", ["nightly", "depth"])
 @pytest.mark.parametrize(
     "mistake", ["missing drop", "drop is a file", "empty drop", "store is a file"]
 )
 def test_a_wrong_drop_or_store_is_one_line_at_once(tmp_path, command, mistake):
-    import time
-
+    """At once: the check comes before anything slow is loaded or started (it took about 0.3 s
+    here, Prefect's import alone 1.5 s), which the modules loaded tell whatever the machine's
+    speed; and it starts no Prefect server (none in the process, no PREFECT_HOME made)."""
     drop, store = _wrong_arguments(tmp_path)[mistake]
     named = store if mistake == "store is a file" else drop
-    started = time.perf_counter()
+    modules = tmp_path / "modules.json"
+    home = tmp_path / "prefect-home"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
     result = subprocess.run(
-        [str(SCRIPT), command, drop, "--store", store],
+        [sys.executable, "-c", MODULES_AT_EXIT, str(modules), command, drop, "--store", store],
         capture_output=True,
         text=True,
         check=False,
         timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+        env={**env, "PREFECT_HOME": str(home)},
     )
-    took = time.perf_counter() - started
-    print(f"{command}, {mistake}: exit {result.returncode} in {took:.2f} s")
     assert result.returncode == 2, result.stdout + result.stderr
     line = _one_line_error(result.stdout + result.stderr, named)
     assert "; " in line  # what is wrong; what to do
-    assert took < 3, f"{took:.2f} s"  # about 0.3 s; the margin is for a loaded machine
+    loaded = json.loads(modules.read_text())
+    assert [m for m in loaded if m.split(".")[0] in HEAVY] == []
+    assert "cli.main" in loaded  # the probe ran the command
+    assert not home.exists(), "a Prefect server was started"
     assert not (tmp_path / "store").exists()
 
 

@@ -6,10 +6,12 @@
 - The command imported Prefect's server package itself (about 5 s here) only to start the
   server, and started it only once the flows were imported and the first run began.
 - A flow run that failed printed Prefect's traceback of it before the command's one line.
+- Commands started at once on one home (cron) migrated its new database together, and one
+  of them died of it.
 
 Commands run as subprocesses, as a user runs them, against real Prefect servers on one
 temporary home, which the tests of this module share so that its database migrations
-(10-20 s here) are paid once.
+(10-20 s here) are paid once; the test of commands started at once has a new home of its own.
 """
 
 from __future__ import annotations
@@ -106,15 +108,35 @@ def _flow_runs(home: Path) -> list[dict]:
     raise AssertionError(f"could not read {database}")
 
 
+# the console script's main() with a progress listener that holds the flow run at its first
+# report, until the command is killed: ARGV = HELD_FILE ARGS... (HELD_FILE: made once held)
+HOLD = (
+    "import sys, threading\n"
+    "from pathlib import Path\n"
+    "held = Path(sys.argv.pop(1))\n"
+    "from tasks.progress import add_listener\n"
+    "def hold(stage, done, total):\n"
+    "    held.touch()\n"
+    "    threading.Event().wait()\n"
+    "add_listener(hold)\n"
+    "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
+    "from cli.main import main\n"
+    "main()\n"
+)
+
+
 @pytest.mark.slow
 def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crashed(
     drop: Path, home: Path, tmp_path: Path
 ):
     """kill -9 of a nightly run: nothing of it is left running, and the next command marks
-    its flow run Crashed (SIGKILL cannot be caught: no hook of the command runs)."""
+    its flow run Crashed (SIGKILL cannot be caught: no hook of the command runs). The run is
+    held at its first stage's first progress report (HOLD) until the kill: a 2-pair nightly
+    could otherwise end before the test saw it RUNNING."""
     env = _env(home)
     before = {run["id"] for run in _flow_runs(home)}
-    command = [sys.executable, "-m", "cli.main", "nightly", str(drop), "--store"]
+    held = tmp_path / "held"
+    command = [sys.executable, "-c", HOLD, str(held), "nightly", str(drop), "--store"]
     log = tmp_path / "killed.log"
     with log.open("w") as sink:
         process = subprocess.Popen(
@@ -128,15 +150,14 @@ def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crash
     descendants: list[psutil.Process] = []
     try:
         deadline = time.monotonic() + COMMAND_S
-        running = []
-        while not running:
+        while not held.exists():
             assert process.poll() is None, f"the command ended:\n{log.read_text()}"
-            assert time.monotonic() < deadline, "no flow run started"
-            running = [
-                r for r in _flow_runs(home) if r["id"] not in before and r["state"] == "RUNNING"
-            ]
+            assert time.monotonic() < deadline, f"no stage reported:\n{log.read_text()}"
             time.sleep(0.1)
-        (killed,) = running
+        # held in a stage: its flow run is RUNNING, and stays so until the kill
+        new = [r for r in _flow_runs(home) if r["id"] not in before]
+        assert [r["state"] for r in new] == ["RUNNING"], new
+        (killed,) = new
         descendants = psutil.Process(process.pid).children(recursive=True)
         assert descendants, "no Prefect server process under the command"
         process.send_signal(signal.SIGKILL)
@@ -157,6 +178,46 @@ def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crash
         for orphan in descendants:  # what the test found alive, when it failed
             with contextlib.suppress(psutil.Error):
                 orphan.kill()
+
+
+@pytest.mark.slow
+def test_commands_started_at_once_all_run(drop: Path, tmp_path: Path):
+    """Commands started at the same moment on one PREFECT_HOME (two nightly runs of one cron
+    line) each start a server on its one database: their migrations of a new database
+    collided (`index ... already exists`), a server died and its command exited 1 (2 of 4
+    tries of two). Each server's start-up now waits for the others' (a lock in the home);
+    all run, and their runs are in the home's one database, for the next command's sweep."""
+    home = tmp_path / "prefect-home"  # a new database: all four migrate it at once
+    env = _env(home)
+    commands = 4
+    logs = [tmp_path / f"command-{i}.log" for i in range(commands)]
+    processes = []
+    try:
+        for i, log in enumerate(logs):
+            with log.open("w") as sink:
+                processes.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "cli.main", "nightly", str(drop)]
+                        + ["--store", str(tmp_path / f"store-{i}")],
+                        cwd=REPO,
+                        env=env,
+                        stdout=sink,
+                        stderr=subprocess.STDOUT,
+                        start_new_session=True,  # so that a failing test can still end them
+                    )
+                )
+        codes = [process.wait(timeout=COMMAND_S * commands) for process in processes]
+        assert codes == [0] * commands, "\n".join(log.read_text() for log in logs)
+    finally:
+        for process in processes:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    runs = _flow_runs(home)
+    assert [r["state"] for r in runs] == ["COMPLETED"] * commands, runs
+    owners = {t for r in runs for t in r["tags"] if t.startswith(prefect_server.OWNER_PREFIX)}
+    assert len(owners) == commands  # one run of each command
+    assert list(home.glob(f"{prefect_server.LOG_PREFIX}*.log")) == []  # every server ended well
 
 
 def _post(url: str, body: dict):

@@ -57,7 +57,34 @@ def test_holders_take_turns_on_s3(s3_server, tmp_path):
     _assert_one_at_a_time(words, 3)
 
 
-def test_a_dead_holders_ticket_does_not_block(tmp_path):
+class _Clock:
+    """The lease's clock (its `time` module), run by the test: `sleep` moves it on at once and
+    is counted, so that how long a holder waited is told whatever the machine's speed. A
+    holder still waiting after `limit` seconds of it fails instead of spinning."""
+
+    def __init__(self, now: float, limit: float = 60.0) -> None:
+        self.now = now
+        self.limit = limit
+        self.slept: list[float] = []
+
+    def time(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.slept.append(seconds)
+        self.now += seconds
+        if sum(self.slept) > self.limit:
+            raise AssertionError(f"still waiting for the lease after {self.limit} s")
+
+
+@pytest.fixture
+def clock(monkeypatch) -> _Clock:
+    clock = _Clock(time.time())
+    monkeypatch.setattr(lease, "time", clock)
+    return clock
+
+
+def test_a_dead_holders_ticket_does_not_block(tmp_path, clock):
     store = open_store(str(tmp_path / "store"))
     dead = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
     dead.start()
@@ -66,28 +93,33 @@ def test_a_dead_holders_ticket_does_not_block(tmp_path):
     tickets.mkdir(parents=True)
     ticket = tickets / f"{1:012d}~{lease._host()}~{dead.pid}~deadbeef"
     ticket.write_bytes(b"")
-    started = time.monotonic()
     with lease.hold(store, "work"):
         assert not ticket.exists()  # found stale and removed
-    assert time.monotonic() - started < 5
+    assert clock.slept == []  # taken at the first look: no wait for the dead holder
 
 
-def test_another_hosts_ticket_blocks_until_stale(tmp_path):
+def test_another_hosts_ticket_blocks_until_stale(tmp_path, clock):
     store = open_store(str(tmp_path / "store"))
     tickets = tmp_path / "store" / lease.LEASES / "work" / "tickets"
     tickets.mkdir(parents=True)
-    (tickets / f"{1:012d}~elsewhere~{os.getpid()}~cafe").write_bytes(b"")
-    started = time.monotonic()
+    ticket = tickets / f"{1:012d}~elsewhere~{os.getpid()}~cafe"
+    ticket.write_bytes(b"")
+    written = clock.now = 1_000_000.0  # its holder's last write, by the lease's clock
+    os.utime(ticket, (written, written))
     with lease.hold(store, "work", stale_s=1.0, poll_s=0.05):
-        waited = time.monotonic() - started
-    assert 0.9 < waited < 5
+        waited = clock.now - written
+        assert not ticket.exists()  # stale once not rewritten for stale_s, and removed
+    # blocked until the ticket was stale, then taken at the next look
+    assert 1.0 < waited <= 1.0 + 0.05 + 1e-6, waited
+    assert set(clock.slept) == {0.05}
 
 
-def test_the_lease_is_let_go_when_the_body_fails(tmp_path):
+def test_the_lease_is_let_go_when_the_body_fails(tmp_path, clock):
     store = open_store(str(tmp_path / "store"))
     with pytest.raises(RuntimeError), lease.hold(store, "work"):
         raise RuntimeError("the body failed")
-    started = time.monotonic()
+    tickets = tmp_path / "store" / lease.LEASES / "work" / "tickets"
+    assert list(tickets.iterdir()) == []  # its ticket is gone
     with lease.hold(store, "work"):
         pass
-    assert time.monotonic() - started < 1
+    assert clock.slept == []  # the next holder did not wait
