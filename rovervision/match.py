@@ -1,14 +1,12 @@
 """Stage 4's science: SIFT keypoints inside the detected boxes, matched left to right.
 
 SIFT runs on a crop of each box (with a margin), not on a masked whole frame: a mask gives
-the same keypoints but still builds the whole image pyramid (159 ms against 35 ms here).
-Each box keeps its strongest keypoints (`max_keypoints`), chosen before descriptors are
-computed: a descriptor costs about 18 us here, more than the pyramid of a small crop. A crop
-longer than `max_crop_px` is shrunk to that first: the pyramid grows with the crop's area
-(SIFT doubles it first), and a large box is mostly a near object, whose range error per
-pixel of disparity is small. On 20 unseen synthetic pairs, shrinking to 64 px took match
-from 57 to 36 ms a pair; the matched keypoints' median range error from truth stayed at
-0.38-0.39 %, and 293 objects were matched against 294.
+the same keypoints but still builds the whole image pyramid. Each box keeps its strongest
+keypoints (`max_keypoints`), chosen before descriptors are computed: a descriptor costs more
+than the pyramid of a small crop. A crop longer than `max_crop_px` is shrunk to that first:
+the pyramid grows with the crop's area (SIFT doubles it first), and a large box is mostly a
+near object, whose range error per pixel of disparity is small (benchmarks/README.md has
+what it saves and what it costs in accuracy).
 Descriptors are brute-force matched both ways (a match stands only if each keypoint is the
 other's best), each pair of pixels kept once (SIFT can give one location twice, with two
 orientations), then checked against the camera models: the two rays must nearly meet

@@ -1,7 +1,7 @@
 """The PDS3 / VICAR reader: MER-like attached, MSL-like detached and VICAR labels, and refusals.
 
-The labels under tests/data/archive/ were written for these tests from the field
-descriptions of notes/camera-models.md section 7; their numbers are invented but
+The labels under tests/data/archive/ were written for these tests from the PDS3 field
+descriptions of MER and MSL camera-model groups; their numbers are invented but
 plausible (1024x1024 NavCams, hs about 1230 px, 0.2 m MER baseline).
 """
 

@@ -40,7 +40,7 @@ Where each field is read from, flattened | nested:
   ``date_taken_mars``, ``date_received``; mars-raw-utils' own flags
   (``decompand``, ``debayer``...).
 
-The feed's numbers are not reliable (notes/camera-models.md, pitfalls 3 and 4): the sol-670
+The feed's numbers are not always consistent: the sol-670
 NavCam record says 1288x968 at scale 1 while its CAHVORE model is in full-resolution
 (5120-wide) pixels. So the model is taken exactly as written and checked against the
 PNG's real size, read from its header; the subframe rectangle and scale factor never
