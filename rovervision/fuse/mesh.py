@@ -36,8 +36,13 @@ def mesh_cloud(cloud: SiteCloud, conf: MeshConfig = MeshConfig()) -> tuple[np.nd
         raise ValueError("Poisson reconstruction needs the cloud's normals (merge_clouds)")
     points = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.xyz))
     points.normals = o3d.utility.Vector3dVector(cloud.normals.astype(np.float64))
+    # one thread, for the same mesh from the same cloud (issue 37): threaded, the vertices
+    # come out in a different order each call and some move by up to 40 um (sums taken in
+    # another order), so the density and gap cuts keep a few other vertices.
+    # o3d.utility.set_max_threads(1) does not settle it. On the 2 shared cores one thread took
+    # 0.93-1.15 times as long as all (58k points, depth 9)
     mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        points, depth=conf.depth
+        points, depth=conf.depth, n_threads=1
     )
     densities = np.asarray(densities)
     mesh.remove_vertices_by_mask(densities < np.quantile(densities, conf.density_quantile))
