@@ -1,5 +1,6 @@
-"""`rover-vision store`: what a store holds (committed artifacts, quarantine, models), and
-its sweep of what crashed writers left (gc).
+"""`rover-vision store`: what a store holds (committed artifacts, quarantine, models), its
+sweep of what crashed writers left (gc), and its check of committed artifacts against their
+manifests (verify).
 
 S3 stores take their endpoint and credentials from the usual AWS variables
 (AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...).
@@ -145,8 +146,9 @@ def gc(
         ),
     ] = 24.0,
 ) -> None:
-    """List, or with --apply delete, what crashed writers left: temporaries, and data files
-    no committed artifact lists."""
+    """List, or with --apply delete, what crashed writers left: temporaries, data files no
+    committed artifact lists, stale claims. What a writer at work has claimed is kept, whatever
+    the grace."""
     from datetime import timedelta
 
     from storage.gc import find_garbage, remove_garbage
@@ -166,4 +168,44 @@ def gc(
     console.print(f"removed {_sizes(removed)}")
     kept = len(garbage) - len(removed)
     if kept:
-        console.print(f"{kept} files were written again since they were found, and are kept")
+        console.print(
+            f"{kept} files were written again, committed or claimed by a writer since they were "
+            "found, and are kept"
+        )
+
+
+@app.command("verify")
+def verify(
+    store: StoreArgument,
+    repair: Annotated[
+        bool,
+        typer.Option(
+            "--repair",
+            help="Remove the manifest of each broken artifact, so the next run makes it again.",
+        ),
+    ] = False,
+) -> None:
+    """Check every committed artifact's files against its manifest (there, and the sha256 it
+    recorded), one line a problem. Artifacts built on a broken one are kept unless their own
+    files are broken: the one made again has the key they name. Exit status 0 when the store
+    is whole or repaired, 1 when problems remain."""
+    from storage.verify import find_problems
+    from storage.verify import repair as repair_artifacts
+
+    with _reading(store) as opened:
+        checked, problems = find_problems(opened)
+        removed = repair_artifacts(opened, problems) if repair else []
+    for problem in problems:
+        console.print(
+            f"{problem.stage}/{problem.key}  {escape(problem.path)}  {escape(problem.problem)}",
+            soft_wrap=True,
+        )
+    broken = len({(problem.stage, problem.key) for problem in problems})
+    console.print(f"{checked} artifacts checked, {broken} broken")
+    for stage, key in removed:
+        console.print(f"removed the manifest of {stage}/{key}: the next run makes it again")
+    remaining = [p for p in problems if not p.repairable] if repair else problems
+    if remaining:
+        if not repair:
+            console.print("--repair removes the broken artifacts' manifests")
+        raise typer.Exit(1)

@@ -6,6 +6,8 @@ artifacts/<stage>/<key>/data/[<col>=<value>/...]part-<sha16>.parquet
 quarantine/part-<sha16>.parquet
 models/<rig_id>/<sha256>.parquet
 current/<rig_id>/<model name>.parquet            which registered model serves the rig
+claims/writers/<holder>.json                      what a writer at work owns (storage.claims)
+claims/sweeps/<holder>                            a sweep (storage.gc) deleting now
 .../.<name>.<32 hex>.tmp                          a local write before its rename
 ```
 Every name that comes from a caller is checked to be one plain path segment, so a
@@ -25,6 +27,7 @@ ARTIFACTS = "artifacts"
 QUARANTINE = "quarantine"
 MODELS = "models"
 CURRENT = "current"
+CLAIMS = "claims"
 MANIFEST_NAME = "_manifest.parquet"
 IMAGE_PARTITIONS = ("mission", "instrument", "acquisition_date")
 """How image-derived tables are partitioned; the columns stay inside the files too."""

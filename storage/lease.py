@@ -17,8 +17,6 @@ which the holder does every `stale_s / 4` while it holds the lease.
 from __future__ import annotations
 
 import os
-import re
-import socket
 import threading
 import time
 import uuid
@@ -28,15 +26,13 @@ from dataclasses import dataclass
 
 import pyarrow.fs as pafs
 
+from storage.holders import alive as _alive
+from storage.holders import host as _host
 from storage.store import ArtifactStore
 
 LEASES = "leases"
 DEFAULT_STALE_S = 300.0
 _SEP = "~"
-
-
-def _host() -> str:
-    return re.sub(r"[^A-Za-z0-9.]", "", socket.gethostname()) or "host"
 
 
 @dataclass(frozen=True)
@@ -57,16 +53,6 @@ def _ticket(name: str) -> tuple[int, str]:
     """A ticket file's place in the queue: its number, then its holder."""
     number, holder = name.split(_SEP, 1)
     return int(number), holder
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class _Lease:

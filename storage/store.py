@@ -38,6 +38,7 @@ from rovervision import __version__
 from schemas import MANIFEST, ArtifactRef, FileEntry, Manifest, SchemaSpec, get_spec
 from schemas.spec import SchemaVersionError
 from storage import layout
+from storage.claims import Claim
 from storage.errors import ArtifactNotFoundError, IntegrityError
 from storage.parquet_io import decode, encode
 from storage.writer import ArtifactWriter
@@ -178,6 +179,28 @@ class ArtifactStore:
         except OSError as err:
             raise _naming(err, self.describe(path)) from err
 
+    def missing_files(self, paths: Iterable[str]) -> list[str]:
+        """Those of the store-relative `paths` that are not in the store, sorted; one listing
+        per artifact's data folder, not a request per file."""
+        folders: dict[str, set[str]] = {}
+        for path in paths:
+            data = layout.is_data_file(path)  # artifacts/<stage>/<key>/data/...
+            folder = "/".join(path.split("/")[:4]) if data else path.rsplit("/", 1)[0]
+            folders.setdefault(folder, set()).add(path)
+
+        def missing(folder: str) -> set[str]:
+            selector = pafs.FileSelector(self._full(folder), recursive=True, allow_not_found=True)
+            there = {
+                info.path[len(self.root) + 1 :] for info in self.filesystem.get_file_info(selector)
+            }
+            return folders[folder] - there
+
+        return sorted(set().union(*_parallel(missing, list(folders))))
+
+    def claim(self, folder: str) -> Claim:
+        """A claim on the store-relative `folder` for a writer to take (storage.claims)."""
+        return Claim(self, folder)
+
     def put_file(self, path: str, table: pa.Table, spec: SchemaSpec) -> FileEntry:
         """Write `table` as `spec` at `path`, atomically, replacing any file there."""
         encoded = encode(table, spec)
@@ -306,6 +329,14 @@ class ArtifactStore:
 
     def catalog(self, stage: str | None = None) -> pa.Table:
         """One row per committed artifact (its manifest), sorted by stage and key."""
+        manifests = _parallel(
+            lambda address: self.manifest(*address).to_table(), self.committed(stage)
+        )
+        return _concat(manifests, MANIFEST, None)
+
+    def committed(self, stage: str | None = None) -> list[tuple[str, str]]:
+        """(stage, key) of every committed artifact (its manifest is there), sorted, without
+        reading a manifest: what a check of the store goes through even if one does not read."""
         if stage is None:
             stages = self._children(layout.ARTIFACTS)
         else:
@@ -316,11 +347,7 @@ class ArtifactStore:
         infos = self.filesystem.get_file_info(
             [self._full(layout.manifest_path(name, key)) for name, key in keys]
         )
-        committed = [
-            address for address, info in zip(keys, infos) if info.type == pafs.FileType.File
-        ]
-        manifests = _parallel(lambda address: self.manifest(*address).to_table(), committed)
-        return _concat(manifests, MANIFEST, None)
+        return [address for address, info in zip(keys, infos) if info.type == pafs.FileType.File]
 
     def _children(self, folder: str) -> list[str]:
         selector = pafs.FileSelector(self._full(folder), allow_not_found=True)

@@ -10,14 +10,25 @@ Typical task body::
     return out.ref
 
 Leaving the block cleanly commits; an exception commits nothing. Committing an artifact
-that is already committed leaves it as it is. Two writers racing on one key both write
-complete, content-named files; each checks for a manifest just before writing its own,
-and if both pass that check the later manifest replaces the earlier one whole, so readers
-always see one complete artifact.
+that is already committed leaves it as it is.
+
+Before its first file, a writer claims its artifact's folder (storage.claims), so that a
+sweep of the store (storage.gc) beside it keeps what it writes, and it lets go once it has
+committed or failed. At its commit it renews the claim, naming the files it adopted, and
+checks that every file it lists is there: one that is not (removed by hand, or by a sweep
+while the writer was stopped past its claim's life) ends the commit with an IntegrityError,
+nothing committed, rather than a manifest listing a missing file.
+
+Two writers racing on one key both write complete, content-named files; each checks for a
+manifest just before writing its own, and if both pass that check the later manifest
+replaces the earlier one whole, so readers always see one complete artifact. A file both
+wrote is claimed by both, so a sweep keeps it while either is at work.
 """
 
 from __future__ import annotations
 
+import contextlib
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from datetime import datetime, timezone
 from types import TracebackType
@@ -29,6 +40,8 @@ from schemas import MANIFEST, ArtifactRef, FileEntry, Manifest, SchemaSpec, arti
 from schemas.keys import canonical_json
 from schemas.spec import SchemaVersionError
 from storage import layout
+from storage.claims import Claim
+from storage.errors import IntegrityError
 
 
 class FileTarget(Protocol):
@@ -39,6 +52,10 @@ class FileTarget(Protocol):
     def manifest(self, stage: str, key: str) -> Manifest: ...
 
     def describe(self, path: str) -> str: ...
+
+    def claim(self, folder: str) -> Claim: ...
+
+    def missing_files(self, paths: Iterable[str]) -> list[str]: ...
 
     def put_file(self, path: str, table: pa.Table, spec: SchemaSpec) -> FileEntry: ...
 
@@ -99,6 +116,8 @@ class ArtifactWriter:
         self._code_version = code_version
         self._files: list[FileEntry] = []
         self._closed = False
+        self._claim: Claim | None = None
+        self._let_go: weakref.finalize | None = None
         self._manifest = self._committed_manifest()
 
     def _committed_manifest(self) -> Manifest | None:
@@ -139,17 +158,39 @@ class ArtifactWriter:
             raise RuntimeError(f"writer for {self.stage}/{self.key} is closed")
         if self._manifest is not None:
             return
+        if self._claim is None:
+            # a store that takes no claim takes no data file either, whose error names the
+            # file; and a claim lost here is taken again, and the files checked, at the commit
+            with contextlib.suppress(OSError):
+                self._take_claim()
         folder = layout.data_dir(self.stage, self.key)
         for partition, part in _split(self.spec.conform(table), self._partition_by):
             if part.num_rows:
                 where = f"{folder}/{partition}" if partition else folder
                 self._files.append(self._store.put_content_addressed(where, part, self.spec))
 
+    def _take_claim(self, adopted: Iterable[str] = ()) -> None:
+        """Claim the artifact's folder and the `adopted` files (see the module doc); a writer
+        dropped unclosed lets go when it is collected, rather than keep its folder from every
+        sweep while the process lives."""
+        if self._claim is None:
+            self._claim = self._store.claim(layout.artifact_dir(self.stage, self.key))
+            self._let_go = weakref.finalize(self, self._claim.release)
+        self._claim.take(adopted)
+
     def _commit(self) -> None:
         if self._manifest is None:
             self._manifest = self._committed_manifest()  # a racing writer may have won
         if self._manifest is not None:
             return
+        folder = layout.artifact_dir(self.stage, self.key)
+        self._take_claim(e.path for e in self._files if not e.path.startswith(f"{folder}/"))
+        missing = self._store.missing_files(entry.path for entry in self._files)
+        if missing:
+            raise IntegrityError(
+                f"{self.stage}/{self.key} is not committed: {len(missing)} of its files are "
+                f"gone from the store, {self._store.describe(missing[0])} first; run it again"
+            )
         manifest = Manifest(
             stage=self.stage,
             key=self.key,
@@ -180,5 +221,9 @@ class ArtifactWriter:
         traceback: TracebackType | None,
     ) -> None:
         self._closed = True
-        if exc_type is None:
-            self._commit()
+        try:
+            if exc_type is None:
+                self._commit()
+        finally:
+            if self._let_go is not None:
+                self._let_go()

@@ -1,12 +1,16 @@
 """`rover-vision store gc`: what crashed writers leave (temporaries, data files no manifest
-lists) is listed, and with --apply removed, once older than the grace period; nothing a
-committed artifact, the quarantine or the model registry holds is touched."""
+lists, stale claims) is listed, and with --apply removed, once older than the grace period;
+nothing a committed artifact, the quarantine, the model registry or a writer at work holds is
+touched, whatever the grace."""
 
 from __future__ import annotations
 
+import json
+import multiprocessing
 import os
 import time
 import uuid
+from contextlib import ExitStack
 from datetime import date, datetime, timedelta, timezone
 
 import pyarrow as pa
@@ -19,12 +23,16 @@ from schemas import ArtifactRef, QuarantineEntry, SchemaSpec, register
 from storage import (
     IMAGE_PARTITIONS,
     ArtifactStore,
+    IntegrityError,
     ModelRegistry,
     append_quarantine,
+    claims,
+    holders,
+    layout,
     open_store,
     read_quarantine,
 )
-from storage.gc import find_garbage, remove_garbage
+from storage.gc import STALE_CLAIM, Garbage, find_garbage, remove_garbage
 
 ROWS = register(
     SchemaSpec(
@@ -200,3 +208,129 @@ def test_a_store_that_is_not_there_is_one_line(tmp_path):
     result = _gc(str(tmp_path / "typo"))
     assert result.exit_code == 2 and "typo: no store there" in result.output
     assert len(result.output.strip().splitlines()) == 1
+
+
+def _sweep_now(store: ArtifactStore) -> list[Garbage]:
+    """`store gc --apply --grace-hours 0`, from code: every file found is past the grace."""
+    later = datetime.now(timezone.utc) + timedelta(minutes=1)
+    return remove_garbage(store, find_garbage(store, timedelta(0), later))
+
+
+def _claims(store: ArtifactStore) -> list[str]:
+    return sorted(path for path in _files(store) if path.startswith(f"{layout.CLAIMS}/"))
+
+
+def test_a_sweep_beside_an_open_writer_leaves_its_files_and_the_commit_reads(store):
+    """Issue 37: a sweep between a writer's data files and its manifest removed the files,
+    the manifest committed them anyway, and every later read failed."""
+    with _writer(store, 1) as out:
+        out.write(_rows(10))
+        written = set(_files(store))
+        assert _sweep_now(store) == []
+        assert written <= set(_files(store))
+    assert store.read_table(out.ref).num_rows == 4
+    assert {entry.path for entry in store.manifest(out.ref).files} <= set(_files(store))
+    assert _claims(store) == []  # let go at the commit
+
+
+def test_a_sweep_checks_the_claims_again_at_deletion(store):
+    """What a sweep found before a writer claimed its folder is kept while the writer is at
+    work, and swept once the writer's manifest does not list it."""
+    orphans = _crash_writing(store, 1)
+    assert _claims(store) == []  # a writer that fails lets go too
+    later = datetime.now(timezone.utc) + timedelta(minutes=1)
+    garbage = find_garbage(store, timedelta(0), later)
+    assert [item.path for item in garbage] == orphans
+    with _writer(store, 1) as out:  # the re-run, with other rows this time
+        out.write(_rows(50))
+        assert remove_garbage(store, garbage) == []
+    assert set(orphans) <= set(_files(store))
+    assert [item.path for item in _sweep_now(store)] == orphans
+    assert store.read_table(out.ref).num_rows == 4
+
+
+class _Time:
+    """The claims' clock, whose `sleep` ends the sweep the writer waits for at once."""
+
+    def __init__(self, sweep: ExitStack, store: ArtifactStore) -> None:
+        self.sweep = sweep
+        self.store = store
+        self.seen: list[list[str]] = []
+
+    def time(self) -> float:
+        return time.time()
+
+    def sleep(self, seconds: float) -> None:
+        self.seen.append([path for path in _files(self.store) if layout.is_data_file(path)])
+        self.sweep.close()
+
+
+def test_a_writer_waits_for_a_sweep_under_way_before_it_writes(store, monkeypatch):
+    """A sweep that read the claims before the writer claimed its folder may delete there
+    until it ends: the writer writes nothing until then."""
+    sweep = ExitStack()
+    sweep.enter_context(claims.sweeping(store))
+    clock = _Time(sweep, store)
+    monkeypatch.setattr(claims, "time", clock)
+    with _writer(store, 1) as out:
+        out.write(_rows(10))
+    assert clock.seen == [[]]  # it waited once, with no file written yet
+    assert store.read_table(out.ref).num_rows == 4
+    assert _claims(store) == []
+
+
+def _dead_pid() -> int:
+    dead = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
+    dead.start()
+    dead.join()
+    return dead.pid
+
+
+def _plant_claim(store: ArtifactStore, holder: str, folder: str) -> str:
+    path = f"{claims.WRITERS}/{holder}.json"
+    store.put_bytes(path, json.dumps({"folder": folder, "files": []}).encode())
+    return path
+
+
+def test_a_dead_writers_claim_protects_nothing_and_is_swept(store):
+    orphans = _crash_writing(store, 1)
+    folder = orphans[0].split("/data/")[0]
+    claim = _plant_claim(store, f"{holders.host()}_{_dead_pid()}_deadbeef0000", folder)
+    removed = _sweep_now(store)
+    assert sorted(item.path for item in removed) == sorted([claim, *orphans])
+    assert {item.kind for item in removed if item.path == claim} == {STALE_CLAIM}
+    assert _claims(store) == []
+
+
+class _Later:
+    """The claims' clock an hour on: a claim nobody rewrote since is past its life."""
+
+    def time(self) -> float:
+        return time.time() + 3600
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+def test_another_hosts_claim_protects_until_it_is_stale(store, monkeypatch):
+    orphans = _crash_writing(store, 1)
+    folder = orphans[0].split("/data/")[0]
+    claim = _plant_claim(store, f"elsewhere_{os.getpid()}_cafe00000000", folder)
+    assert _sweep_now(store) == []  # rewritten within stale_s: its holder is at work
+    monkeypatch.setattr(claims, "time", _Later())
+    removed = _sweep_now(store)
+    assert sorted(item.path for item in removed) == sorted([claim, *orphans])
+
+
+def test_a_commit_whose_file_is_gone_commits_nothing(store):
+    """A file gone before the commit (removed by hand, or by a sweep while the writer was
+    stopped past its claim's life) fails the commit instead of committing a missing file."""
+    gone = pytest.raises(IntegrityError, match="is not committed: 1 of its files")
+    with gone, _writer(store, 1) as out:
+        out.write(_rows(10, count=1))
+        (path,) = [path for path in _files(store) if layout.is_data_file(path)]
+        store.filesystem.delete_file(f"{store.root}/{path}")
+    assert not store.exists("demo", out.key) and _claims(store) == []
+    with _writer(store, 1) as again:
+        again.write(_rows(10, count=1))
+    assert store.read_table(again.ref).num_rows == 1
