@@ -153,4 +153,6 @@ def test_a_report_that_fails_never_fails_the_committed_run(prefect_server, small
     from flows.nightly import nightly
 
     again = nightly(drop=str(drop), store=str(store))  # every stage found, nothing lost
-    assert again["reused"] and "report_error" in again and again["objects"]["stage"] == "triangulate"
+    assert (
+        again["reused"] and "report_error" in again and again["objects"]["stage"] == "triangulate"
+    )

@@ -188,7 +188,7 @@ def test_frames_of_one_acquisition_share_its_pose(drop):
     rig = StereoRig(
         *(read_model(drop / "truth" / "rig" / f"{s}.cahv", units="m") for s in ("left", "right"))
     )
-    left = cv2.imread(str(sorted(drop.glob("nav/data/calibrated/*/*_ncl_*.png"))[0]), -1)
+    left = cv2.imread(str(min(drop.glob("nav/data/calibrated/*/*_ncl_*.png"))), -1)
     blank = np.zeros_like(left)  # no feature to match: only the shared time places it
     moment = datetime(2024, 4, 4, 1, 39, 4, 533000)
     frames = [SiteFrame("tile01", left, left, rig, taken_at=moment)]
