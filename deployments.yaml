@@ -46,13 +46,14 @@ deployments:
         active: true
 
   - name: reconstruct-sites
-    description: Reconstruct every landing site of the week's drop (frames placed by stereo odometry, fused cloud, mesh, DEM, hazard maps, cross-checks); run it on demand with site set to one site id, or a "START/END" window, to redo one site.
+    description: Reconstruct every landing site of the week's drop (frames placed by stereo odometry, fused cloud, mesh, DEM, hazard maps, cross-checks) and write each site's files (PLY, GeoTIFF, PNG, checks.json) under out/<site id>/; run it on demand with site set to one site id, or a "START/END" window, to redo one site.
     entrypoint: flows/reconstruct.py:reconstruct
     work_pool:
       name: rover-vision
     parameters:
       drop: s3://rover-vision-archive/incoming/week
       store: s3://rover-vision-store/pipeline
+      out: s3://rover-vision-store/sites
       site: null
       poses: odometry
     schedules:

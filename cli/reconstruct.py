@@ -81,8 +81,9 @@ def reconstruct(
     mono_weights: MonoWeightsOption = None,
 ) -> None:
     """Reconstruct a drop's sites: the nightly stages and depth (found in the store when they
-    ran), placement, fusion into one cloud and mesh per site, terrain and hazard maps, and
-    the cross-checks; writes PLY, GeoTIFF and PNG files under OUT/<site>/."""
+    ran), placement, fusion into one cloud and mesh per site, terrain and hazard maps, the
+    cross-checks, and the export of PLY, GeoTIFF and PNG files under OUT/<site>/ (a file
+    already there with the same bytes is left as it is)."""
     check_drop(drop)
     check_store(store)
     check_output_folder(out, "--out")
@@ -91,6 +92,7 @@ def reconstruct(
         result = run_reconstruct(
             drop,
             store,
+            out=str(out),
             site=site,
             poses=poses,
             truth=str(truth) if truth else None,
@@ -101,14 +103,11 @@ def reconstruct(
         fail(str(err).strip("'\""))
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("reconstruction", err)
-    from cli.site_files import write_site_files
-
-    written = write_site_files(store, result, out)
-    print_reconstruction(result, store, written)
+    print_reconstruction(result, store)
 
 
-def print_reconstruction(result: dict, store: str, written: dict[str, list[Path]]) -> None:
-    """Per site: frames placed, points, checks failed, and where its files are."""
+def print_reconstruction(result: dict, store: str) -> None:
+    """Per site: frames placed, points, checks failed, and where the export put its files."""
     from schemas import ArtifactRef
     from storage import open_store
 
@@ -118,6 +117,11 @@ def print_reconstruction(result: dict, store: str, written: dict[str, list[Path]
     models = opened.read_table(
         ArtifactRef.from_dict(result["site_models"]), columns=["site_id", "kind", "count"]
     ).to_pylist()
+    exported: dict[str, list[dict]] = {}
+    for row in opened.read_table(
+        ArtifactRef.from_dict(result["exports"]), columns=["site_id", "name", "path"]
+    ).to_pylist():
+        exported.setdefault(row["site_id"], []).append(row)
     points = {r["site_id"]: r["count"] for r in models if r["kind"] == "cloud"}
     table = Table(title=f"sites reconstructed, store {store}")
     for column in ("site", "frames placed", "placement", "cloud points", "checks failed"):
@@ -144,8 +148,14 @@ def print_reconstruction(result: dict, store: str, written: dict[str, list[Path]
             f"  failed {check['check']} ({check['site_id']}, {where}): "
             f"{value} > {check['tolerance']:g} {check['unit']}"
         )
-    for site, files in written.items():
-        console.print(f"{site}: {files[0].parent}  ({', '.join(f.name for f in files)})")
+    for site, files in exported.items():
+        folder = files[0]["path"].rsplit("/", 1)[0]
+        console.print(f"{site}: {folder}  ({', '.join(f['name'] for f in files)})")
+    counts = result["counts"]
+    if exported:
+        console.print(
+            f"files: {counts['files_written']} written, {counts['files_unchanged']} already there"
+        )
     if "report" in result:
         console.print(f"report: {result['report']}", soft_wrap=True)
     if "report_error" in result:

@@ -1,7 +1,8 @@
 """The reconstruction flow: a drop's sites to placed frames, one metric cloud and mesh per
-site, its terrain and hazard maps, and the checks that say how far to trust them. The
-nightly stages (ingest to triangulate) and depth are the same tasks with the same keys, so
-what the nightly or depth flow committed is found, not recomputed."""
+site, its terrain and hazard maps, the checks that say how far to trust them, and, given
+`out`, each site's files there for its users. The nightly stages (ingest to triangulate) and
+depth are the same tasks with the same keys, so what the nightly or depth flow committed is
+found, not recomputed."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from tasks import (
     depth,
     detect,
     enhance,
+    export,
     fuse,
     ingest,
     match,
@@ -32,9 +34,11 @@ def reconstruct_stages(
     mono: str | None = None,
     mono_weights: str | None = None,
     pair_window_s: float = DEFAULT_WINDOW_S,
+    with_export: bool = False,
 ) -> list:
-    """The flow's stages with their configs, in order (benchmarks/reconstruct.py times them)."""
-    return [
+    """The flow's stages with their configs, in order, the export last if `with_export`
+    (benchmarks/reconstruct.py times them)."""
+    stages = [
         (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
         (enhance.stage, enhance.EnhanceConfig()),
         (detect.stage, detect.DetectConfig()),
@@ -46,12 +50,14 @@ def reconstruct_stages(
         (terrain.stage, terrain.TerrainConfig()),
         (cross_check.stage, cross_check.CrossCheckConfig()),
     ]
+    return [*stages, (export.stage, export.ExportConfig())] if with_export else stages
 
 
 @flow(name="reconstruct", log_prints=False)
 def reconstruct(
     drop: str,
     store: str,
+    out: str | None = None,
     site: str | None = None,
     poses: str = "odometry",
     truth: str | None = None,
@@ -62,15 +68,16 @@ def reconstruct(
     """Reconstruct the sites of `drop` (all, or the one `site` names: a site id or a
     "START/END" window of ISO times) into `store`, placing frames by stereo odometry
     (`poses="odometry"`), by SfM (`"sfm"`) or by the synthetic drop's `truth` folder
-    (`"truth"`); `mono` adds a monocular source
-    to the range maps, as the depth flow does."""
-    stages = reconstruct_stages(poses, site, mono, mono_weights, pair_window_s)
-    made, counts, results = run_stages(stages, {"drop": drop, "truth": truth}, store)
+    (`"truth"`), and write each site's files under `out` (a folder or an s3:// prefix) if
+    given; `mono` adds a monocular source to the range maps, as the depth flow does."""
+    stages = reconstruct_stages(poses, site, mono, mono_weights, pair_window_s, out is not None)
+    given = {"drop": drop, "truth": truth, "out": out}
+    made, counts, results = run_stages(stages, given, store)
     rows = [{"outcome": name, "count": count} for name, count in sorted(counts.items())]
     create_table_artifact(
         key="reconstruct-outcomes", table=rows, description=f"reconstruction of {drop}"
     )
-    refs = {name: ref.to_dict() for name, ref in made.items() if name not in ("drop", "truth")}
+    refs = {name: ref.to_dict() for name, ref in made.items() if name not in given}
     done = {**refs, "counts": counts, "reused": all(result.reused for result in results)}
     report = report_after_run(
         "reconstruct",

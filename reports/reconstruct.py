@@ -1,6 +1,6 @@
 """The reconstruction run's report: everything the nightly report has (the reconstruction runs
 the same stages first), then per site its placement, depth maps, cloud, terrain, hazard map
-and cross-checks, read from the artifacts as `cli/site_files.py` reads them."""
+and cross-checks, read from the artifacts as the export stage (tasks/export.py) reads them."""
 
 from __future__ import annotations
 
@@ -155,13 +155,11 @@ def _verdicts(dem, hazards) -> html.Html:
 def _picture_parts(site: str, order: list[str], poses, rigs, clouds, terrain) -> list[html.Html]:
     """The cloud from above and from the first left camera, the DEM, its height sigma,
     hillshade, hazards, and the shares of the hazard verdicts."""
+    from tasks.fuse import rover_camera
+
     pictures = []
     if site in clouds:
-        first = next((p for p in order if poses[p]["pose"] is not None), None)
-        camera = None
-        if first is not None and rigs.get(first) is not None:
-            camera = poses[first]["pose"].camera(rigs[first].left)
-        views = site_views.cloud_uris(clouds[site], camera)
+        views = site_views.cloud_uris(clouds[site], rover_camera(order, poses, rigs))
         pictures.append(
             html.figure(views["top"], "cloud from above", "cloud from above, north up, 20 m across")
         )

@@ -2,17 +2,13 @@
 the cloud from above and from the rover, the DEM, its height sigma, its hillshade and the
 hazard map.
 
-They are the renderings `rover-vision reconstruct` writes as files (rovervision.fuse.views,
-rovervision.terrain.images, rovervision.depth.preview), so the report shows what the command
-exports; the terrain renderers write files, so they write into a temporary folder here.
+They are the renderings the export stage writes as files (rovervision.fuse.views,
+rovervision.terrain.images), and the depth quicklooks (rovervision.depth.preview), so the
+report shows what a run exports.
 """
 
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
-import cv2
 import numpy as np
 
 from reports import html
@@ -20,13 +16,6 @@ from reports import html
 MAX_PX = 800  # the longest side of a site picture on the page
 DEPTH_MAX_PX = 1200  # a depth quicklook is three frames wide
 JPEG_QUALITY = 85
-
-
-def _read(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{path}: the rendering did not decode")
-    return image
 
 
 def depth_uri(image: np.ndarray, depth_map) -> str:
@@ -51,17 +40,12 @@ def cloud_uris(cloud, camera=None) -> dict[str, str]:
 def terrain_uris(dem, hazards) -> dict[str, str]:
     """The DEM's heights and height sigmas (with colour bars), hillshade and hazard map as
     data: URIs."""
-    from rovervision.terrain import hazard_png, height_png, height_sigma_png, hillshade_png
+    from rovervision.terrain import hazard_image, height_image, height_sigma_image, hillshade_image
 
-    with tempfile.TemporaryDirectory(prefix="rover-vision-report-") as folder:
-        where = Path(folder)
-        height = _read(height_png(dem, where / "dem.png"))
-        sigma = _read(height_sigma_png(dem, where / "dem-sigma.png"))
-        shade = _read(hillshade_png(dem, where / "hillshade.png"))
-        hazard = _read(hazard_png(hazards, dem, where / "hazards.png"))
+    shade = html.fit(hillshade_image(dem), MAX_PX)
     return {
-        "dem": html.image_uri(height),
-        "sigma": html.image_uri(sigma),
-        "hillshade": html.image_uri(html.fit(shade, MAX_PX), jpeg_quality=JPEG_QUALITY),
-        "hazards": html.image_uri(html.fit(hazard, MAX_PX)),
+        "dem": html.image_uri(height_image(dem)),
+        "sigma": html.image_uri(height_sigma_image(dem)),
+        "hillshade": html.image_uri(shade, jpeg_quality=JPEG_QUALITY),
+        "hazards": html.image_uri(html.fit(hazard_image(hazards, dem), MAX_PX)),
     }

@@ -14,7 +14,7 @@ from schemas.objects import MATCH_REJECTIONS, MATCHES, OBJECTS, TRAINING_SET
 from schemas.products import PAIRS, PRODUCTS
 from schemas.quarantine import QUARANTINE, QuarantineEntry, entries_to_table
 from schemas.refs import ArtifactRef
-from schemas.site import CHECKS, POSES, SITE_MODELS, SITE_POINTS, TERRAIN
+from schemas.site import CHECKS, EXPORTS, POSES, SITE_MODELS, SITE_POINTS, TERRAIN
 from schemas.spec import SchemaError, SchemaSpec, SchemaVersionError, get_spec, register
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "DETECTIONS",
     "DROP_FILES",
     "ENHANCED",
+    "EXPORTS",
     "MANIFEST",
     "MATCHES",
     "MATCH_REJECTIONS",

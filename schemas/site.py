@@ -1,5 +1,6 @@
 """The landing-site reconstruction's artifacts: where each frame stood, the site's sparse
-and fused points, its terrain layers and the checks that say how far to trust them.
+and fused points, its terrain layers, the checks that say how far to trust them, and the
+files exported for the site's users.
 
 Positions are metres in the site frame: local level (z up), origin at the rover origin of
 the site's first placed frame. Clouds and meshes are stored as the binary PLY files the
@@ -101,6 +102,22 @@ CHECKS = register(
                 ("unit", pa.string()),
                 ("passed", pa.bool_()),
                 ("detail", pa.string()),
+            ]
+        ),
+    )
+)
+
+EXPORTS = register(
+    SchemaSpec(
+        "exports",
+        1,
+        pa.schema(
+            [
+                ("site_id", pa.string()),
+                ("name", pa.string()),  # the file's name in its site's folder
+                ("path", pa.string()),  # where it is: a file path or an s3:// URI
+                ("bytes", pa.int64()),
+                ("sha256", pa.string()),
             ]
         ),
     )

@@ -15,8 +15,12 @@ that makes its Prefect task here:
   and bad data is quarantined with a reason, never retried;
 - the result (small JSON: references and counts) is persisted.
 
+A stage whose output lies outside the store (export: the files users open) is made with
+`cached=False`: the store cannot tell whether those files are still there, so its task
+always runs and its run finds, file by file, what is already written.
+
 Inputs are named: artifact references, or the URI of data outside the store (a drop, a
-synthetic drop's truth folder). Every stage returns a `StageResult`, so a flow reads as a
+synthetic drop's truth folder, the export's `out`). Every stage returns a `StageResult`, so a flow reads as a
 list of stages, each taking the outputs of those before it by name.
 """
 
@@ -31,6 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, get_type_hints
 
 from prefect import task
+from prefect.cache_policies import NO_CACHE
 
 from schemas import ArtifactRef
 from storage import ArtifactStore, open_store
@@ -184,6 +189,7 @@ class Stage:
         key: StageKey,
         *,
         artifact: str | None = None,
+        cached: bool = True,
     ) -> None:
         self.name = name
         self.config = config
@@ -211,9 +217,10 @@ class Stage:
 
         body.__name__ = body.__qualname__ = name.replace("-", "_")
         body.__doc__ = run.__doc__
+        caching = {"cache_key_fn": cache_key} if cached else {"cache_policy": NO_CACHE}
         self.task = task(
             name=name,
-            cache_key_fn=cache_key,
+            **caching,
             persist_result=True,
             retries=2,
             retry_delay_seconds=[2, 10],

@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 import pyarrow as pa
 
+from rovervision.camera.models import CameraModel
 from rovervision.fuse import (
     CloudConfig,
     MeshConfig,
@@ -32,7 +33,7 @@ from tasks.place import read_poses
 from tasks.stage_inputs import left_images, pair_rigs
 
 STAGE = "fuse"
-STAGE_VERSION = 1
+STAGE_VERSION = 2  # 2: Poisson on one thread, so a mesh is a function of its cloud (issue 37)
 INPUTS = ("poses", "pairs", "enhanced", "depth")
 
 
@@ -156,6 +157,15 @@ def site_frames(poses: dict[str, dict]) -> dict[str, list[str]]:
     for pair_id, row in poses.items():
         sites.setdefault(row["site_id"], []).append(pair_id)
     return sites
+
+
+def rover_camera(order: list[str], poses: dict[str, dict], rigs: dict) -> CameraModel | None:
+    """The left camera of a site's first placed frame, in the site frame: the view from the
+    rover that the export and the report show; None where that frame has no rig."""
+    first = next((p for p in order if poses[p]["pose"] is not None), None)
+    if first is None or rigs.get(first) is None:
+        return None
+    return poses[first]["pose"].camera(rigs[first].left)
 
 
 stage = Stage(STAGE, FuseConfig, INPUTS, run, key, artifact="site_models")

@@ -37,7 +37,7 @@ from tasks.stage_inputs import pair_rigs
 STAGE = "terrain"
 # 2: a height sigma, bands of the hazard measures and verdicts that heed them; the poses and
 # pairs as inputs, for the points' rays
-STAGE_VERSION = 2
+STAGE_VERSION = 3  # 3: step and roughness measured on wheel-averaged heights (hazards.py)
 INPUTS = ("site_models", "poses", "pairs")
 DEM_LAYERS = ("height", "height_sigma", "count", "spread", "ortho", "filled")
 HAZARD_LAYERS = ("slope_deg", "step_m", "roughness_m", "traversability", "reasons")

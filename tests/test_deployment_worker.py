@@ -1,5 +1,6 @@
 """deployments.yaml as an operator runs it: a Prefect server, the work pool, `prefect deploy
---all`, a process worker, and the nightly deployment run on a synthetic drop into a store.
+--all`, a process worker, the nightly deployment run on a synthetic drop into a store, and the
+reconstruct-sites deployment run on it after, writing each site's files into a folder.
 
 Everything is a subprocess on 127.0.0.1, as it is unattended. The server's scheduler service
 is off, so the yaml's cron schedules are registered but cannot start a run during the test.
@@ -24,6 +25,8 @@ import psutil
 import pytest
 import yaml
 
+from rovervision.fuse import cloud_from_ply_bytes
+from rovervision.terrain import read_geotiff
 from storage import open_store
 from synth.generate import SynthOptions, generate
 
@@ -140,8 +143,32 @@ def _wait_until_healthy(api: str, server: subprocess.Popen, log: Path) -> None:
     pytest.fail(f"no answer from {api}/health within {STARTUP_S} s:\n{_tail(log)}")
 
 
+def _run_once(processes: Processes, pool: str, tmp_path: Path) -> None:
+    """A worker that takes the runs waiting on `pool`, runs them and exits; it starts outside
+    the checkout: the pull step must take each flow run into it."""
+    processes.run(
+        "worker", "worker", "start", "--pool", pool, "--run-once", cwd=tmp_path, timeout=RUN_S
+    )
+
+
+def _open_site_files(folder: Path) -> None:
+    """Each file the export wrote into a site's folder opens as what it is."""
+    import cv2
+
+    site = folder.name
+    cloud = cloud_from_ply_bytes((folder / "cloud.ply").read_bytes())
+    assert len(cloud) > 1000 and (folder / "mesh.ply").read_bytes().startswith(b"ply\n")
+    layers, grid, _ = read_geotiff(folder / f"{site}-terrain.tif")
+    assert "height_m" in layers and grid.tags["SITE_ID"] == site
+    assert "traversability" in read_geotiff(folder / f"{site}-classes.tif")[0]
+    for name in ("cloud-top", "cloud-rover", "dem", "dem-sigma", "hillshade", "ortho", "hazards"):
+        assert cv2.imread(str(folder / f"{name}.png")) is not None, name
+    checks = json.loads((folder / "checks.json").read_text())
+    assert checks and {c["site_id"] for c in checks} == {site}
+
+
 @pytest.mark.slow
-def test_deployments_register_and_a_worker_runs_the_nightly_one(
+def test_deployments_register_and_a_worker_runs_the_nightly_and_reconstruct_ones(
     processes: Processes, tmp_path: Path
 ):
     from prefect.client.orchestration import SyncPrefectClient
@@ -152,8 +179,8 @@ def test_deployments_register_and_a_worker_runs_the_nightly_one(
     server = processes.start(
         "server", "server", "start", "--host", "127.0.0.1", "--port", str(port)
     )
-    drop, store = tmp_path / "drop", tmp_path / "store"
-    generate(drop, SynthOptions(sites=1, frames=1, seed=5, size=(512, 512)))  # while it starts
+    drop, store, out = tmp_path / "drop", tmp_path / "store", tmp_path / "sites"
+    generate(drop, SynthOptions(sites=1, frames=2, seed=5, size=(256, 256)))  # while it starts
     _wait_until_healthy(api, server, tmp_path / "server.log")
 
     (pool,) = {d["work_pool"]["name"] for d in SPEC["deployments"]}
@@ -176,10 +203,7 @@ def test_deployments_register_and_a_worker_runs_the_nightly_one(
 
     params = ("--param", f"drop={drop}", "--param", f"store={store}")
     processes.run("trigger", "deployment", "run", "nightly/nightly", *params)
-    # the worker runs outside the checkout: the pull step must take the flow run into it
-    processes.run(
-        "worker", "worker", "start", "--pool", pool, "--run-once", cwd=tmp_path, timeout=RUN_S
-    )
+    _run_once(processes, pool, tmp_path)
     with SyncPrefectClient(api) as client:
         (run,) = client.read_flow_runs()  # the one triggered; no schedule fired
         (outcomes,) = client.read_artifacts(
@@ -190,9 +214,22 @@ def test_deployments_register_and_a_worker_runs_the_nightly_one(
     nightly = next(d for d in SPEC["deployments"] if d["name"] == "nightly")
     assert run.parameters == {**nightly["parameters"], "drop": str(drop), "store": str(store)}
     counts = {row["outcome"]: row["count"] for row in json.loads(outcomes.data)}
-    assert outcomes.flow_run_id == run.id and counts["products_new"] == 2 and counts["pairs"] == 1
+    assert outcomes.flow_run_id == run.id and counts["products_new"] == 4 and counts["pairs"] == 2
     made = set(open_store(str(store)).catalog().column("schema_name").to_pylist())
     assert NIGHTLY_ARTIFACTS <= made, made
+
+    # the week's sites of the same drop (the nightly's stages are found done), truth poses
+    sites = (*params, "--param", f"out={out}", "--param", "poses=truth")
+    sites += ("--param", f"truth={drop / 'truth'}")
+    processes.run("trigger-sites", "deployment", "run", "reconstruct/reconstruct-sites", *sites)
+    _run_once(processes, pool, tmp_path)
+    with SyncPrefectClient(api) as client:
+        (run,) = [r for r in client.read_flow_runs() if r.id != run.id]
+    assert run.state_type.value == "COMPLETED", (run.state, _tail(tmp_path / "worker.log"))
+    assert run.deployment_id == deployments["reconstruct-sites"].id
+    assert run.parameters["out"] == str(out)
+    [folder] = out.iterdir()  # the drop's one site
+    _open_site_files(folder)
 
     left = processes.stop()
     assert not left, left

@@ -14,10 +14,10 @@ from rovervision.detect import DetectorConfig
 from rovervision.match import MatchConfig
 from rovervision.training_set import LabelConfig
 from schemas import ArtifactRef
-from tasks import depth, detect, enhance, ingest, match, training_set, triangulate
+from tasks import depth, detect, enhance, export, ingest, match, training_set, triangulate
 from tasks._stage import Stage, StageResult, config_from_dict, failed_on_io
 
-STAGES = (ingest, enhance, detect, match, triangulate, training_set, depth)
+STAGES = (ingest, enhance, detect, match, triangulate, training_set, depth, export)
 
 
 @pytest.mark.parametrize("module", STAGES, ids=lambda m: m.__name__)

@@ -1,11 +1,10 @@
 """The site DEM: point2dem-style gridding of a point cloud, its height sigma, its hole fill,
-its grid, and the PNG renderings of a DEM."""
+its grid, and the renderings of a DEM."""
 
 from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 import pytest
 
@@ -17,11 +16,11 @@ from rovervision.terrain import (
     HazardConfig,
     grid_dem,
     hazard_maps,
-    height_png,
-    height_sigma_png,
+    height_image,
+    height_sigma_image,
     hillshade,
-    hillshade_png,
-    ortho_png,
+    hillshade_image,
+    ortho_image,
     vertical_band,
 )
 from rovervision.terrain.images import UNKNOWN_BGR
@@ -140,11 +139,12 @@ def test_points_that_disagree_beyond_their_bands_widen_the_sigma():
 
 def test_flat_noisy_ground_is_never_a_hazard_and_its_noise_is_rough_without_the_bands(noisy):
     _, dem = noisy
-    # its cells' sigma is some 1.4 mm, so its footprints read as 9.6 mm rough (the median)
-    maps = hazard_maps(dem, HazardConfig(max_roughness_m=0.008))
+    # its cells' sigma is some 1.4 mm, so its footprints' wheel-averaged heights read as
+    # 2.9 mm rough (the median)
+    maps = hazard_maps(dem, HazardConfig(max_roughness_m=0.0015))
     judged = np.isfinite(maps.slope_deg)
     assert judged.sum() > 9000 and not (maps.traversability == HAZARD).any()
-    unbanded = hazard_maps(dem, HazardConfig(max_roughness_m=0.008, band_k=0))  # as before
+    unbanded = hazard_maps(dem, HazardConfig(max_roughness_m=0.0015, band_k=0))  # as before
     assert np.mean(unbanded.traversability[judged] == HAZARD) > 0.99
     assert (unbanded.reasons[unbanded.traversability == HAZARD] == ROUGH).all()
     assert (hazard_maps(dem).traversability[judged] == SAFE).all()
@@ -219,16 +219,16 @@ def test_hillshade_lights_slopes_facing_the_sun(dem):
     assert np.isnan(shade[dem.cell_of(*BIG_HOLE)])
 
 
-def test_the_renderings_are_pngs_of_the_grid(dem, tmp_path):
-    shade = cv2.imread(str(hillshade_png(dem, tmp_path / "shade.png")))
+def test_the_renderings_are_images_of_the_grid(dem):
+    shade = hillshade_image(dem)
     assert shade.shape == (101, 101, 3)
     row, col = dem.cell_of(*BIG_HOLE)
     assert tuple(shade[row, col]) == UNKNOWN_BGR
     assert abs(int(shade[50, 50, 0]) - 255 * np.nanmedian(hillshade(dem))) <= 2
-    ortho = cv2.imread(str(ortho_png(dem, tmp_path / "ortho.png")))
+    ortho = ortho_image(dem)
     assert ortho.shape == (101, 101, 3) and tuple(ortho[row, col]) == UNKNOWN_BGR
     assert abs(int(ortho[50, 50, 1]) - 255 * dem.ortho[50, 50]) <= 1
-    heights = cv2.imread(str(height_png(dem, tmp_path / "height.png", size_px=(640, 480))))
+    heights = height_image(dem, size_px=(640, 480))
     assert heights.shape == (480, 640, 3) and heights.std() > 10
-    sigmas = cv2.imread(str(height_sigma_png(dem, tmp_path / "sigma.png", size_px=(640, 480))))
+    sigmas = height_sigma_image(dem, size_px=(640, 480))
     assert sigmas.shape == (480, 640, 3) and sigmas.std() > 10

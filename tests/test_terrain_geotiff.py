@@ -1,4 +1,4 @@
-"""Terrain layers as GeoTIFF in the site frame, written and read back with rasterio."""
+"""Terrain layers as GeoTIFF in the site frame, made and read back with rasterio."""
 
 from __future__ import annotations
 
@@ -9,12 +9,12 @@ import rasterio
 from rovervision.terrain import (
     SAFE,
     DemConfig,
+    geotiff_bytes,
     grid_dem,
     hazard_maps,
     read_geotiff,
     site_frame,
-    write_geotiff,
-    write_site_terrain,
+    site_geotiffs,
 )
 
 SITE = "B12-20230823T031500"
@@ -34,7 +34,8 @@ def dem():
 
 def test_layers_transform_frame_and_nodata_survive_the_round_trip(dem, tmp_path):
     layers = {"height_m": dem.height, "spread_m": dem.spread, "ortho": dem.ortho}
-    path = write_geotiff(tmp_path / "dem.tif", layers, dem, site_frame(SITE), tags={"SITE": SITE})
+    path = tmp_path / "dem.tif"
+    path.write_bytes(geotiff_bytes(layers, dem, site_frame(SITE), tags={"SITE": SITE}))
     read, grid, frame = read_geotiff(path)
     assert list(read) == list(layers) and frame == site_frame(SITE)
     for name, values in layers.items():
@@ -62,8 +63,9 @@ def test_a_site_writes_its_measurements_and_bands_as_float32_and_its_classes_as_
     dem, tmp_path
 ):
     maps = hazard_maps(dem)
-    measured, classes = write_site_terrain(tmp_path, SITE, dem, maps)
-    assert measured.name == f"{SITE}-terrain.tif" and classes.name == f"{SITE}-classes.tif"
+    measured, classes = tmp_path / "terrain.tif", tmp_path / "classes.tif"
+    for path, data in zip((measured, classes), site_geotiffs(SITE, dem, maps)):
+        path.write_bytes(data)
     values, _, _ = read_geotiff(measured)
     assert list(values) == [
         "height_m",

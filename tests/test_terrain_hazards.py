@@ -9,6 +9,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from numpy.lib.stride_tricks import sliding_window_view
 
 from rovervision.terrain import (
     HAZARD,
@@ -19,8 +20,8 @@ from rovervision.terrain import (
     UNKNOWN,
     Dem,
     HazardConfig,
+    hazard_image,
     hazard_maps,
-    hazard_png,
 )
 from rovervision.terrain.images import LEGEND_HEIGHT_PX, LEGEND_MIN_WIDTH_PX, UNKNOWN_BGR
 
@@ -69,6 +70,14 @@ def test_the_slope_of_a_tilted_plane_is_atan_of_its_gradient():
     assert (maps.traversability[judged] == SAFE).all()
     steep = hazard_maps(_dem(0.5 * x))  # 26.6 degrees
     assert (steep.reasons[steep.traversability != UNKNOWN] & SLOPE).all()
+    # just under the slope limit, along an axis or a diagonal, the step's disc of averaged
+    # heights (7 cells) reads the tilt as 4.1 and 3.9 cm: within the 5 cm step limit
+    tan_19 = math.tan(math.radians(19.0))
+    for height in (tan_19 * x, tan_19 * (x + y) / math.sqrt(2)):
+        maps = hazard_maps(_dem(height))
+        judged = maps.traversability != UNKNOWN
+        assert judged[22:-22, 22:-22].all() and (maps.traversability[judged] == SAFE).all()
+        assert np.nanmax(maps.step_m) < 0.042
 
 
 def test_a_cliff_is_a_step_hazard_along_its_line_and_not_a_metre_away():
@@ -83,17 +92,37 @@ def test_a_cliff_is_a_step_hazard_along_its_line_and_not_a_metre_away():
 
 
 def test_a_rough_patch_is_rough_there_only():
-    rng = np.random.default_rng(3)
     x, y = _xy()
-    height = np.zeros((N, N))
-    patch = (np.abs(x) < 0.15) & (np.abs(y) < 0.15)
-    height[patch] = rng.uniform(-0.05, 0.05, patch.sum())
-    maps = hazard_maps(_dem(height))
+    patch = (np.abs(x) < 0.15) & (np.abs(y) < 0.15)  # 15 x 15 cells
+    # bumps and dips of a wheel's size: a checkerboard of 5 x 5 cell blocks at +-5 cm, whose
+    # block centres keep their heights in the wheel-size average
+    block = (np.arange(N) - N // 2 + 2) // 5
+    checker = np.where((block[:, None] + block[None, :]) % 2 == 0, 0.05, -0.05)
+    maps = hazard_maps(_dem(np.where(patch, checker, 0.0)))
     assert (maps.reasons[patch] & ROUGH).all()
-    assert maps.roughness_m[N // 2, N // 2] == pytest.approx(0.1, abs=0.01)
+    assert maps.roughness_m[N // 2, N // 2] == pytest.approx(0.1, abs=0.001)
     far = np.hypot(x, y) > 1.0
     judged = maps.traversability != UNKNOWN
     assert (maps.traversability[far & judged] == SAFE).all() and (far & judged).sum() > 2000
+    # a texture finer than the wheel is what the wheel averages away: +-5 cm drawn anew in
+    # each 2 cm cell reads as 2.0 cm (measured), safe within the 5 cm limit
+    fine = np.where(patch, np.random.default_rng(3).uniform(-0.05, 0.05, (N, N)), 0.0)
+    maps = hazard_maps(_dem(fine))
+    assert maps.roughness_m[N // 2, N // 2] < 0.03 and (maps.traversability[patch] == SAFE).all()
+
+
+def test_a_fifteen_centimetre_rock_on_flat_noisy_ground_is_a_hazard_there_only():
+    x, y = _xy()
+    r = np.hypot(x, y)
+    rock = 0.15 * np.sqrt(np.clip(1.0 - (r / 0.15) ** 2, 0.0, None))  # 30 cm across
+    noise = np.random.default_rng(37).normal(0.0, 0.004, (N, N))
+    maps = hazard_maps(_dem(rock + noise, 0.004))
+    on_rock = r < 0.15
+    assert (maps.traversability[r < 0.3] == HAZARD).all() and (maps.reasons[on_rock] & ROUGH).all()
+    assert maps.roughness_m[N // 2, N // 2] == pytest.approx(0.15, abs=0.01)
+    assert np.mean((maps.reasons[on_rock] & STEP) > 0) > 0.8  # its flanks (measured 0.88)
+    ring = (r > 0.9) & (r < 1.0) & (maps.traversability != UNKNOWN)
+    assert ring.sum() > 500 and (maps.traversability[ring] == SAFE).all()
 
 
 def test_a_smooth_flat_plane_is_safe_everywhere_judged():
@@ -135,7 +164,11 @@ def test_roughness_is_the_peak_to_peak_perpendicular_deviation_from_the_window_p
     v, u = np.indices(window.shape)
     design = np.column_stack([np.ones(window.size), u.ravel(), v.ravel()])
     coeffs, *_ = np.linalg.lstsq(design, window.ravel(), rcond=None)
-    residual = window.ravel() - design @ coeffs
+    # the deviations are those of the heights averaged over the 5 x 5 cell wheel window
+    # from the plane fitted to the cells
+    averaged = sliding_window_view(np.pad(height, 2), (5, 5)).mean(axis=(2, 3))
+    around = averaged[row - half : row + half + 1, col - half : col + half + 1]
+    residual = around.ravel() - design[:, 1:] @ coeffs[1:]
     perpendicular = np.ptp(residual) / math.sqrt(1 + (coeffs[1] ** 2 + coeffs[2] ** 2) / CELL**2)
     assert exact[row, col] == pytest.approx(perpendicular, abs=1e-5)
     # the strided evaluation is exact at its centres and takes the largest around each cell
@@ -145,13 +178,13 @@ def test_roughness_is_the_peak_to_peak_perpendicular_deviation_from_the_window_p
     assert np.median(strided[judged] - exact[judged]) < 0.003
 
 
-def test_the_hazard_png_colours_safe_green_hazards_red_and_unknown_grey(tmp_path):
+def test_the_hazard_image_colours_safe_green_hazards_red_and_unknown_grey():
     x, _ = _xy()
     height = np.where(x > 0, 0.2, 0.0)
     height[:10] = np.nan
     dem = _dem(height)
     maps = hazard_maps(dem)
-    image = cv2.imread(str(hazard_png(maps, dem, tmp_path / "hazards.png")))
+    image = hazard_image(maps, dem)
     assert image.shape == (N + LEGEND_HEIGHT_PX, max(N, LEGEND_MIN_WIDTH_PX), 3)
     blue, green, red = (image[75, _col_at(0.0)]).astype(int)
     assert red > green + 40 and red > blue + 40
@@ -164,22 +197,54 @@ def test_the_hazard_png_colours_safe_green_hazards_red_and_unknown_grey(tmp_path
 def test_noise_within_its_band_is_never_a_hazard():
     sigma = 0.002
     height = np.random.default_rng(13).normal(0.0, sigma, (N, N))
-    tight = HazardConfig(max_roughness_m=0.01)
+    # averaged over the wheel, independent noise of 2 mm reads as 2.6 mm of roughness (median)
+    tight = HazardConfig(max_roughness_m=0.0015)
     # band_k 0 gives the verdicts before the bands: the noise reads as rough nearly everywhere
     unbanded = hazard_maps(_dem(height, sigma), dataclasses.replace(tight, band_k=0))
     assert _shares(unbanded)[HAZARD] > 0.99
     assert (unbanded.reasons[unbanded.reasons > 0] == ROUGH).all()
     maps = hazard_maps(_dem(height, sigma), tight)
-    assert _shares(maps)[HAZARD] == 0 and _shares(maps)[UNKNOWN] == 1  # 1 cm: cannot tell
+    assert _shares(maps)[HAZARD] == 0 and _shares(maps)[UNKNOWN] == 1  # 1.5 mm: cannot tell
     assert _shares(hazard_maps(_dem(height, sigma)))[SAFE] == 1  # within 5 cm it can
-    # the peak-to-peak bands are what the noise reads as (measured: 1.0 % and 1.8 % apart)
+    # the bands take most of a cell's error as shared with its neighbours, so independent
+    # noise reads well within them (measured 0.26 of the band for roughness, 0.25 for step)
     for measure, band in (
         (maps.roughness_m, maps.roughness_band_m),
         (maps.step_m, maps.step_band_m),
     ):
-        assert np.nanmedian(measure) == pytest.approx(np.nanmedian(band), rel=0.05)
-    assert np.nanmedian(maps.roughness_band_m) == pytest.approx(6.88 * sigma, rel=0.01)  # d2(2025)
-    assert np.nanmedian(maps.step_band_m) == pytest.approx(3.93 * sigma, rel=0.01)  # d2(25)
+        assert np.nanmedian(measure) < 0.35 * np.nanmedian(band)
+    assert np.nanmedian(maps.roughness_band_m) == pytest.approx(4.99 * sigma, rel=0.01)  # d2(97)
+    assert np.nanmedian(maps.step_band_m) == pytest.approx(2.33 * sigma, rel=0.01)  # d2(5)
+
+
+def test_noise_shared_by_neighbouring_cells_reads_within_its_band():
+    # errors correlated over a few cells, the bands' worst case (the module's docstring):
+    # noise blurred over 2 cells, then scaled to the cells' sigma of 2 mm
+    sigma = 0.002
+    noise = np.random.default_rng(43).normal(0.0, 1.0, (N + 60, N + 60))
+    noise = cv2.GaussianBlur(noise, (0, 0), 2.0)[30:-30, 30:-30]
+    maps = hazard_maps(_dem(noise * sigma / noise.std(), sigma))
+    assert _shares(maps)[SAFE] == 1
+    rough = maps.roughness_m / maps.roughness_band_m
+    step = maps.step_m / maps.step_band_m
+    # measured: roughness 0.91 of its band at the median and 1.16 at most, so at no limit
+    # can such noise make a roughness hazard, which needs 2 bands; step 0.63 and 1.95
+    assert np.nanmedian(rough) < 1.0 and np.nanmax(rough) < 1.5
+    assert np.nanmedian(step) < 0.75 and np.mean(step[np.isfinite(step)] > 2.0) < 0.001
+
+
+def test_flat_ground_under_four_millimetres_of_noise_is_safe_on_most_cells():
+    # a real NavCam DEM's cells (2 cm) have sigmas of 4-7 mm (sol 1280): on the raw cells a
+    # footprint's noise alone read as d2(2025) x 4 mm = 2.8 cm of roughness with a band as
+    # wide, and no cell was ever safe (this grid: every judged cell unknown)
+    sigma = 0.004
+    for seed in (29, 30, 31):
+        height = np.random.default_rng(seed).normal(0.0, sigma, (N, N))
+        maps = hazard_maps(_dem(height, sigma))
+        # measured 1.0 of the judged cells for each draw; a margin of 5 % for other draws
+        assert _shares(maps)[SAFE] > 0.95 and _shares(maps)[HAZARD] == 0
+        # measured at most 4.6 cm: the roughness plus 2 bands of 2.0 cm, under the 5 cm limit
+        assert np.nanmax(maps.roughness_m + 2 * maps.roughness_band_m) < 0.048
 
 
 def test_a_ten_centimetre_step_under_five_millimetres_of_noise_is_still_a_hazard():
@@ -188,7 +253,7 @@ def test_a_ten_centimetre_step_under_five_millimetres_of_noise_is_still_a_hazard
     maps = hazard_maps(_dem(height, 0.005))
     line = slice(20, -20), slice(_col_at(0.0), _col_at(0.0) + 2)
     assert (maps.traversability[line] == HAZARD).all() and (maps.reasons[line] & STEP).all()
-    # measured at least 6.6 cm past twice the band, against the 5 cm limit
+    # measured at least 7.5 cm past twice the band, against the 5 cm limit
     assert (maps.step_m[line] - 2 * maps.step_band_m[line]).min() > 0.06
     for x_away in (-1.0, 1.0):  # a metre away the 5 mm noise leaves flat ground undecided
         assert (maps.traversability[20:-20, _col_at(x_away)] == UNKNOWN).all()
@@ -229,8 +294,11 @@ def test_a_known_height_without_a_sigma_gets_no_verdict_within_its_windows():
     dem.height_sigma[100, 100] = np.nan
     maps = hazard_maps(dem)
     assert np.isinf(maps.step_band_m[100, 100]) and np.isinf(maps.roughness_band_m[100, 80])
-    assert np.isfinite(maps.step_band_m[100, 97])  # beyond the wheel window, not the footprint
-    # the footprint windows around it (22 cells each way), widened to the strided centres
-    assert (maps.traversability[100, 76:124] == UNKNOWN).all()
-    assert maps.traversability[100, 75] == maps.traversability[100, 124] == SAFE
+    # the averages of the wheel windows holding it (2 cells each way) have no sigma, nor the
+    # step's discs around those (3 cells more)
+    assert np.isinf(maps.step_band_m[100, 95]) and np.isfinite(maps.step_band_m[100, 94])
+    # the footprint windows holding those averages (24 cells each way), widened to the
+    # strided centres
+    assert (maps.traversability[100, 72:128] == UNKNOWN).all()
+    assert maps.traversability[100, 71] == maps.traversability[100, 128] == SAFE
     assert maps.traversability[40, 40] == SAFE

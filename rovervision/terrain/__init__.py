@@ -1,6 +1,6 @@
 """A site's terrain from its fused point cloud: a DEM gridded as ASP's point2dem grids one,
 with each cell's height sigma, hazard maps for a Pragyan-size rover that heed those sigmas,
-GeoTIFF files in the site frame and PNG renderings.
+GeoTIFF files in the site frame and renderings (BGR images).
 
 numpy and OpenCV only at import; rasterio (the optional `site` extra) is imported by the
 GeoTIFF functions when they run.
@@ -9,10 +9,10 @@ GeoTIFF functions when they run.
 from rovervision.terrain.dem import Dem, DemConfig, grid_dem, vertical_band
 from rovervision.terrain.geotiff import (
     RasterGrid,
+    geotiff_bytes,
     read_geotiff,
     site_frame,
-    write_geotiff,
-    write_site_terrain,
+    site_geotiffs,
 )
 from rovervision.terrain.hazards import (
     HAZARD,
@@ -26,12 +26,12 @@ from rovervision.terrain.hazards import (
     hazard_maps,
 )
 from rovervision.terrain.images import (
-    hazard_png,
-    height_png,
-    height_sigma_png,
+    hazard_image,
+    height_image,
+    height_sigma_image,
     hillshade,
-    hillshade_png,
-    ortho_png,
+    hillshade_image,
+    ortho_image,
 )
 
 __all__ = [
@@ -46,17 +46,17 @@ __all__ = [
     "HazardConfig",
     "HazardMaps",
     "RasterGrid",
+    "geotiff_bytes",
     "grid_dem",
+    "hazard_image",
     "hazard_maps",
-    "hazard_png",
-    "height_png",
-    "height_sigma_png",
+    "height_image",
+    "height_sigma_image",
     "hillshade",
-    "hillshade_png",
-    "ortho_png",
+    "hillshade_image",
+    "ortho_image",
     "read_geotiff",
     "site_frame",
+    "site_geotiffs",
     "vertical_band",
-    "write_geotiff",
-    "write_site_terrain",
 ]

@@ -68,21 +68,20 @@ class RasterGrid:
     tags: dict[str, str] = field(default_factory=dict)
 
 
-def write_geotiff(
-    path: str | Path,
+def geotiff_bytes(
     layers: Mapping[str, np.ndarray],
     dem_like: Dem,
     frame: str,
     nodata: float = math.nan,
     tags: Mapping[str, str] | None = None,
-) -> Path:
-    """Write `layers` (name -> (rows, cols)) as the bands of one GeoTIFF on `dem_like`'s
-    grid, band descriptions the layer names. The bands take the layers' common numpy type;
-    floats are stored as float32, booleans as uint8. `nodata` is set for float layers;
-    integer layers are written without one unless `nodata` is a number (their codes say
-    what is unknown)."""
-    import rasterio  # the optional site extra; the vision core does not need it
-    from rasterio.crs import CRS
+) -> bytes:
+    """`layers` (name -> (rows, cols)) as the bands of one GeoTIFF on `dem_like`'s grid, band
+    descriptions the layer names: the file's bytes, so that one writer serves a folder and
+    S3. The bands take the layers' common numpy type; floats are stored as float32, booleans
+    as uint8. `nodata` is set for float layers; integer layers are written without one unless
+    `nodata` is a number (their codes say what is unknown)."""
+    from rasterio.crs import CRS  # the optional site extra; the vision core does not need it
+    from rasterio.io import MemoryFile
     from rasterio.transform import Affine
 
     names = list(layers)
@@ -96,34 +95,32 @@ def write_geotiff(
     cell = dem_like.cell_m
     # x0, y0 are the centre of cell (0, 0); the transform addresses that cell's outer corner
     transform = Affine(cell, 0.0, dem_like.x0 - cell / 2, 0.0, -cell, dem_like.y0 + cell / 2)
-    path = Path(path)
-    with rasterio.open(
-        path,
-        "w",
-        driver="GTiff",
-        width=bands.shape[2],
-        height=bands.shape[1],
-        count=len(names),
-        dtype=bands.dtype.name,
-        crs=CRS.from_wkt(_engineering_crs_wkt(frame)),
-        transform=transform,
-        nodata=fill,
-        compress="deflate",
-        predictor=3 if is_float else 2,
-        tiled=True,
-        blockxsize=256,
-        blockysize=256,
-    ) as out:
-        out.write(bands)
-        out.descriptions = tuple(names)
-        out.update_tags(
-            **{"FRAME": frame, "CELL_M": repr(cell), "HOW_MADE": HOW_MADE, **(tags or {})}
-        )
-    return path
+    with MemoryFile() as memory:
+        with memory.open(
+            driver="GTiff",
+            width=bands.shape[2],
+            height=bands.shape[1],
+            count=len(names),
+            dtype=bands.dtype.name,
+            crs=CRS.from_wkt(_engineering_crs_wkt(frame)),
+            transform=transform,
+            nodata=fill,
+            compress="deflate",
+            predictor=3 if is_float else 2,
+            tiled=True,
+            blockxsize=256,
+            blockysize=256,
+        ) as out:
+            out.write(bands)
+            out.descriptions = tuple(names)
+            out.update_tags(
+                **{"FRAME": frame, "CELL_M": repr(cell), "HOW_MADE": HOW_MADE, **(tags or {})}
+            )
+        return bytes(memory.read())
 
 
 def read_geotiff(path: str | Path) -> tuple[dict[str, np.ndarray], RasterGrid, str]:
-    """The layers (description -> array) of a file `write_geotiff` wrote, its grid, and the
+    """The layers (description -> array) of a file `geotiff_bytes` made, its grid, and the
     text of its frame."""
     import rasterio  # the optional site extra; the vision core does not need it
 
@@ -145,12 +142,9 @@ def read_geotiff(path: str | Path) -> tuple[dict[str, np.ndarray], RasterGrid, s
     return dict(zip(names, bands)), grid, frame
 
 
-def write_site_terrain(
-    directory: str | Path, site_id: str, dem: Dem, hazards: HazardMaps | None = None
-) -> tuple[Path, Path]:
-    """A site's measurement layers, then their bands, as `<site>-terrain.tif` (float32), and
-    its class layers as `<site>-classes.tif` (uint8) in `directory`; their paths."""
-    directory = Path(directory)
+def site_geotiffs(site_id: str, dem: Dem, hazards: HazardMaps | None = None) -> tuple[bytes, bytes]:
+    """A site's measurement layers, then their bands (float32), and its class layers (uint8):
+    the bytes of its terrain and its classes GeoTIFF."""
     frame = site_frame(site_id)
     tags = {"SITE_ID": site_id}
     measured = {
@@ -175,6 +169,6 @@ def write_site_terrain(
         classes |= {"traversability": hazards.traversability, "reasons": hazards.reasons}
     measured |= bands
     return (
-        write_geotiff(directory / f"{site_id}-terrain.tif", measured, dem, frame, tags=tags),
-        write_geotiff(directory / f"{site_id}-classes.tif", classes, dem, frame, tags=tags),
+        geotiff_bytes(measured, dem, frame, tags=tags),
+        geotiff_bytes(classes, dem, frame, tags=tags),
     )

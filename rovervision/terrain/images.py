@@ -1,5 +1,7 @@
-"""PNG renderings of a site's DEM and hazard maps, north up (row 0, the largest y, at the top),
-one pixel per cell except the colour-barred height map; nothing is displayed.
+"""Renderings of a site's DEM and hazard maps as BGR images (arrays, as
+`rovervision.fuse.views` renders the cloud: the export encodes them as PNG files, the report
+puts them in its page), north up (row 0, the largest y, at the top), one pixel per cell except
+the colour-barred height maps; nothing is displayed.
 
 Cells with nothing known are drawn in one neutral slate grey in every rendering, a colour no
 shading, intensity or hazard class takes.
@@ -8,7 +10,6 @@ shading, intensity or hazard class takes.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -49,23 +50,14 @@ def _grey_bgr(values: np.ndarray) -> np.ndarray:
     return image
 
 
-def _write(path: str | Path, image: np.ndarray) -> Path:
-    path = Path(path)
-    if not cv2.imwrite(str(path), image):
-        raise OSError(f"could not write {path}")
-    return path
+def hillshade_image(dem: Dem, azimuth_deg: float = 315.0, altitude_deg: float = 45.0) -> np.ndarray:
+    """The DEM's hillshade, one pixel per cell."""
+    return _grey_bgr(hillshade(dem, azimuth_deg, altitude_deg))
 
 
-def hillshade_png(
-    dem: Dem, path: str | Path, azimuth_deg: float = 315.0, altitude_deg: float = 45.0
-) -> Path:
-    """The DEM's hillshade (one pixel per cell) as a PNG."""
-    return _write(path, _grey_bgr(hillshade(dem, azimuth_deg, altitude_deg)))
-
-
-def ortho_png(dem: Dem, path: str | Path) -> Path:
-    """The orthoimage (intensity 0-1 as grey, one pixel per cell) as a PNG."""
-    return _write(path, _grey_bgr(dem.ortho))
+def ortho_image(dem: Dem) -> np.ndarray:
+    """The orthoimage (intensity 0-1 as grey), one pixel per cell."""
+    return _grey_bgr(dem.ortho)
 
 
 def _hazard_colours(hazards: HazardMaps) -> np.ndarray:
@@ -107,7 +99,7 @@ def _legend(width: int, map_cols: int, cell_m: float) -> np.ndarray:
     return strip
 
 
-def hazard_png(hazards: HazardMaps, dem: Dem, path: str | Path) -> Path:
+def hazard_image(hazards: HazardMaps, dem: Dem) -> np.ndarray:
     """The hazard classes over the hillshade (one pixel per cell) with a legend strip below:
     safe green, hazards in reds by the failed test, unknown grey, a scale bar, north up."""
     shade = np.nan_to_num(hillshade(dem), nan=0.5)[..., None] * 255.0
@@ -119,33 +111,32 @@ def hazard_png(hazards: HazardMaps, dem: Dem, path: str | Path) -> Path:
     image = np.full((rows + LEGEND_HEIGHT_PX, width, 3), 255, np.uint8)
     image[:rows, :cols] = np.clip(blend + 0.5, 0, 255).astype(np.uint8)
     image[rows:] = _legend(width, cols, dem.cell_m)
-    return _write(path, image)
+    return image
 
 
-def height_png(dem: Dem, path: str | Path, size_px: tuple[int, int] = (800, 640)) -> Path:
+def height_image(dem: Dem, size_px: tuple[int, int] = (800, 640)) -> np.ndarray:
     """The heights colour-mapped (viridis) with a colour bar and site-frame axes in metres,
     `size_px` (width, height) pixels."""
-    return _mapped_png(dem.height, dem, path, "viridis", "height (m)", size_px)
+    return _mapped_image(dem.height, dem, "viridis", "height (m)", size_px)
 
 
-def height_sigma_png(dem: Dem, path: str | Path, size_px: tuple[int, int] = (800, 640)) -> Path:
-    """The heights' one-sigma bands in millimetres, colour-mapped (magma) as `height_png`;
+def height_sigma_image(dem: Dem, size_px: tuple[int, int] = (800, 640)) -> np.ndarray:
+    """The heights' one-sigma bands in millimetres, colour-mapped (magma) as `height_image`;
     the scale stops at the 99th percentile, so that a few far cells do not wash out the rest."""
     values = dem.height_sigma * 1000.0
     known = values[np.isfinite(values)]
     top = float(np.percentile(known, 99)) if known.size else None
-    return _mapped_png(values, dem, path, "magma", "height sigma (mm)", size_px, top)
+    return _mapped_image(values, dem, "magma", "height sigma (mm)", size_px, top)
 
 
-def _mapped_png(
+def _mapped_image(
     values: np.ndarray,
     dem: Dem,
-    path: str | Path,
     cmap: str,
     label: str,
     size_px: tuple[int, int],
     vmax: float | None = None,
-) -> Path:
+) -> np.ndarray:
     """`values` on the DEM's grid colour-mapped (up to `vmax` if given) with a colour bar
     `label`led, unknown slate."""
     # imported here: matplotlib is slow to import and only these renderings use it
@@ -155,7 +146,7 @@ def _mapped_png(
 
     dpi = 100
     figure = Figure(figsize=(size_px[0] / dpi, size_px[1] / dpi), dpi=dpi)
-    FigureCanvasAgg(figure)
+    canvas = FigureCanvasAgg(figure)
     axes = figure.add_subplot()
     rows, cols = dem.shape
     half = dem.cell_m / 2
@@ -178,5 +169,5 @@ def _mapped_png(
     axes.set_xlabel("site x (m)")
     axes.set_ylabel("site y (m), north up")
     axes.set_aspect("equal")
-    figure.savefig(str(path), dpi=dpi)
-    return Path(path)
+    canvas.draw()
+    return cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2BGR)
