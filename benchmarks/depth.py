@@ -6,8 +6,12 @@ against the renderer's truth on the same frames: what each second of depth buys.
     python benchmarks/depth.py [--drop D] [--frames 4] [--runs 3] [--mono-weights DIR]
 
 `--drop` is a synthetic drop with its truth; else one site of `--frames` pairs is rendered
-(`--seed` 7). Without `--mono-weights` a randomly initialised model of Depth Anything V2 Small's
-shape is timed, speed only. Each row is warmed on one frame, then timed `--runs` times a frame.
+(`--seed` 7). Depth Anything V2 is timed both ways it can run, on the same network input: by
+transformers and torch from the weights folder, and exported (training/export_depth_anything.py,
+at the frames' size) through onnxruntime, as the depth stage runs it; the alignment and fusion
+take the onnxruntime maps. Without `--mono-weights` a randomly initialised model of Depth
+Anything V2 Small's shape is timed, speed only. Each row is warmed on one frame, then timed
+`--runs` times a frame.
 """
 
 from __future__ import annotations
@@ -94,27 +98,48 @@ def row(name: str, seconds: float, maps: list | None, truths: list) -> list[str]
     return [name, f"{seconds:.3f}", f"{main['abs_rel']:.4f}", f"{main['completeness']:.1%}", *bands]
 
 
+def metric_maps(rig: StereoRig, model, mono: list, real: bool) -> list | None:
+    """A real metric model's maps as range along each pixel's ray (it gives z-depth along the
+    axis); None for a relative or a random model, which no truth scores."""
+    if not (real and model.metric):
+        return None
+    cos = (StereoDepth(rig).rays[1] @ rig.left.unit_axis).reshape(mono[0].shape)
+    return [m / cos for m in mono]
+
+
 def mono_rows(args, temp: Path, rig: StereoRig, frames, stereo, truths, notes) -> list:
-    """Depth Anything's predict, its alignment to the sure stereo pixels, and the fusion."""
+    """Depth Anything's predict by torch and by onnxruntime, the alignment of the onnxruntime
+    maps to the sure stereo pixels, and the fusion."""
     weights, real, label = args.mono_weights, args.mono_weights is not None, "Depth Anything V2"
     try:
         import torch
 
+        from training.export_depth_anything import export, load_model, torch_predict
+
         torch.set_num_threads(1)
         if not real:
-            weights, label = small_model(temp / "da-small"), f"{label} (random weights: speed only)"
+            weights, label = small_model(temp / "da-small"), "DA-V2 random (speed only)"
+        height, width = frames[0][0].shape[:2]
+        made = export(weights, temp / "da.onnx", frame_size=(width, height))
         from rovervision.depth.depth_anything import DepthAnything
 
-        model = DepthAnything(weights, threads=1)
+        model, network = DepthAnything(made.out, threads=1), load_model(weights)
     except ImportError as err:
-        notes.append(f"Depth Anything skipped: transformers and torch are needed ({err})")
+        notes.append(f"Depth Anything skipped: transformers, torch and onnx are needed ({err})")
         return []
-    _, seconds, mono = timed(lambda f: model.predict(f[0]), frames, args.runs)
-    metric = None
-    if real and model.metric:  # z-depth along the axis to range along each pixel's ray
-        cos = (StereoDepth(rig).rays[1] @ rig.left.unit_axis).reshape(mono[0].shape)
-        metric = [m / cos for m in mono]
-    rows = [row(label, seconds, metric, truths)]
+    shape = "x".join(str(side) for side in model.input_shape[::-1])
+    parity = f"max |onnxruntime - torch| {made.max_diff:.2g} (allowed {made.allowed:.2g})"
+    notes.append(f"Depth Anything V2: network input {shape}, {parity}")
+
+    def by_torch(image: np.ndarray) -> np.ndarray:
+        out = torch_predict(network, model.preprocess(image))
+        return cv2.resize(out, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR)
+
+    rows = []
+    for name, predict in (("torch", by_torch), ("onnxruntime", model.predict)):
+        _, seconds, mono = timed(lambda f, p=predict: p(f[0]), frames, args.runs)
+        rows.append(row(f"{label}, {name}", seconds, metric_maps(rig, model, mono, real), truths))
+    # mono: onnxruntime's maps, timed last, as the depth stage makes them
     relative = [1.0 / m if model.metric else m for m in mono]  # align fits inverse depth
 
     def aligned(job):
@@ -141,7 +166,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=4)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--runs", type=int, default=3)
-    parser.add_argument("--mono-weights", type=Path, default=None, help="a local DA-V2 folder")
+    parser.add_argument(
+        "--mono-weights", type=Path, default=None, help="a local DA-V2 weights folder"
+    )
     args = parser.parse_args()
     cv2.setNumThreads(1)
     rows, notes, stereo = [], [], None

@@ -42,8 +42,9 @@ MonoOption = Annotated[
 MonoWeightsOption = Annotated[
     Path | None,
     typer.Option(
-        help="mono: another ONNX file of training/train_mono.py; depth-anything: a local folder "
-        "(Hugging Face layout). Nothing is downloaded."
+        help="mono: another ONNX file of training/train_mono.py; depth-anything: the ONNX file "
+        "python -m training.export_depth_anything makes of a local weights folder (Hugging Face "
+        "layout). Nothing is downloaded."
     ),
 ]
 

@@ -23,7 +23,8 @@ def depth_maps(
 ) -> dict:
     """Range maps of `drop`'s left frames into `store` by `method` (fused, stereo, mono), with
     the monocular source `mono` ("mono": the shipped network or the ONNX file `mono_weights`;
-    "depth-anything": weights in the folder `mono_weights`)."""
+    "depth-anything": the ONNX file `mono_weights` that training/export_depth_anything.py
+    makes of a weights folder)."""
     stages = [
         (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
         (enhance.stage, enhance.EnhanceConfig()),

@@ -54,8 +54,9 @@ class DepthConfig:
 
     method: str = "fused"  # fused, stereo, or mono (the monocular map alone, aligned)
     mono: str | None = None  # the monocular source: None, "depth-anything" or "mono"
-    # its weights: depth-anything a local folder (Hugging Face layout, needed); mono an ONNX
-    # file of training/train_mono.py (None: the shipped models/depth-mono.onnx)
+    # its weights: depth-anything an ONNX file of training/export_depth_anything.py (needed;
+    # a weights folder is refused); mono an ONNX file of training/train_mono.py (None: the
+    # shipped models/depth-mono.onnx)
     mono_weights: str | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
@@ -73,8 +74,15 @@ class DepthConfig:
             raise ValueError(f"unknown monocular source {self.mono!r} (known: {known})")
         if self.method == "mono" and self.mono is None:
             raise ValueError("the mono method needs a monocular source (--mono)")
-        if self.mono == "depth-anything" and not self.mono_weights:
-            raise ValueError(f"the {self.mono} source needs its weights folder (--mono-weights)")
+        if self.mono == "depth-anything":
+            from rovervision.depth.depth_anything import EXPORT_COMMAND, onnx_file
+
+            if not self.mono_weights:
+                raise ValueError(
+                    f"the {self.mono} source needs its ONNX file (--mono-weights), made from a "
+                    f"weights folder by {EXPORT_COMMAND}"
+                )
+            onnx_file(self.mono_weights)  # a folder: how to convert it, before anything runs
 
     def key_params(self, mono_sha256: str | None) -> dict:
         params = asdict(self)
@@ -96,18 +104,15 @@ def _mono_model(conf: DepthConfig):
 
 
 def _mono_sha256(conf: DepthConfig) -> str | None:
-    """The monocular model's identity, from its files: the cache key is asked for before every
-    task run, and loading a model (torch and its weights, for Depth Anything) only to hash it
-    would double the stage's start."""
+    """The monocular model's identity: its ONNX file's sha256, hashed without opening the
+    model, since the cache key is asked for before every task run."""
     if conf.mono is None:
         return None
-    if conf.mono == "mono":
-        from rovervision.depth.mono_net import shipped_path
+    if conf.mono_weights:
+        return file_sha256(Path(conf.mono_weights))
+    from rovervision.depth.mono_net import shipped_path
 
-        return file_sha256(Path(conf.mono_weights) if conf.mono_weights else shipped_path())
-    from rovervision.depth.depth_anything import weights_sha256
-
-    return weights_sha256(conf.mono_weights)
+    return file_sha256(shipped_path())
 
 
 def key(conf: DepthConfig, inputs: Inputs, store: ArtifactStore) -> str:

@@ -69,10 +69,16 @@ def test_every_left_frame_gets_a_fused_and_a_stereo_map(drop, staged):
 
 def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
     pytest.importorskip("transformers")
+    pytest.importorskip("onnx")
     from depth_anything_models import save_tiny_model
 
+    from training.export_depth_anything import export
+
     store, inputs = staged
-    weights = save_tiny_model(tmp_path / "da", metric=False)
+    folder = save_tiny_model(tmp_path / "da", metric=False)
+    with pytest.raises(ValueError, match="training.export_depth_anything"):
+        depth.DepthConfig(mono="depth-anything", mono_weights=str(folder))  # convert it first
+    weights = export(folder, tmp_path / "da.onnx", frame_size=(512, 512), input_size=56).out
     conf = depth.DepthConfig(mono="depth-anything", mono_weights=str(weights))
     rows = store.read_table(depth.run(conf, inputs, store).outputs["depth"]).to_pylist()
     mono = [r for r in rows if r["map"] == "depth-anything"]
@@ -85,17 +91,17 @@ def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
     for row in fused:
         assert set(np.unique(depth.read_map(row, "source"))) <= {NONE, STEREO, DEPTH_ANYTHING}
     key = depth.key(conf, inputs, store)
-    other = save_tiny_model(tmp_path / "da2", metric=False, seed=1)
+    other_folder = save_tiny_model(tmp_path / "da2", metric=False, seed=1)
+    other = export(other_folder, tmp_path / "da2.onnx", frame_size=(512, 512), input_size=56).out
     assert (
         depth.key(depth.DepthConfig(mono="depth-anything", mono_weights=str(other)), inputs, store)
         != key
     )
-    copy = tmp_path / "da-copy"
-    copy.mkdir()
-    for path in weights.iterdir():
-        (copy / path.name).write_bytes(path.read_bytes())
+    copy = tmp_path / "elsewhere" / "da-copy.onnx"
+    copy.parent.mkdir()
+    copy.write_bytes(weights.read_bytes())
     moved = depth.DepthConfig(mono="depth-anything", mono_weights=str(copy))
-    assert depth.key(moved, inputs, store) == key  # the bytes, not the folder
+    assert depth.key(moved, inputs, store) == key  # the bytes, not the path
 
 
 def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):

@@ -93,7 +93,7 @@ def test_the_core_imports_no_pipeline_storage_or_ground_tooling():
         "for m in pkgutil.walk_packages(rovervision.__path__, 'rovervision.'):\n"
         "    importlib.import_module(m.name)\n"
         "banned = ('prefect', 'pyarrow', 'storage', 'schemas', 'tasks', 'flows', 'synth',\n"
-        "          'training', 'open3d', 'torch')\n"
+        "          'training', 'open3d', 'torch', 'transformers')\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & set(banned)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
