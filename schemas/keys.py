@@ -25,16 +25,22 @@ _CANONICAL: dict[str, Any] = {
 }
 
 
-def _check_jsonable(value: Any, where: str) -> None:
+def _check_jsonable(value: Any, where: str, within: tuple[int, ...] = ()) -> None:
+    """TypeError naming `where` unless `value` is plain JSON; `within` holds the ids of the
+    containers above it, so a value that contains itself is refused, not recursed into."""
     if value is None or isinstance(value, (bool, int, str)):
         return
     if isinstance(value, float):
         if not math.isfinite(value):
             raise TypeError(f"{where} is {value!r}; JSON has no NaN or infinity")
         return
+    if isinstance(value, (list, tuple, Mapping)):
+        if id(value) in within:
+            raise TypeError(f"{where} contains itself; JSON has no cycles")
+        within = (*within, id(value))
     if isinstance(value, (list, tuple)):
         for index, item in enumerate(value):
-            _check_jsonable(item, f"{where}[{index}]")
+            _check_jsonable(item, f"{where}[{index}]", within)
         return
     if isinstance(value, Mapping):
         for name, item in value.items():
@@ -43,7 +49,7 @@ def _check_jsonable(value: Any, where: str) -> None:
                     f"{where} has key {name!r} of type {type(name).__name__}; "
                     "JSON object keys must be str"
                 )
-            _check_jsonable(item, f"{where}[{name!r}]")
+            _check_jsonable(item, f"{where}[{name!r}]", within)
         return
     raise TypeError(
         f"{where} is a {type(value).__module__}.{type(value).__qualname__}, which is not "

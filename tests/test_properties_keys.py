@@ -128,13 +128,8 @@ def test_canonical_json_refuses_numpy_float64():
         canonical_json({"x": np.float64(0.5)})
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a self-containing list makes schemas/keys.py:_check_jsonable recurse until "
-    "RecursionError (line 37), not the promised TypeError",
-)
 def test_canonical_json_refuses_a_circular_value_with_type_error():
     loop: list = []
     loop.append(loop)
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match="contains itself"):
         canonical_json(loop)
