@@ -57,10 +57,19 @@ def test_physics_network_measures_any_point_the_pragyan_rig_sees():
     assert np.median(distance_errors(predicted, points, rig.left.center)) * 100 <= 0.5
 
 
+# Median error of the paper network on the CAHV-labelled keypoints of seed 4242's pair, as
+# measured by this test's own computation with the renderer in the tree on 2026-12-24 (1,478
+# keypoints, 0.406 cm, IQR 0.133-1.240 cm; the card's 0.237 cm on 759 keypoints came from an
+# earlier renderer), bounded with a 1.5x margin. The paper's own 2.26 cm would let a 5x regression by.
+PAPER_NET_MEDIAN_CM = 0.406
+PAPER_NET_MARGIN = 1.5
+
+
 def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
-    """Keypoints of a synthetic pair of another seed, CAHV-labelled: within the paper's
-    2.26 cm. (Off the ground, e.g. at random points in the air, it does far worse: it has
-    learnt the ground as much as the stereo geometry; its card says so.)"""
+    """Keypoints of a synthetic pair of another seed, CAHV-labelled: within 1.5x of the
+    median measured on it (0.406 cm; the paper's figure is 2.26 cm). (Off the ground, e.g.
+    at random points in the air, it does far worse: it has learnt the ground as much as the
+    stereo geometry; its card says so.)"""
     import cv2
     import numpy as np
 
@@ -79,7 +88,11 @@ def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
     assert network.rig_id == rig.rig_id
     predicted = network.predict(labelled.px_left, labelled.px_right)
     errors = distance_errors(predicted, labelled.xyz, rig.left.center)
-    assert errors.size > 100 and np.median(errors) * 100 <= 2.26
+    assert errors.size > 1000, errors.size  # 1,478 measured
+    median_cm = np.median(errors) * 100
+    assert median_cm <= PAPER_NET_MEDIAN_CM * PAPER_NET_MARGIN, (
+        f"median {median_cm:.3f} cm, over {PAPER_NET_MARGIN}x the measured {PAPER_NET_MEDIAN_CM} cm"
+    )
 
 
 @pytest.mark.parametrize(

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import cv2
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -30,6 +33,46 @@ def drop(synth_drop):
     )
 
 
+# Measured on seed 4's pair with the shipped detector and CAHV (2026-12-24): 27 left boxes,
+# 14 objects, 11 of them tied to a truth object (box IoU >= 0.5); their median range error
+# 0.39 % (max 2.5 %). Bounds: at least 11 objects (3 fewer than measured) and 9 tied, and a
+# median error under 1.5x the measured one.
+MEASURED_OBJECTS = 14
+MEASURED_TIED = 11
+MEASURED_MEDIAN_RANGE_ERROR = 0.0039
+OBJECTS_MARGIN = 3
+TIED_MARGIN = 2
+RANGE_ERROR_MARGIN = 1.5
+CLI_MEDIAN_RANGE_ERROR = 0.0027  # `rover-vision perceive --json` on the same pair
+
+
+def _iou(a, b):
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(w, 0) * max(h, 0)
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def _range_errors(objects, left, truth_file):
+    """The relative range error of each object tied to the truth object whose left box
+    overlaps its own most (IoU >= 0.5), against that object's true median range."""
+    truth = [
+        o
+        for o in pq.read_table(truth_file).to_pylist()
+        if o["left_product"] == left.stem and o["left_x0"] is not None and o["left_median_range_m"]
+    ]
+    boxes = [(o["left_x0"], o["left_y0"], o["left_x1"] + 1, o["left_y1"] + 1) for o in truth]
+    errors = []
+    for found in objects:
+        overlaps = [_iou(found.box_left, box) for box in boxes]
+        best = int(np.argmax(overlaps))
+        if overlaps[best] >= 0.5:
+            true = truth[best]["left_median_range_m"]
+            errors.append(abs(found.range_m - true) / true)
+    return np.array(errors)
+
+
 def test_the_chain_reports_each_stage(drop):
     left, right, left_model, right_model = drop
     rig = StereoRig(read_model(left_model, units="mm"), read_model(right_model, units="mm"))
@@ -42,6 +85,19 @@ def test_the_chain_reports_each_stage(drop):
     assert len(result.objects) + sum(result.rejected.values()) == found
     for o in result.objects:
         assert o.method == "cahv" and o.n_keypoints >= 4 and o.range_m > 0
+    assert len(result.objects) >= MEASURED_OBJECTS - OBJECTS_MARGIN, (
+        f"{len(result.objects)} objects of {found} left boxes (measured {MEASURED_OBJECTS})"
+    )
+    root = next(p for p in left.parents if (p / "truth").is_dir())
+    errors = _range_errors(result.objects, left, root / "truth" / "objects.parquet")
+    assert errors.size >= MEASURED_TIED - TIED_MARGIN, (
+        f"{errors.size} objects tied to the truth (measured {MEASURED_TIED})"
+    )
+    bound = MEASURED_MEDIAN_RANGE_ERROR * RANGE_ERROR_MARGIN
+    assert np.median(errors) <= bound, (
+        f"median range error {np.median(errors):.2%} over {bound:.2%} "
+        f"(measured {MEASURED_MEDIAN_RANGE_ERROR:.2%})"
+    )
 
 
 def test_cli_prints_json_and_names_bad_input(drop, tmp_path):
@@ -52,6 +108,15 @@ def test_cli_prints_json_and_names_bad_input(drop, tmp_path):
     out = json.loads(result.output)
     assert set(out) == {"objects", "rejected", "milliseconds"}
     assert {o["method"] for o in out["objects"]} <= {"ann"}  # the shipped network for Pragyan
+    # measured (2026-12-24, the command's detector and network): 14 objects, 11 tied to the
+    # truth, median range error 0.27 % (max 4.6 %); bounded as in the test above
+    assert len(out["objects"]) >= MEASURED_OBJECTS - OBJECTS_MARGIN, len(out["objects"])
+    found = [SimpleNamespace(**o) for o in out["objects"]]
+    root = next(p for p in left.parents if (p / "truth").is_dir())
+    errors = _range_errors(found, left, root / "truth" / "objects.parquet")
+    assert errors.size >= MEASURED_TIED - TIED_MARGIN, errors.size
+    bound = CLI_MEDIAN_RANGE_ERROR * RANGE_ERROR_MARGIN
+    assert np.median(errors) <= bound, f"median range error {np.median(errors):.2%} > {bound:.2%}"
     cahv = CliRunner().invoke(app, [*args, "--units", "mm", "--json", "--method", "cahv"])
     assert {o["method"] for o in json.loads(cahv.output)["objects"]} <= {"cahv"}
     table = CliRunner().invoke(app, [*args, "--units", "mm"], terminal_width=150)

@@ -265,3 +265,14 @@ def test_reconstruct_and_eval_site_commands(prefect_server, drop, tmp_path):
     ):
         assert summary[name] is not None, name
     assert summary["n_frames"] == 3 and summary["checks"]
+    # measured 2026-12-24 on this drop with the truth poses: pose centre 6e-13 mm and rotation
+    # 0 deg (float noise: the truth passed through, so held to 1 um and 1e-6 deg), cloud to
+    # truth median 0.232 cm and p95 0.969 cm, DEM RMSE 0.638 cm (each held to 1.5x), and
+    # completeness 0.708 (its shortfall 0.292 held to 1.5x: at least 0.56)
+    margin = 1.5
+    assert summary["pose_center_error_mm"] <= 1e-3, summary["pose_center_error_mm"]
+    assert summary["pose_rotation_error_deg"] <= 1e-6, summary["pose_rotation_error_deg"]
+    assert summary["cloud_to_truth_median_cm"] <= 0.232 * margin, summary
+    assert summary["cloud_to_truth_p95_cm"] <= 0.969 * margin, summary
+    assert summary["dem_rmse_cm"] <= 0.638 * margin, summary
+    assert summary["completeness"] >= 1 - (1 - 0.708) * margin, summary
