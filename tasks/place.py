@@ -4,11 +4,12 @@ Poses come from stereo visual odometry (`rovervision.place.odometry`, the defaul
 from the one before through its fused range map, pycolmap's absolute pose solver), from SfM
 (`rovervision.place.sfm`: pycolmap's incremental mapping over the enhanced pairs, each a rig
 fixed by its two camera models) or, where they are known, from a synthetic drop's truth
-(`poses="truth"`). Either way the site frame is the same: local level, origin at the first
-frame's rover origin, x along its heading, so the two can be compared. A site that fails a
-placement check keeps its rows, flagged with the reason, and is not fused downstream.
-Outputs `poses` (one row per pair of the chosen sites), `site_points` (the SfM points) and
-`place_checks`.
+(`poses="truth"`). Odometry's and SfM's are then refined by one bundle adjustment of the
+whole site (`rovervision.place.adjust`), so that errors do not add up along a traverse.
+Either way the site frame is the same: local level, origin at the first frame's rover
+origin, x along its heading, so the two can be compared. A site that fails a placement
+check keeps its rows, flagged with the reason, and is not fused downstream. Outputs `poses`
+(one row per pair of the chosen sites), `site_points` (the SfM points) and `place_checks`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import pyarrow.parquet as pq
 
 from rovervision.onnx_session import file_sha256
 from rovervision.place import FramePose, PairTime, attitude_deg, group_sites, site_from_rover
-from rovervision.place.odometry import OdometryConfig, place_by_odometry
+from rovervision.place.adjust import AdjustConfig, adjust_placement, frame_features
+from rovervision.place.odometry import OdometryConfig, image_features, place_by_odometry
 from rovervision.place.sfm import PlaceCheck, PlaceConfig, Placement, SiteFrame, place_site
 from rovervision.place.sites import DEFAULT_MAX_GAP_S
 from schemas import CHECKS, POSES, SITE_POINTS, ArtifactRef, artifact_key
@@ -35,14 +37,17 @@ from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
 from tasks.training_set import truth_digest
 
 STAGE = "place"
-STAGE_VERSION = 2  # 2: frames of one acquisition (the tiles of one frame) share its pose
+# 2: frames of one acquisition (the tiles of one frame) share its pose; 3: odometry's and
+# SfM's poses refined by one bundle adjustment of the site (the `adjust` config)
+STAGE_VERSION = 3
 INPUTS = ("pairs", "products", "enhanced", "depth", "truth")
 POSE_SOURCES = ("odometry", "sfm", "truth")
 
 
 @dataclass(frozen=True)
 class PlaceStageConfig:
-    """How sites are formed, which are placed and how (all in the key but the threads)."""
+    """How sites are formed, which are placed and how (all in the key but the threads, and
+    the adjustment's settings while it is off)."""
 
     # "odometry", "sfm", or "truth": a synthetic drop's truth folder (the truth input). On
     # rendered traverses SfM placed 0 of the demo's 3 frames and 4 of 8 of another site (no
@@ -53,6 +58,7 @@ class PlaceStageConfig:
     max_gap_s: float = DEFAULT_MAX_GAP_S
     place: PlaceConfig = field(default_factory=PlaceConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    adjust: AdjustConfig = field(default_factory=AdjustConfig)
 
     def __post_init__(self) -> None:
         if self.poses not in POSE_SOURCES:
@@ -63,6 +69,9 @@ class PlaceStageConfig:
         params = asdict(self)
         params["place"].pop("threads", None)
         params["odometry"]["place"].pop("threads", None)
+        params["adjust"].pop("threads", None)
+        if not self.adjust.enabled:  # its other settings then change nothing
+            params["adjust"] = {"enabled": False}
         return {**params, "truth": truth_poses_digest(truth) if self.poses == "truth" else None}
 
 
@@ -183,11 +192,23 @@ def _odometry(conf, store, inputs, order, rigs, attitude, times) -> Placement:
     maps = fused_maps(store, inputs["depth"], set(order))
     chain = [frames[pid] for pid in order if pid in frames and pid in maps]
     ranges = [(maps[f.pair_id].range_m, maps[f.pair_id].error_m) for f in chain]
-    placement = place_by_odometry(chain, ranges, conf.odometry)
+    limits = conf.odometry.place
+    lefts = [image_features(f.left, limits.max_features) for f in chain]
+    placement = place_by_odometry(chain, ranges, conf.odometry, lefts)
+    placement = _adjusted(conf.adjust, limits, chain, placement, lefts)
     if len(chain) < len(order) and placement.ok:  # a frame with no images or map: not placed
         reason = f"{len(order) - len(chain)} of {len(order)} frames have no images or range map"
         placement = dataclasses.replace(placement, ok=False, reason=reason)
     return placement
+
+
+def _adjusted(conf: AdjustConfig, limits: PlaceConfig, frames, placement, lefts=None):
+    """The placement refined over the whole site, where asked and where it was placed
+    (a flagged site is not fused: refining it would change nothing downstream)."""
+    if not (conf.enabled and placement.ok):
+        return placement
+    features = frame_features(frames, limits.max_features, lefts)
+    return adjust_placement(frames, placement, features, conf, limits)
 
 
 def _pose_rows(site: str, order: list[str], pairs: dict, placement: Placement, method: str):
@@ -278,7 +299,8 @@ def run(
             placement = _truth_placement(known, order)
         elif conf.poses == "sfm":
             frames = _frames(store, enhanced, set(order), rigs, attitude, times)
-            placement = place_site(frames, conf.place)
+            frames.sort(key=lambda f: order.index(f.pair_id))  # the adjustment's neighbours
+            placement = _adjusted(conf.adjust, conf.place, frames, place_site(frames, conf.place))
         else:
             placement = _odometry(conf, store, inputs, order, rigs, attitude, times)
         pose_rows += _pose_rows(site, order, pairs, placement, conf.poses)

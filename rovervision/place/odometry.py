@@ -44,26 +44,30 @@ class OdometryConfig:
     max_reprojection_px: float = 2.0  # RANSAC's inlier threshold
 
 
-def _features(image: np.ndarray, max_features: int):
+def image_features(image: np.ndarray, max_features: int):
+    """SIFT keypoints (N, 2) in JPL pixels of `image` and their descriptors (N, 128)."""
     found, descriptors = cv2.SIFT_create(nfeatures=max_features).detectAndCompute(image, None)
     if not found:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
     return np.array([k.pt for k in found], float) - OPENCV_SIFT_OFFSET_PX, descriptors
 
 
-def _matches(first: np.ndarray, second: np.ndarray) -> np.ndarray:
-    """(M, 2) indices of mutual best matches that pass the ratio test."""
+def mutual_matches(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """(M, 2) indices of mutual best matches that pass the ratio test. Only the descriptors
+    that passed it are matched back (a fraction of them: the adjustment matches each image
+    several times)."""
     if len(first) < 2 or len(second) < 2:
         return np.zeros((0, 2), int)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     forward = matcher.knnMatch(first, second, k=2)
-    backward = {m.queryIdx: m.trainIdx for m in matcher.match(second, first)}
-    kept = [
-        (a.queryIdx, a.trainIdx)
-        for a, b in forward
-        if a.distance < RATIO * b.distance and backward.get(a.trainIdx) == a.queryIdx
-    ]
-    return np.array(kept, int).reshape(-1, 2)
+    passed = [(a.queryIdx, a.trainIdx) for a, b in forward if a.distance < RATIO * b.distance]
+    pairs = np.array(passed, int).reshape(-1, 2)
+    candidates = np.unique(pairs[:, 1])
+    backward = np.full(len(second), -1)
+    if len(candidates):
+        back = matcher.match(second[candidates], first)
+        backward[candidates[[m.queryIdx for m in back]]] = [m.trainIdx for m in back]
+    return pairs[backward[pairs[:, 1]] == pairs[:, 0]]
 
 
 def _points(frame: SiteFrame, ranges, errors, pixels: np.ndarray, max_error_m: float):
@@ -83,7 +87,7 @@ def _next_from(frame, following, camera, ranges, errors, features, conf: Odometr
     """rover_next_from_rover (4x4) and the inlier count, or (None, inliers) when unsure;
     `camera` is the COLMAP camera of the following frame's left model."""
     (px_a, desc_a), (px_b, desc_b) = features
-    pairs = _matches(desc_a, desc_b)
+    pairs = mutual_matches(desc_a, desc_b)
     points = _points(frame, ranges, errors, px_a[pairs[:, 0]], conf.max_error_m)
     known = np.isfinite(points).all(axis=1)
     if known.sum() < conf.min_inliers:
@@ -102,7 +106,7 @@ def _next_from(frame, following, camera, ranges, errors, features, conf: Odometr
     return np.linalg.inv(cam_from_rover_b) @ cam_from_rover_a, inliers
 
 
-def _one_acquisition(before: SiteFrame, frame: SiteFrame) -> bool:
+def one_acquisition(before: SiteFrame, frame: SiteFrame) -> bool:
     """Both frames taken at the same moment (Mars 2020's tiles of one frame share their
     time to the millisecond), so at one rover pose."""
     return before.taken_at is not None and before.taken_at == frame.taken_at
@@ -112,16 +116,18 @@ def place_by_odometry(
     frames: Sequence[SiteFrame],
     range_maps: Sequence[tuple[np.ndarray, np.ndarray]],
     conf: OdometryConfig = OdometryConfig(),
+    left_features: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Placement:
     """Poses of `frames` (in traverse order) chained from the first, whose frame is the
     site's (level by its inclinometer, yaw 0); `range_maps` are each frame's fused (range,
-    band) maps of its left image. The chain stops at the first frame it cannot place: the
-    registered check then fails with the share placed."""
+    band) maps of its left image; `left_features`, each left image's `image_features` where
+    the caller has them (the adjustment uses them again). The chain stops at the first frame
+    it cannot place: the registered check then fails with the share placed."""
     seconds = {"features": 0.0, "odometry": 0.0}
     if not frames:
         return Placement({}, np.empty((0, 3)), np.empty(0), (), False, "no frame to place", seconds)
     start = time.perf_counter()
-    features = [_features(f.left, conf.place.max_features) for f in frames]
+    features = left_features or [image_features(f.left, conf.place.max_features) for f in frames]
     seconds["features"] = time.perf_counter() - start
     start = time.perf_counter()
     first = frames[0]
@@ -138,7 +144,7 @@ def place_by_odometry(
 
     for index in range(1, len(frames)):
         before, frame = frames[index - 1], frames[index]
-        if _one_acquisition(before, frame):
+        if one_acquisition(before, frame):
             # the tiles of one frame: their models are in the rover frame of one moment
             poses[frame.pair_id] = dataclasses.replace(poses[before.pair_id], pair_id=frame.pair_id)
             tie_points[frame.pair_id] = conf.place.min_tie_points

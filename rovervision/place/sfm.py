@@ -121,6 +121,15 @@ def placement_checks(
     if ratios:
         error = float(np.median(ratios)) - 1.0
         checks.append(_at_most("baseline", error, conf.baseline_tolerance, "relative"))
+    checks.extend(attitude_check(frames, poses, conf))
+    return tuple(checks)
+
+
+def attitude_check(
+    frames: Sequence[SiteFrame], poses: dict[str, FramePose], conf: PlaceConfig = PlaceConfig()
+) -> tuple[PlaceCheck, ...]:
+    """The worst roll or pitch difference from the inclinometer (frames after the first placed
+    one), or none where no frame gives one; apart so that refined poses can be checked again."""
     placed = [f for f in frames if f.pair_id in poses]
     deviations = []
     for frame in placed[1:]:
@@ -128,9 +137,9 @@ def placement_checks(
         for mapped, measured in ((pitch, frame.pitch_deg), (roll, frame.roll_deg)):
             if measured is not None:
                 deviations.append(abs(mapped - measured))
-    if deviations:
-        checks.append(_at_most("attitude", max(deviations), conf.attitude_tolerance_deg, "deg"))
-    return tuple(checks)
+    if not deviations:
+        return ()
+    return (_at_most("attitude", max(deviations), conf.attitude_tolerance_deg, "deg"),)
 
 
 def first_failure(checks: Sequence[PlaceCheck]) -> str:
@@ -169,7 +178,7 @@ def _frame_problem(frames: Sequence[SiteFrame]) -> str:
 
 
 @dataclass(frozen=True)
-class _RigCameras:
+class RigCameras:
     """The COLMAP cameras of one distinct rig; its images are named f"{prefix}left/..." and
     f"{prefix}right/...", so that COLMAP's rig config groups each pair into one frame."""
 
@@ -192,14 +201,14 @@ class _RigCameras:
         )
 
 
-def _rig_cameras(frames: Sequence[SiteFrame]) -> list[_RigCameras]:
+def rig_cameras(frames: Sequence[SiteFrame]) -> list[RigCameras]:
     """Per frame, the cameras of its rig (frames with the same models share them)."""
-    by_rig: dict[str, _RigCameras] = {}
+    by_rig: dict[str, RigCameras] = {}
     for frame in frames:
         key = frame.rig.rig_id
         if key not in by_rig:
             n = len(by_rig)
-            by_rig[key] = _RigCameras(
+            by_rig[key] = RigCameras(
                 colmap_camera(frame.rig.left, camera_id=2 * n + 1),
                 colmap_camera(frame.rig.right, camera_id=2 * n + 2),
                 f"rig{n}/",
@@ -216,20 +225,20 @@ def _feature_mask(camera: ColmapCamera) -> np.ndarray | None:
 
 
 def _write_database(
-    path: Path, frames: Sequence[SiteFrame], cameras: list[_RigCameras], max_features: int
+    path: Path, frames: Sequence[SiteFrame], cameras: list[RigCameras], max_features: int
 ) -> dict[str, int]:
     """Cameras, images, features and rigs into a new database; image name -> frame index."""
     masks: dict[int, np.ndarray | None] = {}
     names: dict[str, int] = {}
     with pycolmap.Database.open(path) as db:
-        for index, (frame, rig_cameras) in enumerate(zip(frames, cameras)):
+        for index, (frame, views) in enumerate(zip(frames, cameras)):
             for side in _SIDES:
-                camera = getattr(rig_cameras, side)
+                camera = getattr(views, side)
                 camera_id = camera.camera.camera_id
                 if camera_id not in masks:
                     db.write_camera(camera.camera, use_camera_id=True)
                     masks[camera_id] = _feature_mask(camera)
-                name = rig_cameras.image_name(side, index)
+                name = views.image_name(side, index)
                 image_id = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
                 keypoints, descriptors = sift_features(
                     camera.image(getattr(frame, side)), max_features, masks[camera_id]
@@ -245,7 +254,7 @@ def _write_database(
     return names
 
 
-def _image_pairs(cameras: list[_RigCameras], conf: PlaceConfig) -> list[tuple[str, str]]:
+def _image_pairs(cameras: list[RigCameras], conf: PlaceConfig) -> list[tuple[str, str]]:
     """Which images are matched: each pair's own two, and every image of a frame with every
     image of the frames within reach (all of them in a small site)."""
     count = len(cameras)
@@ -262,7 +271,7 @@ def _image_pairs(cameras: list[_RigCameras], conf: PlaceConfig) -> list[tuple[st
     return pairs
 
 
-def _match(database: Path, pair_list: Path, cameras: list[_RigCameras], conf: PlaceConfig):
+def _match(database: Path, pair_list: Path, cameras: list[RigCameras], conf: PlaceConfig):
     pair_list.write_text("".join(f"{a} {b}\n" for a, b in _image_pairs(cameras, conf)))
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = conf.seed
@@ -316,7 +325,7 @@ def _matrix(rigid: pycolmap.Rigid3d) -> np.ndarray:
 
 
 def _rover_from_world(
-    model: pycolmap.Reconstruction, names: dict[str, int], cameras: list[_RigCameras]
+    model: pycolmap.Reconstruction, names: dict[str, int], cameras: list[RigCameras]
 ) -> dict[int, np.ndarray]:
     """Frame index -> 4x4 rover_from_world of each frame whose left image is registered."""
     poses = {}
@@ -370,7 +379,7 @@ def _map(frames: Sequence[SiteFrame], conf: PlaceConfig, seconds: dict[str, floa
         tmp = Path(folder)
         database = tmp / "database.db"
         start = time.perf_counter()
-        cameras = _rig_cameras(frames)
+        cameras = rig_cameras(frames)
         names = _write_database(database, frames, cameras, conf.max_features)
         seconds["features"] = time.perf_counter() - start
         start = time.perf_counter()
