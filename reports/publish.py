@@ -40,9 +40,7 @@ def report_path(flow: str, result: Mapping[str, Any]) -> str:
 def save_report(store: ArtifactStore, path: str, page: str) -> str:
     """Write `page` at `path` in `store` unless the same bytes are there already; returns
     where it is (a file path for a local store, the s3:// URI otherwise)."""
-    data = page.encode("utf-8")
-    if not (store.file_exists(path) and store.read_bytes(path) == data):
-        store.put_bytes(path, data)
+    store.put_bytes_if_changed(path, page.encode("utf-8"))
     return store.describe(path)
 
 

@@ -21,6 +21,25 @@ def open_session(path: Path, threads: int, what: str) -> ort.InferenceSession:
         raise ValueError(f"{path}: onnxruntime cannot load it: {err}") from None
 
 
+def open_model(
+    path: Path, threads: int, kind: str, what: str, hint: str = ""
+) -> tuple[ort.InferenceSession, dict[str, str]]:
+    """A session on a rover-vision model and its metadata, refused in one line naming the file
+    unless its `rover_vision.model` is `kind`; `hint` ends that refusal (how to make one)."""
+    try:
+        session = open_session(path, threads, what)
+    except ValueError as err:  # onnxruntime's reasons run over several lines: the first
+        first = str(err).splitlines()[0] if str(err) else ""
+        raise ValueError(f"{first} (not an ONNX model?)") from None
+    meta = dict(session.get_modelmeta().custom_metadata_map)
+    found = meta.get("rover_vision.model")
+    if found != kind:
+        raise ValueError(
+            f"{path}: not a {what} (rover_vision.model {found!r}, expected {kind!r}){hint}"
+        )
+    return session, meta
+
+
 def file_sha256(path: Path) -> str:
     """The sha256 of a file: a model's identity in every table it produces."""
     digest = hashlib.sha256()

@@ -168,6 +168,14 @@ class ArtifactStore:
             raise TypeError(f"data for {self.describe(path)} must be bytes, got {type(data)}")
         self._put_bytes(self._checked_path(path), bytes(data))
 
+    def put_bytes_if_changed(self, path: str, data: bytes) -> bool:
+        """`put_bytes` unless the file at `path` holds these bytes already; whether it wrote
+        (a re-run that finds its files written writes nothing)."""
+        if self.file_exists(path) and self.read_bytes(path) == data:
+            return False
+        self.put_bytes(path, data)
+        return True
+
     def read_bytes(self, path: str) -> bytes:
         """The bytes of the file at the store-relative `path`; FileNotFoundError names it."""
         full = self._full(self._checked_path(path))

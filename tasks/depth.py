@@ -37,15 +37,13 @@ from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
 
 STAGE = "depth"
 # 2: the monocular map corrected by the stereo pixels around it; 3: aligned views that cover
-# any subframe, sub-pixel disparity by least squares with its own error, the search narrowed
-# to the nearest keypoint
+# any subframe, sub-pixel disparity by least squares with its own error
 STAGE_VERSION = 3
 INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")
 MONO_SOURCES = ("depth-anything", "mono")
 SOURCE_CODES = {"depth-anything": DEPTH_ANYTHING, "mono": MONO}  # each source's `source` code
 MAP_LAYERS = ("range_m", "error_m", "source", "relative")  # a depth row's binary layers
-MIN_KEYPOINTS = 20  # a pair with fewer matched keypoints is searched to the stereo's own limit
 
 
 @dataclass(frozen=True)
@@ -137,14 +135,6 @@ def _keypoint_anchors(rows: list[dict], rig: StereoRig) -> tuple[np.ndarray, np.
     return left[keep], ranges[keep]
 
 
-def _nearest_keypoint_m(ranges: np.ndarray) -> float | None:
-    """The nearest range the pair's keypoints show, robust to a few false matches (which,
-    too near, only widen the search); None where too few keypoints say."""
-    if len(ranges) < MIN_KEYPOINTS:
-        return None
-    return float(np.percentile(ranges, 1))
-
-
 def _row(
     carried: dict, name: str, depth: RangeMap, relative=None, fit: Alignment | None = None
 ) -> dict:
@@ -182,7 +172,7 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
         "model_sha256": model.sha256 if model else None,
         **{name: pair[0][name] for name in IMAGE_PARTITIONS},
     }
-    stereo_map = stereo.range_map(left, right, _nearest_keypoint_m(keypoints[1]))
+    stereo_map = stereo.range_map(left, right)
     rows = [_row(carried, "stereo", stereo_map)]
     mono_map = None
     if model is not None:

@@ -123,12 +123,10 @@ def _deliver(target: ArtifactStore, site: str, name: str, data: bytes) -> tuple[
     """Write `data` as `name` in the site's folder unless the same bytes are there; its row
     of `exports`, and whether it wrote."""
     path = f"{site}/{name}"
-    there = target.file_exists(path) and target.read_bytes(path) == data
-    if not there:
-        target.put_bytes(path, data)
+    wrote = target.put_bytes_if_changed(path, data)
     digest = hashlib.sha256(data).hexdigest()
     row = {"site_id": site, "name": name, "path": target.describe(path), "bytes": len(data)}
-    return {**row, "sha256": digest}, not there
+    return {**row, "sha256": digest}, wrote
 
 
 def _site_models(store: ArtifactStore, models: ArtifactRef) -> dict[str, dict[str, bytes]]:

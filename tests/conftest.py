@@ -51,6 +51,16 @@ class S3Server:
     def options(self) -> dict[str, Any]:
         return {"endpoint_override": self.host_port, "scheme": "http", **self.credentials}
 
+    def client(self) -> Any:
+        """A boto3 S3 client on this server, to put or look at objects directly."""
+        return boto3.client(
+            "s3",
+            endpoint_url=self.url,
+            region_name=CREDENTIALS["region"],
+            aws_access_key_id=CREDENTIALS["access_key"],
+            aws_secret_access_key=CREDENTIALS["secret_key"],
+        )
+
     def uri(self) -> str:
         """A fresh, empty store location in the test bucket."""
         return f"s3://{self.bucket}/{uuid.uuid4().hex}"
@@ -68,13 +78,7 @@ def s3_server() -> Iterator[S3Server]:
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
     server.start()
     s3 = S3Server(f"127.0.0.1:{port}")
-    boto3.client(
-        "s3",
-        endpoint_url=s3.url,
-        region_name=CREDENTIALS["region"],
-        aws_access_key_id=CREDENTIALS["access_key"],
-        aws_secret_access_key=CREDENTIALS["secret_key"],
-    ).create_bucket(Bucket=BUCKET)
+    s3.client().create_bucket(Bucket=BUCKET)
     yield s3
     server.stop()
 
@@ -191,3 +195,28 @@ def synth_drop(tmp_path_factory) -> Callable[[SynthOptions], Path]:
         return copy
 
     return drop
+
+
+@pytest.fixture(scope="session")
+def site_before_placement(synth_drop, tmp_path_factory) -> tuple[Path, ArtifactStore, dict]:
+    """The rendered site of the reconstruction tests (1 site, 3 supersampled 512 px pairs) and
+    a store holding the stages before placement, run once a session: (drop, store, made).
+    Tests add their own placements to the store; what is there they only read."""
+    from synth.generate import SynthOptions
+    from tasks import depth, detect, enhance, ingest, match, triangulate
+
+    # supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
+    # differently in every view, and SfM finds too few matches between frames
+    drop = synth_drop(SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True))
+    store = open_store(str(tmp_path_factory.mktemp("site-store")))
+    made = {"drop": str(drop), "truth": str(drop / "truth")}
+    for module, conf in (
+        (ingest, ingest.IngestConfig()),
+        (enhance, enhance.EnhanceConfig()),
+        (detect, detect.DetectConfig()),
+        (match, match.MatchStageConfig()),
+        (triangulate, triangulate.TriangulateConfig()),
+        (depth, depth.DepthConfig()),
+    ):
+        made |= module.run(conf, made, store).outputs
+    return drop, store, made

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from camera_fixtures import ISRO
+from cli_probe import MODULES_AT_EXIT
 from typer.testing import CliRunner
 
 import rovervision
@@ -343,20 +344,6 @@ def _one_line_error(output: str, path: str) -> str:
 # what a wrong argument must not have loaded or started: Prefect (about 1.5 s) and its server,
 # the flows and their stages, the store, Open3D, torch
 HEAVY = ("prefect", "uvicorn", "flows", "tasks", "storage", "pyarrow", "open3d", "torch")
-
-# the console script's main() (cli.main.main, what `rover-vision` runs), which writes at exit
-# the modules that were loaded: ARGV = MODULES_FILE ARGS...
-MODULES_AT_EXIT = (
-    "import atexit, json, sys\n"
-    "out = sys.argv.pop(1)\n"
-    "def report():\n"
-    "    with open(out, 'w') as file:\n"
-    "        json.dump(sorted(sys.modules), file)\n"
-    "atexit.register(report)  # first registered: runs last\n"
-    "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
-    "from cli.main import main\n"
-    "main()\n"
-)
 
 
 @pytest.mark.parametrize("command", ["nightly", "depth"])

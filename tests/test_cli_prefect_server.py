@@ -32,6 +32,7 @@ from typing import ClassVar
 
 import psutil
 import pytest
+from cli_probe import MODULES_AT_EXIT
 
 from cli import prefect_server
 from synth.generate import SynthOptions
@@ -324,19 +325,6 @@ def test_the_sweep_marks_only_runs_whose_command_is_gone(server: str):
             )
 
 
-PROBE = (
-    "import atexit, json, sys\n"
-    "out = sys.argv.pop(1)\n"
-    "def report():\n"
-    "    with open(out, 'w') as file:\n"
-    "        json.dump(sorted(sys.modules), file)\n"
-    "atexit.register(report)  # first registered: runs last\n"
-    "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
-    "from cli.main import main\n"
-    "main()\n"
-)
-
-
 @pytest.mark.slow
 def test_the_command_leaves_prefects_server_package_to_its_server(
     drop: Path, home: Path, tmp_path: Path
@@ -346,7 +334,7 @@ def test_the_command_leaves_prefects_server_package_to_its_server(
     modules = tmp_path / "modules.json"
     args = ["nightly", str(drop), "--store", str(tmp_path / "store")]
     done = subprocess.run(
-        [sys.executable, "-c", PROBE, str(modules), *args],
+        [sys.executable, "-c", MODULES_AT_EXIT, str(modules), *args],
         cwd=REPO,
         env=_env(home),
         capture_output=True,

@@ -61,10 +61,7 @@ def test_the_pair_that_crashed_sgbm_gets_its_map():
     around the tile's corner axis asked it for some 120,000 disparities."""
     pair = _load(OTHER)
     depth = StereoDepth(StereoRig(pair["left"][1], pair["right"][1]))
-    assert (
-        depth.whole.matcher(depth.conf.min_range_m).getNumDisparities()
-        <= depth.whole.pair.left.model.image_size[0]
-    )
+    assert depth.whole.matcher.getNumDisparities() <= depth.whole.pair.left.model.image_size[0]
     found = depth.range_map(pair["left"][0], pair["right"][0])
     assert found.valid.mean() > 0.5  # measured 0.61
 

@@ -13,7 +13,6 @@ import shutil
 import tracemalloc
 from pathlib import Path
 
-import boto3
 import pytest
 
 from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
@@ -211,13 +210,7 @@ def test_copies_that_differ_in_bytes_are_both_quarantined(drop, tmp_path):
 
 def test_a_product_twice_in_a_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
     _, copies = _second_folder(drop, shutil.copy)
-    client = boto3.client(
-        "s3",
-        endpoint_url=s3_server.url,
-        region_name="us-east-1",
-        aws_access_key_id="testing",
-        aws_secret_access_key="testing",
-    )
+    client = s3_server.client()
     prefix = "drops/twice"
     for path in sorted(p for p in drop.rglob("*") if p.is_file()):
         key = f"{prefix}/{path.relative_to(drop).as_posix()}"

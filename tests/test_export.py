@@ -7,7 +7,6 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-import boto3
 import pytest
 from typer.testing import CliRunner
 
@@ -112,13 +111,7 @@ def test_an_export_to_an_s3_prefix_writes_the_same_bytes(flow_run, s3_server, mo
     done = export.run(export.ExportConfig(), inputs, store)
     local = _files(Path(parameters["out"]))
     assert done.counts == {"files_written": len(local), "files_unchanged": 0}
-    client = boto3.client(
-        "s3",
-        endpoint_url=s3_server.url,
-        region_name="us-east-1",
-        aws_access_key_id="testing",
-        aws_secret_access_key="testing",
-    )
+    client = s3_server.client()
     folder = prefix.removeprefix(f"s3://{s3_server.bucket}/")
     listed = client.list_objects_v2(Bucket=s3_server.bucket, Prefix=f"{folder}/")["Contents"]
     remote = {

@@ -39,7 +39,8 @@ STRIDE = 2
 def site(synth_drop):
     """Points of three rendered 512x512 frames of one site (true ranges, a stereo-like band
     growing with range squared) and each frame's left camera centre. The drop is the one
-    tests/test_reconstruct.py renders: supersampling changes the pictures, not the truth."""
+    reconstruction tests render (conftest's site_before_placement): supersampling changes the
+    pictures, not the truth."""
     root = synth_drop(SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True))
     truth, drop = root / "truth", root / "nav"
     left = read_model(next((truth / "rig").glob("left.*")), units="m")

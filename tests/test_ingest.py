@@ -8,7 +8,6 @@ import re
 import shutil
 from pathlib import Path
 
-import boto3
 import numpy as np
 import pyarrow.compute as pc
 import pytest
@@ -326,13 +325,7 @@ def test_parse_xml_refuses_what_it_should():
 
 
 def test_drop_on_s3(drop, tmp_path, s3_server, monkeypatch):
-    client = boto3.client(
-        "s3",
-        endpoint_url=s3_server.url,
-        region_name="us-east-1",
-        aws_access_key_id="testing",
-        aws_secret_access_key="testing",
-    )
+    client = s3_server.client()
     prefix = "drops/2023-08-25"
     for path in sorted(p for p in drop.rglob("*") if p.is_file()):
         client.put_object(

@@ -15,16 +15,10 @@ from rovervision.place.adjust import AdjustConfig, Tracks, acquisitions, bundle_
 from rovervision.place.compare import compare_poses
 from rovervision.place.poses import site_from_rover
 from rovervision.place.sfm import SiteFrame, rig_cameras
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import depth, detect, enhance, ingest, match, place
-from tasks import triangulate as triangulate_stage
+from tasks import place
 from tasks.fuse import site_frames
 from tasks.place import read_poses
 from training.eval_site import load_truth
-
-# test_reconstruct's site, so that a session renders it once
-SITE = SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True)
 
 
 def _rover_from_site(yaw_deg: float, position) -> np.ndarray:
@@ -154,21 +148,9 @@ def test_frames_of_one_acquisition_form_one_group():
 
 
 @pytest.fixture(scope="module")
-def staged(synth_drop, tmp_path_factory):
-    """The stages before placement on the rendered site, as the reconstruct flow runs them."""
-    drop = synth_drop(SITE)
-    store = open_store(str(tmp_path_factory.mktemp("adjust-store")))
-    made = {"drop": str(drop), "truth": str(drop / "truth")}
-    for module, conf in (
-        (ingest, ingest.IngestConfig()),
-        (enhance, enhance.EnhanceConfig()),
-        (detect, detect.DetectConfig()),
-        (match, match.MatchStageConfig()),
-        (triangulate_stage, triangulate_stage.TriangulateConfig()),
-        (depth, depth.DepthConfig()),
-    ):
-        made |= module.run(conf, made, store).outputs
-    return drop, store, made
+def staged(site_before_placement):
+    """The stages before placement on the reconstruction tests' site."""
+    return site_before_placement
 
 
 def _placed(staged, conf: place.PlaceStageConfig):

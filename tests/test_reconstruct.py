@@ -13,39 +13,22 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import cross_check, depth, detect, enhance, fuse, ingest, match, place, terrain
-from tasks import triangulate as triangulate_stage
+from tasks import cross_check, fuse, place, terrain
 from tasks.fuse import read_site_clouds, site_frames
 from tasks.place import read_poses
 from tasks.terrain import read_terrain
 from training.eval_site import evaluate_site
 
-# supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
-# differently in every view, and SfM finds too few matches between frames
-SITE = SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True)
+
+@pytest.fixture(scope="module")
+def drop(site_before_placement):
+    return site_before_placement[0]
 
 
 @pytest.fixture(scope="module")
-def drop(synth_drop):
-    return synth_drop(SITE)
-
-
-@pytest.fixture(scope="module")
-def staged(drop, tmp_path_factory):
+def staged(site_before_placement):
     """The stages before placement, run once into a store the tests share read-only."""
-    store = open_store(str(tmp_path_factory.mktemp("site-store")))
-    made = {"drop": str(drop), "truth": str(drop / "truth")}
-    for module, conf in (
-        (ingest, ingest.IngestConfig()),
-        (enhance, enhance.EnhanceConfig()),
-        (detect, detect.DetectConfig()),
-        (match, match.MatchStageConfig()),
-        (triangulate_stage, triangulate_stage.TriangulateConfig()),
-        (depth, depth.DepthConfig()),
-    ):
-        made |= module.run(conf, made, store).outputs
+    _, store, made = site_before_placement
     return store, made
 
 

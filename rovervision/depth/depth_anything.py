@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rovervision.onnx_session import file_sha256, open_session
+from rovervision.onnx_session import file_sha256, open_model
 
 MODEL_KIND = "depth-anything"  # the metadata's rover_vision.model
 EXPORT_COMMAND = "python -m training.export_depth_anything"
@@ -49,18 +49,13 @@ class DepthAnything:
     def __init__(self, path: Path | str, threads: int = 1) -> None:
         """Open the ONNX file `path` to run on `threads` onnxruntime threads."""
         self.path = onnx_file(path)
-        try:
-            self.session = open_session(self.path, threads, "Depth Anything model")
-        except ValueError as err:  # onnxruntime's reasons run over several lines: the first
-            first = str(err).splitlines()[0] if str(err) else ""
-            raise ValueError(f"{first} (not an ONNX model?)") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        if meta.get("rover_vision.model") != MODEL_KIND:
-            found = meta.get("rover_vision.model")
-            raise ValueError(
-                f"{self.path}: not a Depth Anything ONNX model (rover_vision.model {found!r}, "
-                f"expected {MODEL_KIND!r}); make one with {EXPORT_COMMAND}"
-            )
+        self.session, meta = open_model(
+            self.path,
+            threads,
+            MODEL_KIND,
+            "Depth Anything ONNX model",
+            f"; make one with {EXPORT_COMMAND}",
+        )
         try:
             self.input_shape = (int(meta["input_height"]), int(meta["input_width"]))
             self.mean = np.asarray(json.loads(meta["image_mean"]), np.float32).reshape(3)
@@ -72,7 +67,7 @@ class DepthAnything:
                 f"{self.path}: its Depth Anything metadata is incomplete ({err})"
             ) from None
         self.input_name = self.session.get_inputs()[0].name
-        self.metadata = dict(meta)
+        self.metadata = meta
         self._sha256: str | None = None
 
     @property

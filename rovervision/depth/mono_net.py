@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rovervision.onnx_session import file_sha256, open_session
+from rovervision.onnx_session import file_sha256, open_model
 
 MODEL_KIND = "mono-depth"  # the metadata's rover_vision.model
 SHIPPED = "depth-mono.onnx"
@@ -36,24 +36,15 @@ class MonoNet:
 
     def __init__(self, path: Path | str | None = None, threads: int = 1) -> None:
         self.path = Path(path) if path is not None else shipped_path()
-        try:
-            self.session = open_session(self.path, threads, "monocular depth network")
-        except ValueError as err:  # onnxruntime's reasons run over several lines: the first
-            first = str(err).splitlines()[0] if str(err) else ""
-            raise ValueError(f"{first} (not an ONNX model?)") from None
-        meta = self.session.get_modelmeta().custom_metadata_map
-        if meta.get("rover_vision.model") != MODEL_KIND:
-            found = meta.get("rover_vision.model")
-            raise ValueError(
-                f"{self.path}: not a rover-vision monocular depth network "
-                f"(rover_vision.model {found!r}, expected {MODEL_KIND!r})"
-            )
+        self.session, meta = open_model(
+            self.path, threads, MODEL_KIND, "rover-vision monocular depth network"
+        )
         try:
             self.input_size = int(meta["input_size"])
         except (KeyError, ValueError):
             raise ValueError(f"{self.path}: its metadata has no input_size") from None
         self.input_name = self.session.get_inputs()[0].name
-        self.metadata = dict(meta)
+        self.metadata = meta
         self._sha256: str | None = None
 
     @property

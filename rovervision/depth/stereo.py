@@ -45,8 +45,7 @@ class StereoConfig:
     """Matching parameters (all enter the depth stage's key)."""
 
     scale: float = 0.5  # the whole range is matched at this share of the frame's size
-    min_range_m: float = 0.7  # the nearest range searched: sets that search's width...
-    near_share: float = 0.6  # ...or this share of the nearest keypoint's range, if farther
+    min_range_m: float = 0.7  # the nearest range searched: sets that search's width
     fine_min_range_m: float | None = 6.0  # the far range matched at full size (None: not)
     block_px: int = 5  # SGBM block at the matching resolution
     uniqueness: int = 10  # percent by which the best cost must beat the second
@@ -73,7 +72,6 @@ class _Matching:
         self.conf, self.rig = stereo.conf, stereo.rig
         self.shrink = scale
         self.min_range_m = min_range_m
-        self._matchers: dict[int, cv2.StereoSGBM] = {}
 
     @cached_property
     def pair(self) -> EpipolarPair:
@@ -92,27 +90,24 @@ class _Matching:
         width, height = self.stereo.size
         return np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
 
-    def matcher(self, nearest_m: float) -> cv2.StereoSGBM:
-        """SGBM searching from infinity down to `nearest_m` (one per search width)."""
+    @cached_property
+    def matcher(self) -> cv2.StereoSGBM:
         # no disparity is wider than the aligned view; SGBM's buffers grow with the search
         width = self.pair.left.model.image_size[0]
-        widest = min(self.focal_px * self.rig.baseline / nearest_m, width)
-        count = _FIXED_POINT * math.ceil(widest / _FIXED_POINT)
-        if count not in self._matchers:
-            block = self.conf.block_px
-            self._matchers[count] = cv2.StereoSGBM.create(
-                minDisparity=0,
-                numDisparities=count,
-                blockSize=block,
-                P1=8 * block * block,
-                P2=32 * block * block,
-                disp12MaxDiff=self.conf.lr_max_diff_px,
-                uniquenessRatio=self.conf.uniqueness,
-                speckleWindowSize=self.conf.speckle_px,
-                speckleRange=self.conf.speckle_range_px,
-                mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-            )
-        return self._matchers[count]
+        widest = min(self.focal_px * self.rig.baseline / self.min_range_m, width)
+        block = self.conf.block_px
+        return cv2.StereoSGBM.create(
+            minDisparity=0,
+            numDisparities=_FIXED_POINT * math.ceil(widest / _FIXED_POINT),
+            blockSize=block,
+            P1=8 * block * block,
+            P2=32 * block * block,
+            disp12MaxDiff=self.conf.lr_max_diff_px,
+            uniquenessRatio=self.conf.uniqueness,
+            speckleWindowSize=self.conf.speckle_px,
+            speckleRange=self.conf.speckle_range_px,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        )
 
     @cached_property
     def covered(self) -> tuple[np.ndarray, np.ndarray]:
@@ -127,13 +122,10 @@ class _Matching:
             masks.append(cv2.erode(inside.astype(np.uint8), kernel) > 0)
         return masks[0], masks[1]
 
-    def disparity(
-        self, left: np.ndarray, right: np.ndarray, nearest_m: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Disparity and its standard error (matching px, float32) on the aligned left image;
-        NaN where unmatched. The search reaches down to `nearest_m` (never below the
-        matching's own nearest range)."""
-        matcher = self.matcher(max(self.min_range_m, nearest_m or 0.0))
+        NaN where unmatched."""
+        matcher = self.matcher
         images = []
         for image, camera in ((left, self.pair.left), (right, self.pair.right)):
             image = _grey8(image)
@@ -163,11 +155,9 @@ class _Matching:
         kept[ys[ok], xs[ok]] = disparity[ys[ok], xs[ok]]
         return kept
 
-    def ranges(
-        self, left: np.ndarray, right: np.ndarray, nearest_m: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def ranges(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Range along each original left pixel's ray (NaN: none), and its error band."""
-        disparity, sigma = self.disparity(left, right, nearest_m)
+        disparity, sigma = self.disparity(left, right)
         near = _interpolate(disparity, self.back, self.conf.max_gap_ratio, self.conf.max_gap_px)
         sigma = cv2.remap(sigma, self.back, None, cv2.INTER_NEAREST, borderValue=np.nan)
         flat = near.ravel()
@@ -210,16 +200,9 @@ class StereoDepth:
         )
         return self.rig.left.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
 
-    def range_map(
-        self, left: np.ndarray, right: np.ndarray, nearest_m: float | None = None
-    ) -> RangeMap:
-        """The left image's range map from the pair (enhanced or raw grey images).
-
-        `nearest_m`, where the pair's matched keypoints tell it, narrows the whole range's
-        search to what the scene holds (`near_share` of the nearest keypoint's range, never
-        below `min_range_m`): a mast camera 2 m above the ground needs no search to 0.7 m."""
-        search = None if nearest_m is None else nearest_m * self.conf.near_share
-        ranges, band = self.whole.ranges(left, right, search)
+    def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
+        """The left image's range map from the pair (enhanced or raw grey images)."""
+        ranges, band = self.whole.ranges(left, right)
         if self.far is not None:
             far, far_band = self.far.ranges(left, right)
             # a row takes the far matching where the whole one holds nothing nearer in it

@@ -82,12 +82,14 @@ def refine(
     )
     weight = measured.astype(np.float32)  # an unmatched neighbour says nothing of a window
     d = start.copy()
-    for _ in range(conf.iterations):
+    for done in range(conf.iterations + 1):  # the last pass measures the fit, moves nothing
         at = xs - d
         warped = cv2.remap(rf, at, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         slope = cv2.remap(gradient, at, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         residual = lz - (warped - _window_mean(warped, side))
         slope -= _window_mean(slope, side)
+        if done == conf.iterations:
+            break
         # each window's pixels were sampled at their own disparities; to first order a
         # neighbour q sampled at the window's disparity D instead has the residual
         # e_q + G_q (D - d_q), so the window's least-squares D is one ratio of window sums
@@ -98,11 +100,6 @@ def refine(
             )
         step = np.clip(np.nan_to_num(best - d), -conf.max_step_px, conf.max_step_px)
         d += np.where(measured, step, 0.0).astype(np.float32)
-    at = xs - d
-    warped = cv2.remap(rf, at, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    slope = cv2.remap(gradient, at, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    residual = lz - (warped - _window_mean(warped, side))
-    slope -= _window_mean(slope, side)
     with np.errstate(divide="ignore", invalid="ignore"):
         count = _window_sum(weight, side)
         variance = _window_sum(weight * residual * residual, side) / (count - 2)
