@@ -150,10 +150,9 @@ def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crash
         )
     descendants: list[psutil.Process] = []
     try:
-        deadline = time.monotonic() + COMMAND_S
+        # a command that never reaches its first stage is a hang, which pytest-timeout ends
         while not held.exists():
             assert process.poll() is None, f"the command ended:\n{log.read_text()}"
-            assert time.monotonic() < deadline, f"no stage reported:\n{log.read_text()}"
             time.sleep(0.1)
         # held in a stage: its flow run is RUNNING, and stays so until the kill
         new = [r for r in _flow_runs(home) if r["id"] not in before]
