@@ -20,7 +20,7 @@ from rich.table import Table
 
 from storage import open_store
 from synth.generate import SynthOptions, generate
-from tasks.ingest import IngestConfig, run
+from tasks.ingest import IngestConfig, stage
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
             table.add_column(column, justify="right" if column != "run" else "left")
         for name in ("first (empty store)", "again (nothing new)"):
             start = time.perf_counter()
-            result = run(IngestConfig(), {"drop": str(drop)}, store)
+            result = stage.execute(IngestConfig(), {"drop": str(drop)}, store)
             seconds = time.perf_counter() - start
             products = 0 if result.reused else result.outputs["products"].rows
             pairs = 0 if result.reused else result.outputs["pairs"].rows

@@ -36,7 +36,7 @@ from rovervision.training_set import off_edges
 from storage import open_store
 from synth.generate import SynthOptions, generate
 from tasks import enhance, ingest, training_set
-from tasks.training_set import set_rig
+from tasks.readers import set_rig
 
 CHANGE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chandai_lunar_scene_coco"
 SIZE = 432  # the Chang'e export's images are 432x432
@@ -54,7 +54,7 @@ def training_keypoints(root: Path, store_dir: Path) -> tuple[list[str], np.ndarr
         (enhance, enhance.EnhanceConfig()),
         (training_set, training_set.TrainingSetConfig()),
     ):
-        made.update(stage.run(conf, made, store).outputs)
+        made.update(stage.stage.execute(conf, made, store).outputs)
     ref = made["training_set"]
     columns = ["pair_id", "rig_id", "truth_x_m", "truth_y_m", "truth_z_m", "truth_jump_m"]
     rows = store.read_table(ref, columns=columns).to_pylist()

@@ -153,7 +153,7 @@ def instrumented(stages, clock: Clock) -> Iterator[None]:
     for name in ("imdecode", "imencode"):
         patch(cv2, name, _timed(clock.coding_call, getattr(cv2, name)))
     for stage in stages:
-        _patch_run(stage, clock, undo)
+        patch(stage, "run", _timed_run(stage, clock))
         patch(stage, "task", _timed_task(clock, stage.name, stage.task))
     import flows.nightly
 
@@ -198,13 +198,9 @@ def _timed_step(clock: Clock, name: str, function: Callable) -> Callable:
     return timed
 
 
-def _patch_run(stage, clock: Clock, undo: list) -> None:
-    """Time the stage's run() where its task calls it: the task's function holds it as a
-    free variable (tasks._stage.Stage), so the cell holding it is swapped."""
-    cells = [cell for cell in (stage.task.fn.__closure__ or ()) if cell.cell_contents is stage.run]
-    if len(cells) != 1:
-        raise RuntimeError(f"stage {stage.name}: cannot find the run() its task calls")
-    cell, run = cells[0], stage.run
+def _timed_run(stage, clock: Clock):
+    """The stage's run() timed into `clock` (its task calls it through Stage.execute)."""
+    run = stage.run
 
     def timed_run(*args, **kwargs):
         clock.current, clock.thread = stage.name, threading.get_ident()
@@ -215,8 +211,7 @@ def _patch_run(stage, clock: Clock, undo: list) -> None:
             clock.add(clock.run, stage.name, time.perf_counter() - start)
             clock.current = clock.thread = None
 
-    cell.cell_contents = timed_run
-    undo.append(lambda: setattr(cell, "cell_contents", run))
+    return timed_run
 
 
 def quiet_prefect(home: Path) -> None:
@@ -258,7 +253,7 @@ def onboard(store, made: dict, models: dict[str, str]) -> tuple[dict[str, dict],
     from rovervision.detect import Detector, DetectorConfig
     from rovervision.perceive import perceive_pair
     from storage.drops import read_uri
-    from tasks.stage_inputs import pair_rigs
+    from tasks.readers import pair_rigs
 
     rigs = pair_rigs(store, made["pairs"])
     columns = ["product_id", "source_uri"]

@@ -42,9 +42,7 @@ from rovervision.terrain import HAZARD, SAFE, UNKNOWN
 from schemas import ArtifactRef
 from storage import ArtifactStore, open_store
 from tasks import depth, ingest
-from tasks.depth import read_map
-from tasks.stage_inputs import pair_rigs
-from tasks.terrain import read_terrain
+from tasks.readers import pair_rigs, read_map, read_terrain
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 STAGES = {stage.name: (stage, conf) for stage, conf in reconstruct_stages()}
@@ -97,7 +95,7 @@ def timed_stage(name: str, conf, inputs: dict, store_uri: str) -> dict:
     Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the present VmRSS
     before = _status_mib("VmRSS")
     start = time.perf_counter()
-    result = stage.run(conf, inputs, store)
+    result = stage.execute(conf, inputs, store)
     seconds = time.perf_counter() - start
     return {
         "outputs": result.outputs,
@@ -145,7 +143,7 @@ def flat_drop_pairing(pairs: list[RealPair], scratch: Path) -> dict[str, bool]:
         for path in pair.files:
             shutil.copy(path, drop)
     store = open_store(str(scratch / "flat-store"))
-    made = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
+    made = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
     found = {
         (r["left_product_id"], r["right_product_id"])
         for r in store.read_table(made["pairs"]).to_pylist()

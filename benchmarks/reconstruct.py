@@ -22,9 +22,7 @@ from rich.table import Table
 from flows.reconstruct import reconstruct_stages
 from storage import open_store
 from synth.generate import SynthOptions, generate
-from tasks.fuse import read_site_clouds, site_frames
-from tasks.place import read_poses
-from tasks.terrain import read_terrain
+from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
 from training.eval_site import evaluate_site
 
 
@@ -57,7 +55,7 @@ def main() -> None:
             inputs = {name: made[name] for name in stage.inputs if name in made}
             with console.status(stage.name):
                 start = time.perf_counter()
-                result = stage.run(conf, inputs, store)
+                result = stage.execute(conf, inputs, store)
                 timings.append((stage.name, time.perf_counter() - start, result.counts))
             made |= result.outputs
         poses = read_poses(store, made["poses"])

@@ -225,9 +225,7 @@ def eval_site(
         run_failed("reconstruction", err)
     from schemas import ArtifactRef
     from storage import open_store
-    from tasks.fuse import read_site_clouds, site_frames
-    from tasks.place import read_poses
-    from tasks.terrain import read_terrain
+    from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
     from training.eval_detector import json_safe
     from training.eval_site import evaluate_site
 

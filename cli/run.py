@@ -322,8 +322,7 @@ def print_depth(result: dict, store: str, previews: Path | None) -> None:
     from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
     from schemas import ArtifactRef
     from storage import open_store
-    from tasks.depth import read_map
-    from tasks.stage_inputs import decode_image
+    from tasks.readers import decode_image, read_map
 
     opened = open_store(store)
     rows = opened.read_table(ArtifactRef.from_dict(result["depth"])).to_pylist()

@@ -7,8 +7,9 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
+from flows.stages import MATCHED, shared_stages
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
-from tasks import depth, detect, enhance, ingest, match
+from tasks import depth
 from tasks._stage import run_stages
 
 
@@ -26,10 +27,7 @@ def depth_maps(
     "depth-anything": the ONNX file `mono_weights` that training/export_depth_anything.py
     makes of a weights folder)."""
     stages = [
-        (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
-        (enhance.stage, enhance.EnhanceConfig()),
-        (detect.stage, detect.DetectConfig()),
-        (match.stage, match.MatchStageConfig()),
+        *shared_stages(MATCHED, pair_window_s),
         (depth.stage, depth.DepthConfig(method=method, mono=mono, mono_weights=mono_weights)),
     ]
     made, counts, results = run_stages(stages, {"drop": drop}, store)

@@ -8,21 +8,11 @@ from prefect.artifacts import create_table_artifact
 
 from flows.cluster import DEFAULT_PART_PAIRS
 from flows.parts import run_on_dask
+from flows.stages import OBJECTS, shared_stages
 from reports import report_after_run, write_nightly_report
 from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
-from tasks import detect, enhance, ingest, match, triangulate
 from tasks._stage import run_stages
-
-
-def pair_stages(detector: str | None = None) -> list:
-    """The stages after ingest, each working pair by pair, with their configs."""
-    return [
-        (enhance.stage, enhance.EnhanceConfig()),
-        (detect.stage, detect.DetectConfig(model=detector) if detector else detect.DetectConfig()),
-        (match.stage, match.MatchStageConfig()),
-        (triangulate.stage, triangulate.TriangulateConfig()),
-    ]
 
 
 @flow(name="nightly", log_prints=False)
@@ -39,16 +29,17 @@ def nightly(
     to right and triangulate their distances. With `dask` (a scheduler's address, or
     "local:N" for N local workers) the stages after ingest run in parts of `part_pairs`
     pairs (default 16) on that Dask cluster."""
-    ingest_stage = [(ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s))]
-    made, counts, results = run_stages(ingest_stage, {"drop": drop}, store)
+    # ingest, then the stages that work pair by pair
+    ingest_stage, *pair_stages = shared_stages(OBJECTS, pair_window_s, detector)
+    made, counts, results = run_stages([ingest_stage], {"drop": drop}, store)
     # a drop that pairs nothing new (one delivered before, copied again) ends here: the
     # stages after would only commit empty artifacts
     if made["pairs"].rows:
         if dask:
             parts = part_pairs or DEFAULT_PART_PAIRS
-            done = run_on_dask(pair_stages(detector), made, store, dask, parts)
+            done = run_on_dask(pair_stages, made, store, dask, parts)
         else:
-            done = run_stages(pair_stages(detector), made, store)
+            done = run_stages(pair_stages, made, store)
         made, counts, results = done[0], {**counts, **done[1]}, results + done[2]
     rows = [{"outcome": name, "count": count} for name, count in sorted(counts.items())]
     create_table_artifact(key="nightly-outcomes", table=rows, description=f"nightly run on {drop}")

@@ -9,22 +9,11 @@ from __future__ import annotations
 from prefect import flow
 from prefect.artifacts import create_table_artifact
 
+from flows.stages import OBJECTS, shared_stages
 from reports import report_after_run, write_reconstruct_report
 from reports.truth import truth_beside
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
-from tasks import (
-    cross_check,
-    depth,
-    detect,
-    enhance,
-    export,
-    fuse,
-    ingest,
-    match,
-    place,
-    terrain,
-    triangulate,
-)
+from tasks import cross_check, depth, export, fuse, place, terrain
 from tasks._stage import run_stages
 
 
@@ -39,11 +28,7 @@ def reconstruct_stages(
     """The flow's stages with their configs, in order, the export last if `with_export`
     (benchmarks/reconstruct.py times them)."""
     stages = [
-        (ingest.stage, ingest.IngestConfig(pair_window_s=pair_window_s)),
-        (enhance.stage, enhance.EnhanceConfig()),
-        (detect.stage, detect.DetectConfig()),
-        (match.stage, match.MatchStageConfig()),
-        (triangulate.stage, triangulate.TriangulateConfig()),
+        *shared_stages(OBJECTS, pair_window_s),
         (depth.stage, depth.DepthConfig(mono=mono, mono_weights=mono_weights)),
         (place.stage, place.PlaceStageConfig(poses=poses, site=site)),
         (fuse.stage, fuse.FuseConfig()),

@@ -15,9 +15,9 @@ from prefect import flow, task
 from prefect.artifacts import create_table_artifact
 from prefect.cache_policies import NO_CACHE
 
+from flows.stages import INTAKE, shared_stages
 from rovervision.training_set import LabelConfig
 from storage import open_store
-from tasks import enhance, ingest
 from tasks._stage import config_from_dict, failed_on_io, run_stages
 from tasks.progress import report_progress
 from tasks.training_set import (
@@ -76,8 +76,7 @@ def training_sets(
     folders, a pair taking the one holding its frames. Returns the totals, per split and
     per rig (with the pairs new since the rig's previous set)."""
     if drop is not None:
-        stages = [(ingest.stage, ingest.IngestConfig()), (enhance.stage, enhance.EnhanceConfig())]
-        run_stages(stages, {"drop": drop}, store)
+        run_stages(shared_stages(INTAKE), {"drop": drop}, store)
     conf = LabelConfig()
     filters = Filters(rig_id, mission, since, until)
     plan = plan_pairs(open_store(store), conf, truth or [], filters)
@@ -113,11 +112,7 @@ def training_set(
     """Label the keypoints of `drop`'s pairs into `store` and assemble their set (of
     `rig_id`, where the drop holds several rigs); `truth` is a synthetic drop's truth
     folder, whose true points are carried beside the labels for evaluation."""
-    stages = [
-        (ingest.stage, ingest.IngestConfig()),
-        (enhance.stage, enhance.EnhanceConfig()),
-        (label, TrainingSetConfig(rig_id=rig_id)),
-    ]
+    stages = [*shared_stages(INTAKE), (label, TrainingSetConfig(rig_id=rig_id))]
     made, _, _ = run_stages(stages, {"drop": drop, "truth": truth}, store)
     ref = made["training_set"]
     table = open_store(store).read_table(ref, columns=["split", "pair_id"])

@@ -30,8 +30,7 @@ def _depth_uris(store: ArtifactStore, result: Mapping[str, Any], pair_ids: set[s
     """pair_id -> the quicklook of its fused range map (a data: URI), for the pairs asked;
     one pass over the depth maps, each rendered as it is read, so few are held at once."""
     from rovervision.depth import RangeMap
-    from tasks.depth import read_map
-    from tasks.stage_inputs import left_images
+    from tasks.readers import left_images, read_map
 
     images = left_images(store, ref(result, "enhanced"), pair_ids)
     columns = ["pair_id", "map", "width", "height", "range_m", "error_m", "source"]
@@ -155,7 +154,7 @@ def _verdicts(dem, hazards) -> html.Html:
 def _picture_parts(site: str, order: list[str], poses, rigs, clouds, terrain) -> list[html.Html]:
     """The cloud from above and from the first left camera, the DEM, its height sigma,
     hillshade, hazards, and the shares of the hazard verdicts."""
-    from tasks.fuse import rover_camera
+    from tasks.readers import rover_camera
 
     pictures = []
     if site in clouds:
@@ -216,10 +215,7 @@ def reconstruct_page(
     store_uri: str | None = None,
 ) -> str:
     """The report of a reconstruct flow's `result` (the dict the flow returns) as one page."""
-    from tasks.fuse import read_site_clouds
-    from tasks.place import read_poses
-    from tasks.stage_inputs import pair_rigs
-    from tasks.terrain import read_terrain
+    from tasks.readers import pair_rigs, read_poses, read_site_clouds, read_terrain
 
     poses = read_poses(store, ref(result, "poses"))
     sites = _sites(poses)

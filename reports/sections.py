@@ -146,7 +146,7 @@ def contact_sheet(
     enhanced = rows(store, result, "enhanced", ["pair_id", "side"])
     pair_ids = sorted({r["pair_id"] for r in enhanced if r["side"] == "left"})
     chosen = pair_ids[:max_pairs]
-    from tasks.stage_inputs import left_images  # enhanced images, as they are stored
+    from tasks.readers import left_images  # enhanced images, as they are stored
 
     images = left_images(store, ref(result, "enhanced"), set(chosen))
     detections: dict[str, list[dict]] = {}

@@ -4,7 +4,7 @@
 `bit_depth` bits each (8 or 16), as CLAHE gave them. The column is compressed by the file's
 zstd: on 1024x1024 NavCam frames that keeps about 0.73 of the raw size (PNG keeps 0.59) and
 takes under half of PNG's time to write and to read back. Readers take the pixels as they
-are, with no image format to decode (tasks.stage_inputs.decode_image).
+are, with no image format to decode (tasks.readers.decode_image).
 """
 
 from __future__ import annotations

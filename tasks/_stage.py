@@ -2,9 +2,11 @@
 
 A stage module holds its config (a frozen dataclass whose fields are part of the artifact
 key), `key(conf, inputs, store)` (the key of its output artifact), `run(conf, inputs,
-store, progress)` (reads its inputs, calls the core chunk by chunk, writes and commits, and
-returns at once when its output is already committed) and one line, `stage = Stage(...)`,
-that makes its Prefect task here:
+store, output_key, progress)` (reads its inputs, calls the core chunk by chunk, writes and
+commits under `output_key`, and returns at once when that artifact is already committed) and
+one line, `stage = Stage(...)`, that makes its Prefect task here. The key is computed once a
+run, here: the task's cache key and the run it hands the key to share it (`Stage.execute`
+outside a flow computes it and runs):
 
 - the task's cache key is the output's artifact key, and only once that artifact is
   committed: until then it is unique to the task run, so Prefect never serves a result the
@@ -36,6 +38,7 @@ from typing import Any, Protocol, get_type_hints
 
 from prefect import task
 from prefect.cache_policies import NO_CACHE
+from prefect.context import TaskRunContext
 
 from schemas import ArtifactRef
 from storage import ArtifactStore, open_store
@@ -98,7 +101,12 @@ class StageResult:
 
 class StageRun(Protocol):
     def __call__(
-        self, conf: Any, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+        self,
+        conf: Any,
+        inputs: Inputs,
+        store: ArtifactStore,
+        output_key: str,
+        progress: Progress | None = None,
     ) -> StageResult: ...
 
 
@@ -197,21 +205,26 @@ class Stage:
         self.run = run
         self.key = key
         self.artifact = artifact = artifact or name
+        self._keys: dict[str, str] = {}  # task run id -> its output key, from cache_key to body
 
         def cache_key(context, parameters: dict) -> str:
             conf = config_from_dict(config, parameters["conf"])
             store_uri = parameters["store_uri"]
             inputs = _inputs_from_json(parameters["inputs"])
-            return committed_cache_key(
-                context, artifact, key(conf, inputs, open_store(store_uri)), store_uri
-            )
+            output_key = key(conf, inputs, open_store(store_uri))
+            self._keys[str(context.task_run.id)] = output_key
+            return committed_cache_key(context, artifact, output_key, store_uri)
 
         def body(conf: dict, inputs: dict, store_uri: str) -> dict:
-            result = run(
+            # the key the cache policy computed for this task run, else (no cache policy)
+            # computed here
+            output_key = self._keys.pop(str(TaskRunContext.get().task_run.id), None)
+            result = self.execute(
                 config_from_dict(config, conf),
                 _inputs_from_json(inputs),
                 open_store(store_uri),
                 report_progress(name),
+                output_key=output_key,
             )
             return result.to_dict()
 
@@ -226,6 +239,21 @@ class Stage:
             retry_delay_seconds=[2, 10],
             retry_condition_fn=failed_on_io,
         )(body)
+
+    def execute(
+        self,
+        conf: Any,
+        inputs: Inputs,
+        store: ArtifactStore,
+        progress: Progress | None = None,
+        *,
+        output_key: str | None = None,
+    ) -> StageResult:
+        """Run the stage outside Prefect's task machinery (in a task's body, a Dask part, a
+        test): its key computed once, unless given, and handed to its run."""
+        if output_key is None:
+            output_key = self.key(conf, inputs, store)
+        return self.run(conf, inputs, store, output_key, progress)
 
     def __call__(self, conf: Any, available: Mapping[str, Any], store_uri: str) -> StageResult:
         """Run the task (in a flow) on the inputs it names, taken from `available`."""

@@ -20,10 +20,7 @@ from rovervision.place.colmap import triangulate_known
 from schemas import CHECKS, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.depth import read_map
-from tasks.fuse import read_site_clouds
-from tasks.place import read_poses
-from tasks.stage_inputs import pair_rigs
+from tasks.readers import pair_rigs, read_map, read_poses, read_site_clouds
 
 STAGE = "cross_check"
 STAGE_VERSION = 2  # 2: the stereo coverage check
@@ -219,13 +216,16 @@ def _result(checks: ArtifactRef, store: ArtifactStore, *, reused: bool) -> Stage
 
 
 def run(
-    conf: CrossCheckConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: CrossCheckConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Every check of every placed site; returns at once if checked before."""
     refs = [inputs[n] for n in INPUTS]
-    checks_key = artifact_key("checks", STAGE_VERSION, asdict(conf), [r.key for r in refs])
-    if store.exists("checks", checks_key):
-        return _result(store.ref("checks", checks_key), store, reused=True)
+    if store.exists("checks", output_key):
+        return _result(store.ref("checks", output_key), store, reused=True)
     poses = read_poses(store, inputs["poses"])
     rigs = pair_rigs(store, inputs["pairs"])
     keypoints = _keypoints(store, inputs["matches"])

@@ -11,7 +11,6 @@ sha256, not its path.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -29,11 +28,10 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import FuseConfig, fuse, sure_stereo
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
-from rovervision.onnx_session import file_sha256
 from schemas import DEPTH, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
+from tasks.readers import decode_image, model_sha256, pair_rigs, pairs_of
 
 STAGE = "depth"
 # 2: the monocular map corrected by the stereo pixels around it; 3: aligned views that cover
@@ -107,10 +105,10 @@ def _mono_sha256(conf: DepthConfig) -> str | None:
     if conf.mono is None:
         return None
     if conf.mono_weights:
-        return file_sha256(Path(conf.mono_weights))
+        return model_sha256(conf.mono_weights)
     from rovervision.depth.mono_net import shipped_path
 
-    return file_sha256(shipped_path())
+    return model_sha256(shipped_path())
 
 
 def key(conf: DepthConfig, inputs: Inputs, store: ArtifactStore) -> str:
@@ -201,14 +199,17 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
 
 
 def run(
-    conf: DepthConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: DepthConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """The range maps of the pairs' left frames; returns at once if made before."""
     pairs, enhanced, matches = (inputs[name] for name in INPUTS)
+    if store.exists(STAGE, output_key):
+        return _result(store.ref(STAGE, output_key), reused=True)
     params = conf.key_params(_mono_sha256(conf))
-    depth_key = artifact_key(STAGE, STAGE_VERSION, params, [inputs[name].key for name in INPUTS])
-    if store.exists(STAGE, depth_key):
-        return _result(store.ref(STAGE, depth_key), reused=True)
     model = _mono_model(conf)
     rigs = pair_rigs(store, pairs)
     by_pair: dict[str, list[dict]] = {}
@@ -247,24 +248,6 @@ def run(
         if progress:
             progress(done, total)
     return _result(out.ref, reused=False)
-
-
-def read_map(row: dict, layer: str = "range_m") -> np.ndarray:
-    """One layer of a depth row as an (H, W) array."""
-    dtype = np.uint8 if layer == "source" else np.dtype("<f4")
-    return np.frombuffer(row[layer], dtype).reshape(row["height"], row["width"])
-
-
-def fused_maps(store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]) -> dict[str, RangeMap]:
-    """pair_id -> its fused range map, for the pairs asked (one stored chunk at a time)."""
-    maps = {}
-    for table in store.iter_tables(depth):
-        for row in table.to_pylist():
-            if row["map"] == "fused" and row["pair_id"] in pair_ids:
-                maps[row["pair_id"]] = RangeMap(
-                    read_map(row, "range_m"), read_map(row, "error_m"), read_map(row, "source")
-                )
-    return maps
 
 
 stage = Stage(STAGE, DepthConfig, INPUTS, run, key)

@@ -11,18 +11,16 @@ from __future__ import annotations
 
 from contextlib import closing
 from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
 from queue import SimpleQueue
 
 import pyarrow as pa
 
 from rovervision.detect import Detector, DetectorConfig
-from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
 from schemas import DETECTIONS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.stage_inputs import decode_image, pairs_of
+from tasks.readers import decode_image, model_sha256, pairs_of
 from tasks.workers import ordered_map
 
 STAGE = "detect"
@@ -73,7 +71,7 @@ def _rows(pair: list[dict], found: list, sha256: str) -> list[dict]:
 
 def key(conf: DetectConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The detections artifact key for this model file, thresholds and enhanced pairs."""
-    params = conf.key_params(file_sha256(Path(conf.model)))
+    params = conf.key_params(model_sha256(conf.model))
     return artifact_key(STAGE, STAGE_VERSION, params, [inputs["enhanced"].key])
 
 
@@ -82,15 +80,18 @@ def _result(detections: ArtifactRef, *, reused: bool) -> StageResult:
 
 
 def run(
-    conf: DetectConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: DetectConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Detect objects in the enhanced pairs; returns at once if this was done before."""
     enhanced = inputs["enhanced"]
-    sha256 = file_sha256(Path(conf.model))
+    if store.exists(STAGE, output_key):
+        return _result(store.ref(STAGE, output_key), reused=True)
+    sha256 = model_sha256(conf.model)
     params = conf.key_params(sha256)
-    detections_key = artifact_key(STAGE, STAGE_VERSION, params, [enhanced.key])
-    if store.exists(STAGE, detections_key):
-        return _result(store.ref(STAGE, detections_key), reused=True)
     # a session for each pair run at once: runs of one session side by side wait on each other
     detectors: SimpleQueue[Detector] = SimpleQueue()
     for _ in range(max(1, conf.detector.threads)):

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
-from rovervision.enhance import clahe
+from rovervision.enhance import CLIP_LIMIT, TILES, clahe
 from schemas import (
     ENHANCED,
     QUARANTINE,
@@ -29,9 +29,10 @@ from schemas import (
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from storage.drops import read_uri
 from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.readers import ENHANCE
 from tasks.workers import ordered_map
 
-STAGE = "enhance"
+STAGE = ENHANCE
 STAGE_VERSION = 2  # 2: raw pixels (enhanced schema 2), not PNG
 SIDES = ("left", "right")
 
@@ -41,9 +42,9 @@ class EnhanceConfig:
     """CLAHE parameters and pairs per chunk (the artifact key), and the threads enhancing
     images side by side (not in the key: they change how fast, not what)."""
 
-    clip_limit: float = 2.0
-    tiles_x: int = 8
-    tiles_y: int = 8
+    clip_limit: float = CLIP_LIMIT
+    tiles_x: int = TILES[0]
+    tiles_y: int = TILES[1]
     chunk_pairs: int = 16
     threads: int = 2
 
@@ -111,12 +112,16 @@ def _row(conf: EnhanceConfig, pair: dict, side: str, product: dict, image: np.nd
 
 
 def run(
-    conf: EnhanceConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: EnhanceConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Enhance the images of the pairs; returns at once if this was done before."""
     pairs = inputs["pairs"]
     params = conf.key_params()
-    enhanced_key = key(conf, inputs, store)
+    enhanced_key = output_key
     if store.exists(STAGE, enhanced_key):
         return _result(store.ref(STAGE, enhanced_key), reused=True)
     columns = [

@@ -38,10 +38,7 @@ from rovervision.terrain import (
 from schemas import EXPORTS, ArtifactRef, artifact_key
 from storage import ArtifactStore, open_store
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.fuse import rover_camera, site_frames
-from tasks.place import read_poses
-from tasks.stage_inputs import pair_rigs
-from tasks.terrain import read_terrain
+from tasks.readers import pair_rigs, read_poses, read_terrain, rover_camera, site_frames
 
 STAGE = "export"
 STAGE_VERSION = 1
@@ -138,7 +135,11 @@ def _site_models(store: ArtifactStore, models: ArtifactRef) -> dict[str, dict[st
 
 
 def run(
-    conf: ExportConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: ExportConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Every fused or mapped site's files into `out`, each written only where it differs."""
     target = open_store(inputs["out"])  # a folder or prefix written as the store writes files

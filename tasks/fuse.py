@@ -12,12 +12,10 @@ from dataclasses import asdict, dataclass, field
 
 import pyarrow as pa
 
-from rovervision.camera.models import CameraModel
 from rovervision.fuse import (
     CloudConfig,
     MeshConfig,
     SiteCloud,
-    cloud_from_ply_bytes,
     cloud_to_ply_bytes,
     frame_points,
     merge_clouds,
@@ -28,9 +26,7 @@ from rovervision.fuse.visibility import View, seen_through
 from schemas import SITE_MODELS, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.depth import fused_maps
-from tasks.place import read_poses
-from tasks.stage_inputs import left_images, pair_rigs
+from tasks.readers import fused_maps, left_images, pair_rigs, read_poses
 
 STAGE = "fuse"
 STAGE_VERSION = 2  # 2: Poisson on one thread, so a mesh is a function of its cloud (issue 37)
@@ -91,15 +87,16 @@ def site_cloud(conf: FuseConfig, order: list[str], poses: dict, rigs: dict, maps
 
 
 def run(
-    conf: FuseConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: FuseConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """The cloud and mesh of every site placed; returns at once if fused before."""
     input_refs = [inputs[n] for n in INPUTS]
-    models_key = artifact_key(
-        "site_models", STAGE_VERSION, asdict(conf), [r.key for r in input_refs]
-    )
-    if store.exists("site_models", models_key):
-        return _result(store.ref("site_models", models_key), store, reused=True)
+    if store.exists("site_models", output_key):
+        return _result(store.ref("site_models", output_key), store, reused=True)
     poses = read_poses(store, inputs["poses"])
     sites: dict[str, list[str]] = {}
     for pair_id, row in poses.items():
@@ -139,33 +136,6 @@ def run(
 
 def _model_row(site: str, kind: str, ply: bytes, count: int, n_frames: int) -> dict:
     return {"site_id": site, "kind": kind, "ply": ply, "count": int(count), "n_frames": n_frames}
-
-
-def read_site_clouds(store: ArtifactStore, models: ArtifactRef) -> dict[str, SiteCloud]:
-    """site_id -> its fused cloud."""
-    table = store.read_table(models)
-    return {
-        row["site_id"]: cloud_from_ply_bytes(row["ply"])
-        for row in table.to_pylist()
-        if row["kind"] == "cloud"
-    }
-
-
-def site_frames(poses: dict[str, dict]) -> dict[str, list[str]]:
-    """site_id -> its pair ids in the order the place stage wrote them."""
-    sites: dict[str, list[str]] = {}
-    for pair_id, row in poses.items():
-        sites.setdefault(row["site_id"], []).append(pair_id)
-    return sites
-
-
-def rover_camera(order: list[str], poses: dict[str, dict], rigs: dict) -> CameraModel | None:
-    """The left camera of a site's first placed frame, in the site frame: the view from the
-    rover that the export and the report show; None where that frame has no rig."""
-    first = next((p for p in order if poses[p]["pose"] is not None), None)
-    if first is None or rigs.get(first) is None:
-        return None
-    return poses[first]["pose"].camera(rigs[first].left)
 
 
 stage = Stage(STAGE, FuseConfig, INPUTS, run, key, artifact="site_models")

@@ -79,13 +79,9 @@ def _params(conf: IngestConfig, drop: Drop) -> dict:
     return {**asdict(conf), "drop": drop.digest}
 
 
-def _products_key(conf: IngestConfig, drop: Drop) -> str:
-    return artifact_key("products", STAGE_VERSION, _params(conf, drop), [])
-
-
 def key(conf: IngestConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The products artifact key of ingesting the drop (its listing's digest) with `conf`."""
-    return _products_key(conf, open_drop(inputs["drop"]))
+    return artifact_key("products", STAGE_VERSION, _params(conf, open_drop(inputs["drop"])), [])
 
 
 def _model_id(record: ProductRecord, rig_id: str | None) -> str | None:
@@ -321,12 +317,16 @@ def _account_left_out(drop: Drop, outcomes: _Outcomes) -> None:
 
 
 def run(
-    conf: IngestConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: IngestConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Ingest the drop (`inputs["drop"]`, a URI) into `store`; returns at once if it is done."""
     drop = open_drop(inputs["drop"])
     params = _params(conf, drop)
-    products_key = _products_key(conf, drop)
+    products_key = output_key
     pairs_key = artifact_key("pairs", STAGE_VERSION, params, [products_key])
     quarantine_path = f"quarantine/{STAGE}/{products_key}.parquet"
     if store.exists("products", products_key) and store.exists("pairs", pairs_key):
@@ -341,7 +341,7 @@ def run(
         if store.exists("products", products_key) and store.exists("pairs", pairs_key):
             # a run of the same drop committed while this one waited
             return _summary(store, products_key, pairs_key, quarantine_path, reused=True)
-        _record(conf, drop, store, models, readings, outcomes, params)
+        _record(conf, drop, store, models, readings, outcomes, params, products_key)
     return _summary(store, products_key, pairs_key, quarantine_path, reused=False)
 
 
@@ -353,10 +353,10 @@ def _record(
     readings: list[_Reading],
     outcomes: _Outcomes,
     params: dict,
+    products_key: str,
 ) -> None:
     """Record the drop's readings against the store's history: products, pairs, the
     quarantine and the drop's accounts."""
-    products_key = _products_key(conf, drop)
     quarantine_path = f"quarantine/{STAGE}/{products_key}.parquet"
     rig_id = StereoRig(models["left"], models["right"]).rig_id if len(models) == 2 else None
     pairs_key = artifact_key("pairs", STAGE_VERSION, params, [products_key])

@@ -19,7 +19,7 @@ from rovervision.match import REASONS, MatchConfig, match_objects
 from schemas import MATCH_REJECTIONS, MATCHES, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.stage_inputs import decode_image, detections_by_image, pair_rigs, pairs_of
+from tasks.readers import decode_image, detections_by_image, pair_rigs, pairs_of
 from tasks.workers import ordered_map
 
 STAGE = "match"
@@ -42,17 +42,17 @@ class MatchStageConfig:
         return {**asdict(self.match), "chunk_pairs": self.chunk_pairs}
 
 
-def _keys(conf: MatchStageConfig, inputs: Inputs) -> tuple[str, str]:
-    input_keys = [inputs[name].key for name in INPUTS]
-    return (
-        artifact_key(STAGE, STAGE_VERSION, conf.key_params(), input_keys),
-        artifact_key(REJECTIONS, STAGE_VERSION, conf.key_params(), input_keys),
-    )
+def _artifact_key(name: str, conf: MatchStageConfig, inputs: Inputs) -> str:
+    return artifact_key(name, STAGE_VERSION, conf.key_params(), [inputs[n].key for n in INPUTS])
 
 
 def key(conf: MatchStageConfig, inputs: Inputs, store: ArtifactStore) -> str:
     """The matches artifact key (the rejections' key differs by its name only)."""
-    return _keys(conf, inputs)[0]
+    return _artifact_key(STAGE, conf, inputs)
+
+
+def _rejections_key(conf: MatchStageConfig, inputs: Inputs) -> str:
+    return _artifact_key(REJECTIONS, conf, inputs)
 
 
 def _result(matches: ArtifactRef, rejections: ArtifactRef, *, reused: bool) -> StageResult:
@@ -107,11 +107,12 @@ def run(
     conf: MatchStageConfig,
     inputs: Inputs,
     store: ArtifactStore,
+    output_key: str,
     progress: Progress | None = None,
 ) -> StageResult:
     """Match the detected objects of every pair; returns at once if this was done before."""
     pairs, enhanced, detections = (inputs[name] for name in INPUTS)
-    matches_key, rejections_key = _keys(conf, inputs)
+    matches_key, rejections_key = output_key, _rejections_key(conf, inputs)
     if store.exists(STAGE, matches_key) and store.exists(REJECTIONS, rejections_key):
         return _result(
             store.ref(STAGE, matches_key), store.ref(REJECTIONS, rejections_key), reused=True

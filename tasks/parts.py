@@ -91,7 +91,7 @@ def _run_part(module: str, conf: dict, inputs: dict, store_uri: str, whole: list
     Dask worker imports it rather than unpickling it."""
     stage = importlib.import_module(module).stage
     view = PartStore(open_store(store_uri), whole)
-    result = stage.run(config_from_dict(stage.config, conf), _inputs_from_json(inputs), view)
+    result = stage.execute(config_from_dict(stage.config, conf), _inputs_from_json(inputs), view)
     return result.to_dict()
 
 
@@ -195,7 +195,7 @@ def run_in_parts(
                 )
                 whole_of.update({ref.key: joined.key for ref in parts})
                 wrote = wrote or written
-            found = stage.run(conf, {n: made[n] for n in stage.inputs}, store)
+            found = stage.execute(conf, {n: made[n] for n in stage.inputs}, store)
             if not found.reused:
                 raise RuntimeError(f"the joined parts of {stage.name} are not its artifact")
             done = dataclasses.replace(found, reused=not wrote)
@@ -225,9 +225,10 @@ def _whole_if_done(
 ) -> StageResult | None:
     """The stage's result if its whole artifact is committed (a run that finished), else None."""
     inputs = {name: made[name] for name in stage.inputs}
-    if not store.exists(stage.artifact, stage.key(conf, inputs, store)):
+    output_key = stage.key(conf, inputs, store)
+    if not store.exists(stage.artifact, output_key):
         return None
-    return stage.run(conf, inputs, store)
+    return stage.execute(conf, inputs, store, output_key=output_key)
 
 
 def _run_parts(

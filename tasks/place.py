@@ -29,12 +29,10 @@ from rovervision.place.adjust import AdjustConfig, adjust_placement, frame_featu
 from rovervision.place.odometry import OdometryConfig, image_features, place_by_odometry
 from rovervision.place.sfm import PlaceCheck, PlaceConfig, Placement, SiteFrame, place_site
 from rovervision.place.sites import DEFAULT_MAX_GAP_S
-from schemas import CHECKS, POSES, SITE_POINTS, ArtifactRef, artifact_key
+from schemas import CHECKS, POSES, SITE_POINTS, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.depth import fused_maps
-from tasks.stage_inputs import decode_image, pair_rigs, pairs_of
-from tasks.training_set import truth_digest
+from tasks.readers import decode_image, fused_maps, pair_rigs, pairs_of, truth_digest
 
 STAGE = "place"
 # 2: frames of one acquisition (the tiles of one frame) share its pose; 3: odometry's and
@@ -263,11 +261,15 @@ def _result(store: ArtifactStore, keys: dict[str, str], *, reused: bool) -> Stag
 
 
 def run(
-    conf: PlaceStageConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: PlaceStageConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """Poses of the chosen sites' frames; returns at once if placed before."""
     params, input_keys = _keys(conf, inputs)
-    poses_key = artifact_key("poses", STAGE_VERSION, params, input_keys)
+    poses_key = output_key
     keys = {"poses": poses_key, **_companion_keys(params, poses_key)}
     if all(store.exists(name, k) for name, k in keys.items()):
         return _result(store, keys, reused=True)
@@ -319,18 +321,6 @@ def run(
         ) as out:
             out.write(pa.Table.from_pylist(rows, schema=spec.schema))
     return _result(store, keys, reused=False)
-
-
-def read_poses(store: ArtifactStore, poses: ArtifactRef) -> dict[str, dict]:
-    """pair_id -> its poses row with `pose` (a FramePose, None where unplaced) added."""
-    out = {}
-    for row in store.read_table(poses).to_pylist():
-        pose = None
-        if row["registered"]:
-            rotation = np.array(row["site_from_rover"], float).reshape(3, 3)
-            pose = FramePose(row["pair_id"], rotation, np.array([row["x"], row["y"], row["z"]]))
-        out[row["pair_id"]] = {**row, "pose": pose}
-    return out
 
 
 stage = Stage(STAGE, PlaceStageConfig, INPUTS, run, key, artifact="poses")

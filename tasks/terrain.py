@@ -30,19 +30,21 @@ from rovervision.terrain import (
 from schemas import TERRAIN, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.fuse import read_site_clouds, site_frames
-from tasks.place import read_poses
-from tasks.stage_inputs import pair_rigs
+from tasks.readers import (
+    BAND_LAYERS,
+    DEM_LAYERS,
+    HAZARD_LAYERS,
+    pair_rigs,
+    read_poses,
+    read_site_clouds,
+    site_frames,
+)
 
 STAGE = "terrain"
 # 2: a height sigma, bands of the hazard measures and verdicts that heed them; the poses and
 # pairs as inputs, for the points' rays
 STAGE_VERSION = 3  # 3: step and roughness measured on wheel-averaged heights (hazards.py)
 INPUTS = ("site_models", "poses", "pairs")
-DEM_LAYERS = ("height", "height_sigma", "count", "spread", "ortho", "filled")
-HAZARD_LAYERS = ("slope_deg", "step_m", "roughness_m", "traversability", "reasons")
-BAND_LAYERS = ("slope_band_deg", "step_band_m", "roughness_band_m")
-ADDED_LAYERS = ("height_sigma", *BAND_LAYERS)  # stage 2's: version 1 artifacts lack them
 MIN_ERROR_M = 0.001  # bands below a millimetre weigh as a millimetre
 
 
@@ -104,41 +106,22 @@ def _layer_rows(site: str, dem: Dem, hazards: HazardMaps) -> list[dict]:
     return rows
 
 
-def read_terrain(store: ArtifactStore, terrain: ArtifactRef) -> dict[str, tuple[Dem, HazardMaps]]:
-    """site_id -> its DEM and hazard maps, as the stage made them; the layers an artifact of
-    stage version 1 lacks (the height sigma and the bands) read as NaN: not known."""
-    grids: dict[str, dict] = {}
-    for row in store.read_table(terrain).to_pylist():
-        grid = grids.setdefault(
-            row["site_id"], {"x0": row["x0"], "y0": row["y0"], "cell_m": row["cell_m"]}
-        )
-        array = np.frombuffer(row["data"], np.dtype(row["dtype"]))
-        grid[row["layer"]] = array.reshape(row["rows"], row["cols"])
-    for grid in grids.values():
-        for name in ADDED_LAYERS:
-            grid.setdefault(name, np.full(grid["height"].shape, np.nan, np.float32))
-    return {
-        site: (
-            Dem(**{n: grid[n] for n in (*DEM_LAYERS, "x0", "y0", "cell_m")}),
-            HazardMaps(**{n: grid[n] for n in (*HAZARD_LAYERS, *BAND_LAYERS)}),
-        )
-        for site, grid in grids.items()
-    }
-
-
 def _result(terrain: ArtifactRef, store: ArtifactStore, *, reused: bool) -> StageResult:
     sites = set(store.read_table(terrain, columns=["site_id"]).column("site_id").to_pylist())
     return StageResult({"terrain": terrain}, {"sites_mapped": len(sites)}, reused)
 
 
 def run(
-    conf: TerrainConfig, inputs: Inputs, store: ArtifactStore, progress: Progress | None = None
+    conf: TerrainConfig,
+    inputs: Inputs,
+    store: ArtifactStore,
+    output_key: str,
+    progress: Progress | None = None,
 ) -> StageResult:
     """The terrain layers of every fused site; returns at once if made before."""
     input_refs = [inputs[n] for n in INPUTS]
-    terrain_key = artifact_key("terrain", STAGE_VERSION, asdict(conf), [r.key for r in input_refs])
-    if store.exists("terrain", terrain_key):
-        return _result(store.ref("terrain", terrain_key), store, reused=True)
+    if store.exists("terrain", output_key):
+        return _result(store.ref("terrain", output_key), store, reused=True)
     clouds = read_site_clouds(store, inputs["site_models"])
     poses = read_poses(store, inputs["poses"])
     rigs = pair_rigs(store, inputs["pairs"])

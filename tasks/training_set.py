@@ -19,7 +19,6 @@ the functions below.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -30,17 +29,16 @@ import numpy as np
 import pyarrow as pa
 
 from rovervision.camera import StereoRig
+from rovervision.enhance import CLIP_LIMIT, TILES
 from rovervision.training_set import SPLITS, LabelConfig, label_pair, split_of, true_points
 from schemas import ENHANCED, PAIRS, TRAINING_SET, ArtifactRef, Manifest, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
-from tasks import enhance
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.stage_inputs import decode_image, pair_rigs, pairs_of, rig_ids
+from tasks.readers import ENHANCE, LABELS, decode_image, pair_rigs, pairs_of, truth_digest
 
 STAGE = "training_set"
 # 2: assembled from per-pair label artifacts, split by scene; its params name the rig
 STAGE_VERSION = 2
-LABELS = "training_labels"
 LABELS_VERSION = 2  # 2: truth_jump_m, not truth_spread_m
 _PAIR_COLUMNS = [
     "pair_id",
@@ -132,16 +130,6 @@ class Plan:
         return list(groups.values())
 
 
-def truth_digest(truth: str | Path | None) -> str | None:
-    """What identifies a synthetic drop's truth: the sha256 of its options file."""
-    if truth is None:
-        return None
-    options = Path(truth) / "options.json"
-    if not options.is_file():
-        raise FileNotFoundError(f"{truth}: no options.json (a `rover-vision synth` truth folder?)")
-    return hashlib.sha256(options.read_bytes()).hexdigest()
-
-
 def label_params(label: LabelConfig, pair_id: str, truth_sha: str | None) -> dict:
     """A label artifact's params: the labelling config, the pair and its truth's digest."""
     return {**asdict(label), "pair_id": pair_id, "truth": truth_sha}
@@ -168,22 +156,26 @@ def _pairs_manifests(store: ArtifactStore, keys: Sequence[str] | None) -> list[M
     return [store.manifest("pairs", r["key"]) for r in rows]
 
 
+def _core_clahe(row: dict) -> bool:
+    """Whether an enhanced artifact's manifest records the core's default CLAHE."""
+    params = json.loads(row["params"])
+    tiles = (params.get("tiles_x"), params.get("tiles_y"))
+    return params.get("clip_limit") == CLIP_LIMIT and tiles == TILES
+
+
 def _enhanced_of(store: ArtifactStore, pairs: Sequence[Manifest]) -> dict[str, str]:
-    """pairs key -> the enhanced artifact of its images: the one of the default CLAHE
-    config where committed, else the newest one this code reads."""
+    """pairs key -> the enhanced artifact of its images: the newest one made with the core's
+    default CLAHE where committed, else the newest one this code reads."""
     found: dict[str, list[dict]] = {}
-    for row in store.catalog(enhance.STAGE).to_pylist():
+    for row in store.catalog(ENHANCE).to_pylist():
         if row["schema_version"] == ENHANCED.version and len(row["inputs"]) == 1:
             found.setdefault(row["inputs"][0], []).append(row)
     chosen = {}
     for manifest in pairs:
         candidates = found.get(manifest.key, [])
-        if not candidates:
-            continue
-        default = enhance.key(enhance.EnhanceConfig(), {"pairs": manifest.ref()}, store)
-        keys = {r["key"] for r in candidates}
-        newest = max(candidates, key=lambda r: (r["created"], r["key"]))["key"]
-        chosen[manifest.key] = default if default in keys else newest
+        if candidates:
+            default = [r for r in candidates if _core_clahe(r)] or candidates
+            chosen[manifest.key] = max(default, key=lambda r: (r["created"], r["key"]))["key"]
     return chosen
 
 
@@ -197,7 +189,7 @@ def _truth_of(truths: Mapping[str, str], product_id: str) -> str | None:
 
 def _both_sides(store: ArtifactStore, enhanced_key: str) -> set[str]:
     """The pairs of an enhanced artifact with both images (one may have been quarantined)."""
-    ref = store.ref(enhance.STAGE, enhanced_key)
+    ref = store.ref(ENHANCE, enhanced_key)
     listed = store.read_table(ref, columns=["pair_id", "side"], verify=False).to_pylist()
     sides: dict[str, set[str]] = {}
     for row in listed:
@@ -360,7 +352,7 @@ def label_group(
         return 0
     first = next(iter(todo.values()))
     rigs = pair_rigs(store, store.ref("pairs", first.pairs_key))
-    enhanced = store.ref(enhance.STAGE, first.enhanced_key)
+    enhanced = store.ref(ENHANCE, first.enhanced_key)
     done, total = 0, len(todo)
     for images in pairs_of(store, enhanced):
         pair = todo.pop(images[0]["pair_id"], None)
@@ -506,27 +498,6 @@ def summarize(sets: Mapping[str, dict], labelled: int, skipped: Mapping[str, int
     }
 
 
-def set_rig(store: ArtifactStore, ref: ArtifactRef, rig_id: str) -> StereoRig:
-    """The camera models of `rig_id` as the pairs of training set `ref` carry them: through
-    its label artifacts, or (sets of stage version 1) its pairs artifact."""
-    for key in store.manifest(ref).inputs:
-        if store.exists(LABELS, key):
-            label = store.manifest(LABELS, key)
-            pair_id = json.loads(label.params)["pair_id"]
-            pairs = store.ref("pairs", label.inputs[0])
-            if rig_ids(store, pairs).get(pair_id) == rig_id:
-                rig = pair_rigs(store, pairs).get(pair_id)
-                if rig is not None:
-                    return rig
-        elif store.exists("pairs", key):
-            pairs = store.ref("pairs", key)
-            rigs = pair_rigs(store, pairs)
-            for pair_id, rig in rig_ids(store, pairs).items():
-                if rig == rig_id and rigs.get(pair_id) is not None:
-                    return rigs[pair_id]
-    raise LookupError(f"training set {ref.key}: no pair of rig {rig_id} with camera models")
-
-
 def build_sets(
     store: ArtifactStore,
     label: LabelConfig,
@@ -591,10 +562,15 @@ def run(
     conf: TrainingSetConfig,
     inputs: Inputs,
     store: ArtifactStore,
+    output_key: str,
     progress: Progress | None = None,
 ) -> StageResult:
     """The training set of the enhanced pairs of a drop (`inputs["truth"]`: a synthetic
-    drop's truth folder, or None), labelling only the pairs not labelled before."""
+    drop's truth folder, or None), labelling only the pairs not labelled before; returns at
+    once if that set is committed (its label artifacts are, then, too)."""
+    if store.exists(STAGE, output_key):
+        ref = store.ref(STAGE, output_key)
+        return StageResult({"training_set": ref}, {"keypoints": ref.rows, "pairs_labelled": 0}, True)
     plan = _drop_plan(conf, inputs, store)
     labelled = sum(label_group(store, conf.label, group, progress) for group in plan.to_label())
     ((rig_id, pairs),) = plan.by_rig().items()

@@ -24,7 +24,7 @@ from schemas import OBJECTS, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
 from tasks.networks import network_for_rig
-from tasks.stage_inputs import detections_by_image, pair_rigs, rig_ids
+from tasks.readers import detections_by_image, pair_rigs, rig_ids
 
 STAGE = "triangulate"
 STAGE_VERSION = 2  # 2: objects numbered as the match table numbers them
@@ -129,6 +129,7 @@ def run(
     conf: TriangulateConfig,
     inputs: Inputs,
     store: ArtifactStore,
+    output_key: str,
     progress: Progress | None = None,
 ) -> StageResult:
     """The objects table of the matched objects; returns at once if this was done before."""
@@ -136,11 +137,8 @@ def run(
     pair_rig_ids = rig_ids(store, pairs)
     networks = networks_by_rig(conf, store, set(pair_rig_ids.values()))
     params = _params(conf, networks)
-    objects_key = artifact_key(
-        STAGE, STAGE_VERSION, params, [r.key for r in (pairs, detections, matches)]
-    )
-    if store.exists(STAGE, objects_key):
-        done = store.ref(STAGE, objects_key)
+    if store.exists(STAGE, output_key):
+        done = store.ref(STAGE, output_key)
         return _result(conf, networks, done, store, reused=True)
     rigs = pair_rigs(store, pairs)
     columns = ["pair_id", "side", "detection", "class", "score", "x0", "y0", "x1", "y1"]

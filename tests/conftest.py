@@ -218,5 +218,5 @@ def site_before_placement(synth_drop, tmp_path_factory) -> tuple[Path, ArtifactS
         (triangulate, triangulate.TriangulateConfig()),
         (depth, depth.DepthConfig()),
     ):
-        made |= module.run(conf, made, store).outputs
+        made |= module.stage.execute(conf, made, store).outputs
     return drop, store, made

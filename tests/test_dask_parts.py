@@ -143,8 +143,8 @@ def test_a_run_in_one_piece_that_died_after_enhance_resumes_in_parts(
 
     store_uri = str(tmp_path / "store")
     store = open_store(store_uri)
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
     again = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=2)
     _assert_same_artifacts(tmp_path / "store", again, parted_run)
     assert (

@@ -16,6 +16,7 @@ from rovervision.depth.metrics import depth_scores
 from storage import open_store
 from synth.generate import SynthOptions
 from tasks import depth, detect, enhance, ingest, match
+from tasks.readers import read_map
 from training.eval_depth import truth_range
 
 
@@ -36,7 +37,7 @@ def staged_once(drop, tmp_path_factory):
         (detect, detect.DetectConfig()),
         (match, match.MatchStageConfig()),
     ):
-        made |= module.run(conf, made, store).outputs
+        made |= module.stage.execute(conf, made, store).outputs
     return root, {name: made[name] for name in depth.INPUTS}
 
 
@@ -50,20 +51,20 @@ def staged(staged_once, tmp_path):
 
 def test_every_left_frame_gets_a_fused_and_a_stereo_map(drop, staged):
     store, inputs = staged
-    result = depth.run(depth.DepthConfig(), inputs, store)
+    result = depth.stage.execute(depth.DepthConfig(), inputs, store)
     ref = result.outputs["depth"]
     rows = store.read_table(ref).to_pylist()
     assert result.counts == {"depth_maps": 4} and {r["map"] for r in rows} == {"fused", "stereo"}
     for row in rows:
-        ranges = depth.read_map(row)
+        ranges = read_map(row)
         assert ranges.shape == (512, 512) and row["relative"] is None
-        source = depth.read_map(row, "source")
+        source = read_map(row, "source")
         assert set(np.unique(source)) <= {NONE, STEREO}
         assert row["valid_share"] == pytest.approx(np.isfinite(ranges).mean())
         scores = depth_scores(ranges, truth_range(drop / "truth", row["product_id"]), (1, 10))
         assert scores["abs_rel"] < 0.015 and scores["completeness"] > 0.4
-    assert depth.run(depth.DepthConfig(), inputs, store).reused  # done before
-    stereo = depth.run(depth.DepthConfig(method="stereo"), inputs, store).outputs["depth"]
+    assert depth.stage.execute(depth.DepthConfig(), inputs, store).reused  # done before
+    stereo = depth.stage.execute(depth.DepthConfig(method="stereo"), inputs, store).outputs["depth"]
     assert stereo.key != ref.key  # the method is in the key
 
 
@@ -80,7 +81,7 @@ def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
         depth.DepthConfig(mono="depth-anything", mono_weights=str(folder))  # convert it first
     weights = export(folder, tmp_path / "da.onnx", frame_size=(512, 512), input_size=56).out
     conf = depth.DepthConfig(mono="depth-anything", mono_weights=str(weights))
-    rows = store.read_table(depth.run(conf, inputs, store).outputs["depth"]).to_pylist()
+    rows = store.read_table(depth.stage.execute(conf, inputs, store).outputs["depth"]).to_pylist()
     mono = [r for r in rows if r["map"] == "depth-anything"]
     assert len(mono) == 2 and all(r["relative"] is not None for r in mono)
     for row in mono:  # random weights fit nothing: the fit is reported, flagged or not
@@ -89,7 +90,7 @@ def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
         assert row["model_sha256"] and len(row["model_sha256"]) == 64
     fused = [r for r in rows if r["map"] == "fused"]
     for row in fused:
-        assert set(np.unique(depth.read_map(row, "source"))) <= {NONE, STEREO, DEPTH_ANYTHING}
+        assert set(np.unique(read_map(row, "source"))) <= {NONE, STEREO, DEPTH_ANYTHING}
     key = depth.key(conf, inputs, store)
     other_folder = save_tiny_model(tmp_path / "da2", metric=False, seed=1)
     other = export(other_folder, tmp_path / "da2.onnx", frame_size=(512, 512), input_size=56).out
@@ -112,7 +113,7 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
 
     store, inputs = staged
     conf = depth.DepthConfig(mono="mono")
-    rows = store.read_table(depth.run(conf, inputs, store).outputs["depth"]).to_pylist()
+    rows = store.read_table(depth.stage.execute(conf, inputs, store).outputs["depth"]).to_pylist()
     assert {r["map"] for r in rows} == {"fused", "stereo", "mono"}
     sha = MonoNet().sha256
     by_map: dict[str, list] = {}
@@ -120,14 +121,14 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
         by_map.setdefault(row["map"], []).append(row)
     assert len(by_map["mono"]) == 2
     for row in by_map["mono"]:
-        assert row["relative"] is not None and depth.read_map(row, "relative").shape == (512, 512)
+        assert row["relative"] is not None and read_map(row, "relative").shape == (512, 512)
         assert row["align_ok"], row["align_reason"]
         assert row["align_scale"] > 0 and row["model_sha256"] == sha
-        assert set(np.unique(depth.read_map(row, "source"))) <= {NONE, MONO}
+        assert set(np.unique(read_map(row, "source"))) <= {NONE, MONO}
     completeness = {}
     for name in ("fused", "stereo"):
         pairs = [
-            (depth.read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]
+            (read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]
         ]
         predicted = np.concatenate([p.ravel() for p, _ in pairs])
         true = np.concatenate([t.ravel() for _, t in pairs])

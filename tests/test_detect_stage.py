@@ -13,7 +13,7 @@ from rovervision.onnx_session import file_sha256
 from storage import open_store
 from synth.generate import SynthOptions
 from tasks import detect, enhance, ingest
-from tasks.stage_inputs import decode_image
+from tasks.readers import decode_image
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +24,8 @@ def drop(synth_drop):
 
 @pytest.fixture()
 def enhanced(drop, store):
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    result = enhance.run(enhance.EnhanceConfig(chunk_pairs=2), {"pairs": pairs}, store)
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    result = enhance.stage.execute(enhance.EnhanceConfig(chunk_pairs=2), {"pairs": pairs}, store)
     return result.outputs["enhanced"]
 
 
@@ -33,7 +33,7 @@ def test_detections_are_the_detectors_on_each_pair(store, enhanced):
     conf = detect.DetectConfig(
         detector=DetectorConfig(score_threshold=0.05, threads=1), chunk_pairs=2
     )
-    result = detect.run(conf, {"enhanced": enhanced}, store)
+    result = detect.stage.execute(conf, {"enhanced": enhanced}, store)
     ref = result.outputs["detections"]
     assert result.counts == {"detections": ref.rows} and not result.reused
     rows = store.read_table(ref).to_pylist()
@@ -60,7 +60,7 @@ def test_detections_are_the_detectors_on_each_pair(store, enhanced):
         assert {r["side"] for r in stored} <= {image["side"]}
     manifest = store.manifest(ref)
     assert sha in manifest.params and manifest.inputs == (enhanced.key,)
-    again = detect.run(conf, {"enhanced": enhanced}, store)  # done before: nothing recomputed
+    again = detect.stage.execute(conf, {"enhanced": enhanced}, store)  # done before: nothing recomputed
     assert again.outputs["detections"] == ref and again.reused
 
 
@@ -87,14 +87,14 @@ def test_pairs_side_by_side_write_what_one_pair_at_a_time_writes(drop, tmp_path)
     made = {}
     for threads in (1, 2):
         store = open_store(str(tmp_path / f"threads-{threads}"))
-        pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-        enhanced = enhance.run(
+        pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+        enhanced = enhance.stage.execute(
             enhance.EnhanceConfig(chunk_pairs=2, threads=threads), {"pairs": pairs}, store
         ).outputs["enhanced"]
         conf = detect.DetectConfig(
             detector=DetectorConfig(score_threshold=0.05, threads=threads), chunk_pairs=2
         )
-        ref = detect.run(conf, {"enhanced": enhanced}, store).outputs["detections"]
+        ref = detect.stage.execute(conf, {"enhanced": enhanced}, store).outputs["detections"]
         made[threads] = (ref, store.read_table(ref))
     assert made[1][0] == made[2][0] and made[1][0].rows > 0
     assert made[1][1].equals(made[2][1])

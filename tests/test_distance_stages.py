@@ -20,22 +20,22 @@ from tasks import enhance, ingest, match, triangulate
 def _match(conf, store, pairs, enhanced, detections):
     """The match stage's (matches, rejections)."""
     inputs = {"pairs": pairs, "enhanced": enhanced, "detections": detections}
-    made = match.run(conf, inputs, store).outputs
+    made = match.stage.execute(conf, inputs, store).outputs
     return made["matches"], made["match_rejections"]
 
 
 def _objects(conf, store, pairs, detections, matches):
     inputs = {"pairs": pairs, "detections": detections, "matches": matches}
-    return triangulate.run(conf, inputs, store).outputs["objects"]
+    return triangulate.stage.execute(conf, inputs, store).outputs["objects"]
 
 
 @pytest.fixture(scope="module")
 def staged(synth_drop, tmp_path_factory):
     drop = synth_drop(SynthOptions(sites=1, frames=2, seed=4))
     store = open_store(str(tmp_path_factory.mktemp("distance-stages") / "store"))
-    ingested = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
+    ingested = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
     inputs = {"pairs": ingested["pairs"]}
-    enhanced = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
     truth = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     pairs = store.read_table(ingested["pairs"]).to_pylist()
     rows, truth_of = [], {}

@@ -22,7 +22,7 @@ def bundle(synth_drop):
 
 
 def _ingest(uri, store):
-    return ingest.run(ingest.IngestConfig(), {"drop": str(uri)}, store)
+    return ingest.stage.execute(ingest.IngestConfig(), {"drop": str(uri)}, store)
 
 
 def _files(store, result):

@@ -47,7 +47,7 @@ def _labels(drop: Path) -> list[Path]:
 
 
 def _ingest(uri: str, store):
-    return ingest.run(ingest.IngestConfig(), {"drop": uri}, store)
+    return ingest.stage.execute(ingest.IngestConfig(), {"drop": uri}, store)
 
 
 def _run(drop: Path, tmp_path: Path):
@@ -274,7 +274,7 @@ def test_a_one_gigabyte_label_in_a_bundle_is_never_read(drop, tmp_path):
 
 def _ingest_at_once(uri: str, store_uri: str, barrier) -> None:
     barrier.wait()
-    ingest.run(ingest.IngestConfig(), {"drop": uri}, open_store(store_uri))
+    ingest.stage.execute(ingest.IngestConfig(), {"drop": uri}, open_store(store_uri))
 
 
 def test_overlapping_drops_ingested_at_once_record_each_product_once(drop, tmp_path):

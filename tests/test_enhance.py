@@ -11,7 +11,7 @@ from schemas import MANIFEST, get_spec
 from storage import layout, open_store
 from synth.generate import SynthOptions
 from tasks import enhance, ingest
-from tasks.stage_inputs import IMAGE_COLUMNS, decode_image, pairs_of
+from tasks.readers import IMAGE_COLUMNS, decode_image, pairs_of
 
 
 def test_clahe_spreads_a_dim_low_contrast_image():
@@ -38,7 +38,7 @@ def ingested(synth_drop, tmp_path_factory):
     # the drop tests/test_drop_faults.py renders: once a session for both
     drop = synth_drop(SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
     store = open_store(str(tmp_path_factory.mktemp("enhance") / "store"))
-    result = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store)
+    result = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store)
     return store, result.outputs
 
 
@@ -46,7 +46,7 @@ def test_enhance_stage_writes_both_images_of_every_pair(ingested):
     store, ingest_out = ingested
     pairs = ingest_out["pairs"]
     conf = enhance.EnhanceConfig(chunk_pairs=1)
-    result = enhance.run(conf, {"pairs": pairs}, store)
+    result = enhance.stage.execute(conf, {"pairs": pairs}, store)
     ref = result.outputs["enhanced"]
     assert result.counts == {"images_enhanced": ref.rows} and not result.reused
     rows = store.read_table(ref).to_pylist()
@@ -63,15 +63,15 @@ def test_enhance_stage_writes_both_images_of_every_pair(ingested):
     manifest = store.manifest(ref)
     assert '"clip_limit":2.0' in manifest.params and manifest.inputs == (pairs.key,)
     assert len(manifest.files) >= 2  # written chunk by chunk
-    again = enhance.run(conf, {"pairs": pairs}, store)  # done before: nothing recomputed
+    again = enhance.stage.execute(conf, {"pairs": pairs}, store)  # done before: nothing recomputed
     assert again.outputs["enhanced"] == ref and again.reused
 
 
 def test_other_parameters_are_another_artifact(ingested):
     store, ingest_out = ingested
     inputs = {"pairs": ingest_out["pairs"]}
-    a = enhance.run(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
-    b = enhance.run(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs["enhanced"]
+    a = enhance.stage.execute(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
+    b = enhance.stage.execute(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs["enhanced"]
     assert a.key != b.key
 
 
@@ -81,21 +81,21 @@ def test_threads_change_neither_the_key_nor_the_rows(ingested, tmp_path):
     one = enhance.EnhanceConfig(threads=1, chunk_pairs=2)
     two = enhance.EnhanceConfig(threads=2, chunk_pairs=2)
     assert enhance.key(one, inputs, store) == enhance.key(two, inputs, store)
-    a = enhance.run(one, inputs, store).outputs["enhanced"]
+    a = enhance.stage.execute(one, inputs, store).outputs["enhanced"]
     other = open_store(str(tmp_path / "other"))
     for name in ("products", "pairs"):  # the same ingest artifacts in another store
         for entry in store.manifest(ingest_out[name]).files:
             other.put_file(entry.path, store.read_file(entry.path), get_spec(name))
         manifest = store.manifest(ingest_out[name])
         other.put_file(layout.manifest_path(name, manifest.key), manifest.to_table(), MANIFEST)
-    b = enhance.run(two, inputs, other).outputs["enhanced"]
+    b = enhance.stage.execute(two, inputs, other).outputs["enhanced"]
     assert a == b
     assert store.read_table(a).equals(other.read_table(b))
 
 
 def test_pairs_of_reads_the_columns_asked_and_views_the_pixels(ingested):
     store, ingest_out = ingested
-    ref = enhance.run(enhance.EnhanceConfig(), {"pairs": ingest_out["pairs"]}, store).outputs[
+    ref = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": ingest_out["pairs"]}, store).outputs[
         "enhanced"
     ]
     whole = {(r["pair_id"], r["side"]): r for r in store.read_table(ref).to_pylist()}

@@ -44,7 +44,7 @@ def staged(drop, tmp_path_factory):
         (triangulate, triangulate.TriangulateConfig()),
         (training_set, training_set.TrainingSetConfig()),
     ):
-        made.update(stage.run(conf, made, store).outputs)
+        made.update(stage.stage.execute(conf, made, store).outputs)
     return store, made
 
 

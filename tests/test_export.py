@@ -108,7 +108,7 @@ def test_an_export_to_an_s3_prefix_writes_the_same_bytes(flow_run, s3_server, mo
     inputs = {name: ArtifactRef.from_dict(result[name]) for name in export.ARTIFACTS}
     inputs["out"] = prefix
     store = open_store(parameters["store"])
-    done = export.run(export.ExportConfig(), inputs, store)
+    done = export.stage.execute(export.ExportConfig(), inputs, store)
     local = _files(Path(parameters["out"]))
     assert done.counts == {"files_written": len(local), "files_unchanged": 0}
     client = s3_server.client()
@@ -123,5 +123,5 @@ def test_an_export_to_an_s3_prefix_writes_the_same_bytes(flow_run, s3_server, mo
     assert remote == local
     rows = store.read_table(done.outputs["exports"]).to_pylist()
     assert all(r["path"] == f"{prefix}/{r['site_id']}/{r['name']}" for r in rows)
-    again = export.run(export.ExportConfig(), inputs, store)
+    again = export.stage.execute(export.ExportConfig(), inputs, store)
     assert again.counts == {"files_written": 0, "files_unchanged": len(local)} and again.reused

@@ -18,14 +18,14 @@ from rovervision.camera import parse_model, read_model
 from storage import open_store, read_quarantine
 from synth.generate import SynthOptions, generate
 from tasks.ingest import IngestConfig
-from tasks.ingest import run as run_ingest
+from tasks.ingest import stage as ingest_stage
 
 CONF = IngestConfig()
 
 
 def run(conf, drop_uri, store):
     """The ingest stage on one drop."""
-    return run_ingest(conf, {"drop": drop_uri}, store)
+    return ingest_stage.execute(conf, {"drop": drop_uri}, store)
 
 
 SHARED_CALIBRATION = (

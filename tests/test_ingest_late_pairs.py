@@ -16,7 +16,7 @@ from schemas import PAIRS, PRODUCTS, SchemaSpec
 from storage import IMAGE_PARTITIONS, open_store, read_quarantine
 from synth.generate import SynthOptions, generate
 from tasks.ingest import STAGE_VERSION, IngestConfig
-from tasks.ingest import run as run_ingest
+from tasks.ingest import stage as ingest_stage
 
 NAME = "_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
 TILES = SHARED_REALDATA / "m2020_navcam_pairs"
@@ -24,7 +24,7 @@ TILE_FOLDERS = ("sol1110_0765465872_675_tile01", "sol1110_0765465872_675_tile04"
 
 
 def ingest(drop: Path, store):
-    return run_ingest(IngestConfig(), {"drop": str(drop)}, store)
+    return ingest_stage.execute(IngestConfig(), {"drop": str(drop)}, store)
 
 
 def m2020_drop(root: Path, sides: tuple[str, ...]) -> Path:

@@ -110,15 +110,15 @@ def test_the_match_table_holds_each_pixel_pair_once_and_objects_count_them(synth
     drop tests/test_match.py renders)."""
     drop = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     store = open_store(str(tmp_path / "store"))
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
     truth = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     detections = _truth_detections(store, pairs, enhanced, truth)
     inputs = {"pairs": pairs, "enhanced": enhanced, "detections": detections}
-    matches = match.run(match.MatchStageConfig(), inputs, store).outputs["matches"]
+    matches = match.stage.execute(match.MatchStageConfig(), inputs, store).outputs["matches"]
     inputs = {"pairs": pairs, "detections": detections, "matches": matches}
     cahv = triangulate.TriangulateConfig(method="cahv")
-    objects = store.read_table(triangulate.run(cahv, inputs, store).outputs["objects"])
+    objects = store.read_table(triangulate.stage.execute(cahv, inputs, store).outputs["objects"])
     columns = ["pair_id", "object", "x_left", "y_left", "x_right", "y_right"]
     table = store.read_table(matches, columns).to_pylist()
     rows = Counter(tuple(row[c] for c in columns) for row in table)

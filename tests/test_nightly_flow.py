@@ -67,7 +67,7 @@ def test_a_run_resumed_after_ingest_says_what_it_wrote(prefect_server, small_dro
     from tasks import ingest
 
     store = tmp_path / "store"
-    ingest.run(ingest.IngestConfig(), {"drop": str(small_drop)}, open_store(str(store)))
+    ingest.stage.execute(ingest.IngestConfig(), {"drop": str(small_drop)}, open_store(str(store)))
     resumed = nightly(drop=str(small_drop), store=str(store))
     assert not resumed["reused"] and resumed["counts"]["images_enhanced"] == 4
     assert nightly(drop=str(small_drop), store=str(store))["reused"]  # now nothing is written

@@ -16,8 +16,7 @@ from rovervision.place.compare import compare_poses
 from rovervision.place.poses import site_from_rover
 from rovervision.place.sfm import SiteFrame, rig_cameras
 from tasks import place
-from tasks.fuse import site_frames
-from tasks.place import read_poses
+from tasks.readers import read_poses, site_frames
 from training.eval_site import load_truth
 
 
@@ -156,7 +155,7 @@ def staged(site_before_placement):
 def _placed(staged, conf: place.PlaceStageConfig):
     """(poses rows, check rows by name, camera centre comparison with the truth)."""
     drop, store, made = staged
-    result = place.run(conf, {n: made[n] for n in place.INPUTS if n in made}, store)
+    result = place.stage.execute(conf, {n: made[n] for n in place.INPUTS if n in made}, store)
     poses = read_poses(store, result.outputs["poses"])
     checks = store.read_table(result.outputs["place_checks"]).to_pylist()
     [order] = site_frames(poses).values()

@@ -14,7 +14,7 @@ from rovervision.camera import StereoRig, parse_model
 from rovervision.ground import check_ground
 from storage import open_store
 from tasks import detect, enhance, ingest, match, triangulate
-from tasks.stage_inputs import decode_image
+from tasks.readers import decode_image
 
 NAME = "_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
 COPIES = Path(__file__).resolve().parent / "data" / "realdata"
@@ -40,7 +40,7 @@ def staged(tmp_path_factory):
         (match, match.MatchStageConfig()),
         (triangulate, triangulate.TriangulateConfig(method="cahv")),
     ):
-        made |= module.run(conf, made, store).outputs
+        made |= module.stage.execute(conf, made, store).outputs
     return store, made
 
 

@@ -14,9 +14,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from tasks import cross_check, fuse, place, terrain
-from tasks.fuse import read_site_clouds, site_frames
-from tasks.place import read_poses
-from tasks.terrain import read_terrain
+from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
 from training.eval_site import evaluate_site
 
 
@@ -42,7 +40,7 @@ def _downstream(store, made, place_conf):
         ("cross_check", cross_check, cross_check.CrossCheckConfig()),
     ):
         inputs = {n: made[n] for n in module.INPUTS if n in made}
-        results[name] = module.run(conf, inputs, store)
+        results[name] = module.stage.execute(conf, inputs, store)
         made = {**made, **results[name].outputs}
     return made, results
 
@@ -100,7 +98,7 @@ def test_a_site_that_fails_placement_is_flagged_and_not_fused(drop, staged, tmp_
 def test_sfm_places_the_frames_where_they_were(drop, staged):
     store, made = staged
     conf = place.PlaceStageConfig(poses="sfm")
-    result = place.run(conf, {n: made[n] for n in place.INPUTS}, store)
+    result = place.stage.execute(conf, {n: made[n] for n in place.INPUTS}, store)
     assert result.counts["sites_placed"] == 1, store.read_table(result.outputs["place_checks"])
     made = {**made, **result.outputs}
     poses = read_poses(store, made["poses"])

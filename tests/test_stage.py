@@ -3,13 +3,17 @@ results keep their references, a stage names the inputs it lacks, and the layeri
 
 from __future__ import annotations
 
+import ast
 import errno
+import re
 import subprocess
 import sys
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import pytest
 
+import tasks
 from rovervision.detect import DetectorConfig
 from rovervision.match import MatchConfig
 from rovervision.training_set import LabelConfig
@@ -98,3 +102,31 @@ def test_the_core_imports_no_pipeline_storage_or_ground_tooling():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """Every module a source file imports, at its top or inside a function."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+            found |= {f"{node.module}.{alias.name}" for alias in node.names}
+    return found
+
+
+def test_no_stage_module_imports_another():
+    """Stages read each other's artifacts through tasks/readers.py, never each other."""
+    folder = Path(tasks.__file__).parent
+    stages = {
+        f"tasks.{path.stem}"
+        for path in folder.glob("*.py")
+        if re.search(r"^stage = Stage\(", path.read_text(), re.MULTILINE)
+    }
+    assert {"tasks.depth", "tasks.fuse", "tasks.place", "tasks.terrain"} <= stages
+    crossing = {
+        module: sorted((_imported_modules(folder / f"{module[6:]}.py") & stages) - {module})
+        for module in stages
+    }
+    assert {module: found for module, found in crossing.items() if found} == {}

@@ -150,13 +150,13 @@ def test_repair_checks_again_and_keeps_an_artifact_whole_by_then(tmp_path):
 def ingested(synth_drop, tmp_path):
     drop = synth_drop(SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
     store = open_store(str(tmp_path / "store"))
-    return store, ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    return store, ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
 
 
 def test_a_stage_run_after_repair_makes_its_artifact_again(ingested):
     store, pairs = ingested
     confs = [enhance.EnhanceConfig(chunk_pairs=1), enhance.EnhanceConfig(clip_limit=3.0)]
-    refs = [enhance.run(conf, {"pairs": pairs}, store).outputs["enhanced"] for conf in confs]
+    refs = [enhance.stage.execute(conf, {"pairs": pairs}, store).outputs["enhanced"] for conf in confs]
     first = store.manifest(refs[0]).files[0].path
     second = store.manifest(refs[1]).files[-1].path
     _delete(store, first)
@@ -170,7 +170,7 @@ def test_a_stage_run_after_repair_makes_its_artifact_again(ingested):
             store.read_table(ref)
     assert sorted(repair(store, problems)) == sorted(("enhance", ref.key) for ref in refs)
     for conf, ref in zip(confs, refs):
-        again = enhance.run(conf, {"pairs": pairs}, store)
+        again = enhance.stage.execute(conf, {"pairs": pairs}, store)
         assert not again.reused and again.outputs["enhanced"] == ref  # made again, same key
         assert store.read_table(ref).num_rows == ref.rows
     assert find_problems(store) == (checked, [])

@@ -11,7 +11,8 @@ from rovervision.fuse import SiteCloud
 from rovervision.terrain import DemConfig
 from schemas import TERRAIN
 from storage import open_store
-from tasks.terrain import ADDED_LAYERS, TerrainConfig, _layer_rows, read_terrain, site_terrain
+from tasks.readers import ADDED_LAYERS, read_terrain
+from tasks.terrain import TerrainConfig, _layer_rows, site_terrain
 
 SITE = "B12-20230823T031500"
 

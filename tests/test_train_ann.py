@@ -37,7 +37,7 @@ def data(tmp_path_factory):
         (enhance, enhance.EnhanceConfig()),
         (training_set, training_set.TrainingSetConfig()),
     ):
-        made |= module.run(conf, made, store).outputs
+        made |= module.stage.execute(conf, made, store).outputs
     ref = made["training_set"]
     loaded = load_training_data(store, ref)
     pixels = np.concatenate([s.pixels for s in loaded.splits.values()])

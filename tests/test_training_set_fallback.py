@@ -32,10 +32,10 @@ def test_a_scene_whose_new_image_is_lost_keeps_its_earlier_pair(synth_drop, tmp_
     data = cv2.imencode(".png", image)[1].tobytes()
     png.write_bytes(data)
     declare_file(label, data)
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(again)}, store).outputs["pairs"]
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(again)}, store).outputs["pairs"]
     (new_pair,) = pair_ids(store, pairs)
     png.write_bytes(data[: len(data) // 2])  # the file goes bad after ingest checked it
-    enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store)
+    enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store)
     quarantined = read_quarantine(store).to_pylist()
     assert [(r["stage"], r["code"]) for r in quarantined] == [("enhance", "unsupported_image")]
 

@@ -21,13 +21,13 @@ def drop(synth_drop):
 
 def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     store = open_store(str(tmp_path / "store"))
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
     conf = training_set.TrainingSetConfig()
 
     def label(truth):
         inputs = {"pairs": pairs, "enhanced": enhanced, "truth": truth}
-        return training_set.run(conf, inputs, store)
+        return training_set.stage.execute(conf, inputs, store)
 
     result = label(str(drop / "truth"))
     ref = result.outputs["training_set"]

@@ -17,6 +17,7 @@ from rovervision.training_set import LabelConfig, split_of
 from storage import open_store
 from synth.generate import SynthOptions
 from tasks import enhance, ingest
+from tasks.readers import LABELS
 from tasks.training_set import Filters, NoPairs, build_sets, sets_by_rig
 
 LABEL = LabelConfig()
@@ -34,8 +35,8 @@ def drops(synth_drop):
 
 def nightly_ingest(store, drop):
     """What the nightly flow leaves of a drop that labelling reads: its pairs and images."""
-    pairs = ingest.run(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhance.run(enhance.EnhanceConfig(), {"pairs": pairs}, store)
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store)
     return pairs
 
 
@@ -112,7 +113,7 @@ def test_cli_builds_from_the_whole_store_and_labels_only_new_pairs(
     assert len(labelled) == after_two + 2 and len(decoded) == 2 * len(labelled)
     assert (two["pairs"], two["new_pairs"], two["labelled"]) == (6, 2, 2)
     assert two["rigs"][rig]["previous"] == built["training_set"]["key"]
-    assert len(store.catalog(training_sets.LABELS)) == 6
+    assert len(store.catalog(LABELS)) == 6
     # nothing new: the same set, nothing labelled, no image read
     assert (three["pairs"], three["new_pairs"], three["labelled"]) == (6, 0, 0)
     assert three["rigs"][rig]["training_set"] == two["rigs"][rig]["training_set"]

@@ -55,7 +55,7 @@ def three_rigs(synth_drop, tmp_path_factory):
         (detect, detect.DetectConfig()),
         (match, match.MatchStageConfig()),
     ):
-        made.update(stage.run(conf, made, store).outputs)
+        made.update(stage.stage.execute(conf, made, store).outputs)
     (pair_id,) = {r["pair_id"] for r in store.read_table(made["pairs"]).to_pylist()}
     unserved, idle = f"{pair_id}-unserved", f"{pair_id}-idle"
     pairs = {unserved: {"rig_id": UNSERVED_RIG}, idle: {"rig_id": IDLE_RIG}}
@@ -70,10 +70,10 @@ def three_rigs(synth_drop, tmp_path_factory):
 def test_ann_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
     store, inputs, served, unserved = three_rigs
     ann = triangulate.TriangulateConfig(method="ann")
-    result = triangulate.run(ann, inputs, store)
+    result = triangulate.stage.execute(ann, inputs, store)
     objects = store.read_table(result.outputs["objects"]).to_pylist()
     by_cahv = store.read_table(
-        triangulate.run(triangulate.TriangulateConfig(method="cahv"), inputs, store).outputs[
+        triangulate.stage.execute(triangulate.TriangulateConfig(method="cahv"), inputs, store).outputs[
             "objects"
         ]
     ).to_pylist()
@@ -93,13 +93,13 @@ def test_ann_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
         "rigs_cahv_fallback": 2,  # the idle rig has no matches, and is no reason to refuse
     }
     assert triangulate.key(ann, inputs, store) == result.outputs["objects"].key
-    again = triangulate.run(ann, inputs, store)
+    again = triangulate.stage.execute(ann, inputs, store)
     assert again.reused and again.counts == result.counts
 
 
 def test_auto_keeps_its_outcomes(three_rigs):
     store, inputs, _, _ = three_rigs
-    result = triangulate.run(triangulate.TriangulateConfig(), inputs, store)
+    result = triangulate.stage.execute(triangulate.TriangulateConfig(), inputs, store)
     assert result.counts == {"objects": result.outputs["objects"].rows}
 
 

@@ -32,7 +32,7 @@ class TrainingData:
 def load_training_data(store, ref, rig_id: str | None = None) -> TrainingData:
     """The splits of one training-set artifact, of `rig_id`'s pairs (None: the set must hold
     one rig only; a network serves one rig)."""
-    from tasks.training_set import set_rig
+    from tasks.readers import set_rig
 
     table = store.read_table(ref).to_pylist()
     rig_ids = {row["rig_id"] for row in table}

@@ -17,7 +17,7 @@ import numpy as np
 from rovervision.depth.metrics import BANDS_M, MAIN_BAND_M, depth_scores, scale_shift_invariant
 from schemas import ArtifactRef
 from storage import ArtifactStore
-from tasks.depth import read_map
+from tasks.readers import read_map
 
 _STEREO, _FUSED = "stereo", "fused"
 

@@ -13,12 +13,11 @@ from rovervision.fuse.points import SiteCloud
 class MeshConfig:
     """Poisson reconstruction and the trimming that keeps it to the observed ground."""
 
-    # octree depth: 9 meshes a 0.97 M-point site cloud in 4-8 s on 2 cores (97k vertices);
-    # 10 takes 24 s for 316k vertices
+    # octree depth: each level about triples the vertices and the time
+    # (benchmarks/reconstruct.py times the fuse stage)
     depth: int = 9
     density_quantile: float = 0.05  # vertices of the lowest densities go: surface no point holds
     # vertices farther than this from every point go: Poisson bridging occlusion shadows
-    # (about 9 % of the vertices of a rendered site lay over 5 cm from any point)
     max_gap_m: float = 0.03
 
 

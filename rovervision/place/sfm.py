@@ -47,10 +47,8 @@ class SiteFrame:
 class PlaceConfig:
     """How a site is placed and checked."""
 
-    # Per image. Measured on this project's 2-core machine, rendered traverses: at 1024x1024
-    # OpenCV takes 0.35 s an image and an 8-pair site places in 9-10 s (features 4.5-6 s,
-    # matching 3.7 s, mapping 1 s); a 4-pair site at 512x512 in 2-3 s. Matching grows with
-    # the square of this number.
+    # Per image. Feature extraction grows with this number and matching with its square;
+    # benchmarks/reconstruct.py times placement by SfM.
     max_features: int = 4096
     # Sites of up to this many frames match every image with every other; larger ones match
     # each frame with the next `sequential_overlap` frames (and its own two images).
