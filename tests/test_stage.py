@@ -130,3 +130,41 @@ def test_no_stage_module_imports_another():
         for module in stages
     }
     assert {module: found for module, found in crossing.items() if found} == {}
+
+
+@dataclass(frozen=True)
+class _CountedConfig:
+    name: str = "counted"
+
+
+def _counted_stage(calls: dict) -> Stage:
+    """A stage whose key() counts its calls and whose run() records the key it was handed."""
+
+    def key(conf, inputs, store) -> str:
+        calls["key"] = calls.get("key", 0) + 1
+        return "c" * 32
+
+    def run(conf, inputs, store, output_key, progress=None) -> StageResult:
+        calls["run_key"] = output_key
+        return StageResult({}, {"runs": 1})
+
+    return Stage("counted", _CountedConfig, ("drop",), run, key)
+
+
+def test_a_flow_computes_each_stage_key_once_and_hands_it_to_run(prefect_server, tmp_path):
+    """The cache key and the run share one key() call: a key that lists a drop or hashes a
+    model is not paid for twice."""
+    from prefect import flow
+
+    calls: dict = {}
+    stage = _counted_stage(calls)
+
+    @flow
+    def one_stage(store: str) -> dict:
+        return stage(_CountedConfig(), {"drop": "unused"}, store).counts
+
+    assert one_stage(str(tmp_path / "store")) == {"runs": 1}
+    assert calls == {"key": 1, "run_key": "c" * 32}
+    calls.clear()
+    assert stage.execute(_CountedConfig(), {"drop": "unused"}, None).counts == {"runs": 1}
+    assert calls == {"key": 1, "run_key": "c" * 32}
