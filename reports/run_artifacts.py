@@ -17,7 +17,7 @@ from storage.layout import check_segment
 
 # where ingest and enhance keep the quarantine rows of one run: under the key of the
 # artifact they were making (tasks/ingest.py, tasks/enhance.py)
-_QUARANTINE_OF = (("ingest", "products"), ("enhance", "enhanced"))
+_QUARANTINE_OF = (("ingest", "products"), ("enhance", "enhanced"), ("depth", "depth"))
 
 
 def artifact_refs(result: Mapping[str, Any]) -> dict[str, ArtifactRef]:
@@ -50,8 +50,8 @@ def rows(
 
 
 def quarantine_rows(store: ArtifactStore, result: Mapping[str, Any]) -> list[dict]:
-    """The quarantine rows this run's ingest and enhance wrote (item, stage, code, message),
-    in stage order, then by item."""
+    """The quarantine rows this run's ingest, enhance and depth wrote (item, stage, code,
+    message), in stage order, then by item."""
     found = []
     refs = artifact_refs(result)
     for stage, artifact in _QUARANTINE_OF:

@@ -28,9 +28,10 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import FuseConfig, fuse, sure_stereo
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
-from schemas import DEPTH, ArtifactRef, artifact_key
+from schemas import DEPTH, QUARANTINE, ArtifactRef, QuarantineEntry, artifact_key, entries_to_table
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.in_flight import CRASH_CODE, InFlight
 from tasks.readers import decode_image, model_sha256, pair_rigs, pairs_of
 
 STAGE = "depth"
@@ -117,8 +118,22 @@ def key(conf: DepthConfig, inputs: Inputs, store: ArtifactStore) -> str:
     return artifact_key(STAGE, STAGE_VERSION, params, [inputs[name].key for name in INPUTS])
 
 
-def _result(depth: ArtifactRef, *, reused: bool) -> StageResult:
-    return StageResult({"depth": depth}, {"depth_maps": depth.rows}, reused)
+def _result(depth: ArtifactRef, *, reused: bool, crashed: int = 0) -> StageResult:
+    counts = {"depth_maps": depth.rows}
+    if crashed:
+        counts["pairs_native_crash"] = crashed
+    return StageResult({"depth": depth}, counts, reused)
+
+
+def _crash_entry(pair_id: str) -> QuarantineEntry:
+    """The quarantine row of a pair an earlier run of this stage died on."""
+    return QuarantineEntry(
+        pair_id,
+        STAGE,
+        CRASH_CODE,
+        "an earlier run of the depth stage died in native code (OpenCV or onnxruntime) on "
+        "this pair; its range maps are left out so the rest of the drop gets theirs",
+    )
 
 
 def _keypoint_anchors(rows: list[dict], rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
@@ -219,6 +234,8 @@ def run(
     # each with its own models, would otherwise hold every frame's grids to the end
     stereo: StereoDepth | None = None
     total = store.manifest(enhanced).rows // 2
+    flight = InFlight(STAGE, output_key, store.uri)
+    crashed: list[QuarantineEntry] = []
     with store.writer(
         STAGE,
         DEPTH,
@@ -230,12 +247,16 @@ def run(
         rows: list[dict] = []
         held = done = 0
         for pair in pairs_of(store, enhanced):
-            rig = rigs.get(pair[0]["pair_id"])
-            if len(pair) == 2 and rig is not None:
+            pair_id = pair[0]["pair_id"]
+            rig = rigs.get(pair_id)
+            if pair_id in flight.crashed:
+                crashed.append(_crash_entry(pair_id))
+            elif len(pair) == 2 and rig is not None:
                 if stereo is None or stereo.rig != rig:
                     stereo = StereoDepth(rig, conf.stereo)
-                keypoints = _keypoint_anchors(by_pair.get(pair[0]["pair_id"], []), rig)
-                made = _frame_rows(conf, pair, rig, stereo, model, keypoints)
+                keypoints = _keypoint_anchors(by_pair.get(pair_id, []), rig)
+                with flight.on(pair_id):
+                    made = _frame_rows(conf, pair, rig, stereo, model, keypoints)
                 rows += made
                 held += sum(len(r[layer] or b"") for r in made for layer in MAP_LAYERS)
             done += 1
@@ -245,9 +266,13 @@ def run(
                 if progress:
                     progress(done, total)
         out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))
+        if crashed:
+            path = f"quarantine/{STAGE}/{output_key}.parquet"
+            store.put_file(path, entries_to_table(crashed), QUARANTINE)
         if progress:
             progress(done, total)
-    return _result(out.ref, reused=False)
+    flight.clear()
+    return _result(out.ref, reused=False, crashed=len(crashed))
 
 
 stage = Stage(STAGE, DepthConfig, INPUTS, run, key)

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -14,6 +17,7 @@ from cli.main import app
 from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO
 from rovervision.depth.metrics import depth_scores
 from storage import open_store
+from storage.quarantine import read_quarantine
 from synth.generate import SynthOptions
 from tasks import depth, detect, enhance, ingest, match
 from tasks.readers import read_map
@@ -195,3 +199,47 @@ def test_depth_and_eval_depth_commands(prefect_server, drop, tmp_path):
         ],
     )
     assert wrong.exit_code == 2 and "options.json" in wrong.output
+
+
+# a run of the depth stage whose native code dies (SIGSEGV) on one pair, as SGBM once did
+_CRASHING_RUN = """
+import ctypes, json, sys
+from schemas import ArtifactRef
+from storage import open_store
+from tasks import depth
+
+store_uri, inputs, doomed = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
+frame_rows = depth._frame_rows
+
+def crashing(conf, pair, *args):
+    if pair[0]["pair_id"] == doomed:
+        ctypes.string_at(0)  # a read of address 0: the process dies as a native library's would
+    return frame_rows(conf, pair, *args)
+
+depth._frame_rows = crashing
+inputs = {name: ArtifactRef.from_dict(ref) for name, ref in inputs.items()}
+depth.stage.execute(depth.DepthConfig(method="stereo"), inputs, open_store(store_uri))
+"""
+
+
+def test_a_pair_the_stage_died_on_is_quarantined_by_the_next_run(staged, tmp_path, monkeypatch):
+    """A native crash ends the process with nothing committed; the next run leaves the pair
+    it died on out, with a quarantine row that names it, and maps every other pair."""
+    store, inputs = staged
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    pair_ids = sorted({r["pair_id"] for r in store.read_table(inputs["pairs"]).to_pylist()})
+    doomed = pair_ids[0]
+    refs = json.dumps({name: ref.to_dict() for name, ref in inputs.items()})
+    command = [sys.executable, "-c", _CRASHING_RUN, store.uri, refs, doomed]
+    died = subprocess.run(command, capture_output=True, check=False)
+    assert died.returncode == -signal.SIGSEGV
+    conf = depth.DepthConfig(method="stereo")
+    assert not store.exists(depth.STAGE, depth.key(conf, inputs, store))  # nothing committed
+    result = depth.stage.execute(conf, inputs, store)
+    assert result.counts["pairs_native_crash"] == 1
+    mapped = {r["pair_id"] for r in store.read_table(result.outputs["depth"]).to_pylist()}
+    assert mapped == set(pair_ids) - {doomed}
+    (row,) = read_quarantine(store).to_pylist()
+    assert (row["item"], row["stage"], row["code"]) == (doomed, "depth", "native_crash")
+    assert list((tmp_path / "cache").rglob("*.json")) == []  # committed: nothing owed
+    assert depth.stage.execute(conf, inputs, store).reused
