@@ -4,8 +4,14 @@ command line checks an address without importing Prefect."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 LOCAL = "local:"
 DEFAULT_PART_PAIRS = 16
+# a run whose cluster has no worker left for this long fails (Dask's scheduler would keep its
+# tasks waiting for a worker forever)
+NO_WORKERS_TIMEOUT_S = 60.0
 
 
 def check_dask_address(address: str) -> str:
@@ -39,3 +45,30 @@ def dask_task_runner(address: str):
             }
         )
     return DaskTaskRunner(address=address)
+
+
+def _set_no_workers_timeout(dask_scheduler, seconds: float) -> None:
+    """On the scheduler: its tasks fail after `seconds` with no worker to run them (only where
+    it had no such limit of its own)."""
+    if dask_scheduler.no_workers_timeout is None:
+        dask_scheduler.no_workers_timeout = seconds
+
+
+@contextmanager
+def failing_without_workers(address: str, seconds: float | None = None) -> Iterator[None]:
+    """Inside, the cluster `address` fails a run's tasks once it has had no worker for
+    `seconds` (NO_WORKERS_TIMEOUT_S unless given): a cluster started for the run is made so;
+    a running one's scheduler is given that limit, unless it has one."""
+    import dask
+
+    seconds = NO_WORKERS_TIMEOUT_S if seconds is None else seconds
+
+    if address.startswith(LOCAL):
+        with dask.config.set({"distributed.scheduler.no-workers-timeout": f"{seconds}s"}):
+            yield
+        return
+    from distributed import Client
+
+    with Client(address, timeout="30s") as client:
+        client.run_on_scheduler(_set_no_workers_timeout, seconds=seconds)
+    yield

@@ -18,7 +18,7 @@ from typing import Any
 
 from prefect import flow
 
-from flows.cluster import DEFAULT_PART_PAIRS, dask_task_runner
+from flows.cluster import DEFAULT_PART_PAIRS, dask_task_runner, failing_without_workers
 from schemas import ArtifactRef
 from tasks._stage import Stage, StageResult, config_from_dict
 from tasks.parts import run_in_parts
@@ -68,6 +68,7 @@ def run_on_dask(
         raise ValueError(f"part_pairs must be >= 1, got {part_pairs}")
     named = [(stage.run.__module__, dataclasses.asdict(conf)) for stage, conf in stages]
     subflow = stages_in_parts.with_options(task_runner=dask_task_runner(address))
-    done = subflow(named, _refs_to_json(available), store, part_pairs)
+    with failing_without_workers(address):
+        done = subflow(named, _refs_to_json(available), store, part_pairs)
     results = [StageResult.from_dict(result) for result in done["results"]]
     return _refs_from_json(done["made"]), done["counts"], results
