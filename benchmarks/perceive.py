@@ -9,7 +9,12 @@ CAHV vectorized, the distance networks through onnxruntime, the per-point loop, 
 The pairs are a synthetic drop's (ISRO rig; `--seed` draws another site); our chain runs
 with each shipped detector build (the int8 flight build and the float model, and each
 `--detector` given), each warm, pair after pair as onboard; the naive chain runs once a pair,
-with the float model.
+with the float model, between the rounds of ours so that both see the same load. Each stage
+is broken down into the steps `perceive_pair` profiles (their milliseconds and calls a pair;
+SIFT's one call split into keypoints and descriptors by timing keypoints alone on the same
+crops), and each chain's objects are checked against the nightly stages' functions, with
+the sum of their ranges for comparing versions. The ratio to the naive chain is given on
+wall time and on CPU time, which the other jobs of a shared machine disturb less.
 """
 
 from __future__ import annotations
@@ -34,14 +39,17 @@ from rich.table import Table
 from rovervision.camera import StereoRig, read_model, triangulate
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.distance_net import DistanceNetwork
+from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.enhance import clahe
-from rovervision.match import MatchConfig, geometric_inliers
-from rovervision.perceive import perceive_pair
+from rovervision.match import STEP_SIFT, MatchConfig, box_crop, geometric_inliers, match_objects
+from rovervision.perceive import STAGES, Perception, perceive_pair
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
 from synth.generate import SynthOptions, generate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from camera import loop_triangulate
+
+NAIVE = "naive, float detector"
 
 
 def naive_pair(left, right, rig: StereoRig, detector: Detector) -> dict[str, float]:
@@ -70,6 +78,75 @@ def naive_pair(left, right, rig: StereoRig, detector: Detector) -> dict[str, flo
         previous = stamp
     out["pair"] = (previous - start) * 1e3
     return out
+
+
+def sift_split(pairs, detector: Detector, conf: MatchConfig) -> float:
+    """The share of SIFT's time that goes to descriptors, on the box crops of these pairs:
+    the chain makes one OpenCV call for both, so keypoints alone are timed beside it."""
+    sift = cv2.SIFT_create(nfeatures=conf.max_keypoints, enable_precise_upscale=True)
+    crops = []
+    for left, right in pairs:
+        enhanced = [clahe(image) for image in (left, right)]
+        for image, boxes in zip(enhanced, detector.detect(enhanced), strict=True):
+            crops += [c for c in (box_crop(image, d.box, conf) for d in boxes) if c is not None]
+    seconds = {}
+    for name, call in (("both", sift.detectAndCompute), ("keypoints", sift.detect)):
+        runs = []
+        for _ in range(3):
+            start = time.perf_counter()
+            for crop in crops:
+                call(crop.pixels, None)
+            runs.append(time.perf_counter() - start)
+        seconds[name] = min(runs)
+    return 1.0 - seconds["keypoints"] / seconds["both"]
+
+
+def reference_objects(left, right, rig: StereoRig, detector: Detector) -> list:
+    """The objects table as the nightly stages' own functions make it, one after the other:
+    what the onboard chain must give, however it gets there."""
+    enhanced = [clahe(image) for image in (left, right)]
+    boxes = detector.detect(enhanced)
+    matches = match_objects(*enhanced, *boxes, rig)
+    return object_distances(matches.objects, *boxes, rig, CahvLeastSquares(rig))
+
+
+def same_objects(found: list, want: list) -> bool:
+    """The same objects (boxes, class, keypoints) at ranges within 0.1 % of each other."""
+    return len(found) == len(want) and all(
+        (a.left, a.right, a.cls, a.n_keypoints) == (b.left, b.right, b.cls, b.n_keypoints)
+        and abs(a.range_m - b.range_m) <= 1e-3 * b.range_m
+        for a, b in zip(found, want, strict=True)
+    )
+
+
+def fingerprint(runs: list[Perception], pairs: int) -> str:
+    """The sum of the first run's object ranges over the pairs: one figure that another
+    version's run on the same seed must repeat (to the 0.1 % the objects table allows)."""
+    return f"{sum(o.range_m for r in runs[:pairs] for o in r.objects):.3f}"
+
+
+def profile_rows(results: list[Perception], descriptor_share: float) -> list[tuple[str, str, str]]:
+    """(step, median ms a pair, calls a pair) for each stage, then each step of it; SIFT's
+    time split into keypoints and descriptors by the share measured apart."""
+    rows = []
+    for stage in (*STAGES, "pair"):
+        rows.append((stage, statistics.median(r.milliseconds[stage] for r in results), ""))
+        for step in dict.fromkeys(s for r in results for s in r.steps):
+            if not step.startswith(f"{stage}:"):
+                continue
+            ms = statistics.median(r.steps[step].ms if step in r.steps else 0.0 for r in results)
+            calls = statistics.median(
+                r.steps[step].calls if step in r.steps else 0 for r in results
+            )
+            if step == STEP_SIFT:
+                for part, share in (
+                    ("keypoints", 1 - descriptor_share),
+                    ("descriptors", descriptor_share),
+                ):
+                    rows.append((f"  match: SIFT {part}", ms * share, f"{calls:g}"))
+            else:
+                rows.append((f"  {step}", ms, f"{calls:g}"))
+    return [(name, f"{ms:.1f}", calls) for name, ms, calls in rows]
 
 
 def main() -> None:
@@ -101,42 +178,65 @@ def main() -> None:
             read_model(calibration / "ch3_nav_right_cahv.txt", units="mm"),
         )
     chains = {
-        "rover-vision, int8 detector": Detector(
-            shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=1)
-        ),
-        "rover-vision, float detector": Detector(
-            shipped_model(DETECTOR), DetectorConfig(threads=1)
-        ),
+        "int8 detector": Detector(shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=1)),
+        "float detector": Detector(shipped_model(DETECTOR), DetectorConfig(threads=1)),
     }
     for path in args.detector:
-        chains[f"rover-vision, {path.name}"] = Detector(path, DetectorConfig(threads=1))
-    timings: dict[str, dict[str, list[float]]] = {}
-    objects: dict[str, int] = {}
-    for name, detector in chains.items():  # each chain warm, pair after pair, as onboard
-        perceive_pair(*pairs[0], rig, detector)
-        for _ in range(args.runs):
-            for left, right in pairs:
-                result = perceive_pair(left, right, rig, detector)
-                objects[name] = objects.get(name, 0) + len(result.objects)
-                for stage, ms in result.milliseconds.items():
-                    timings.setdefault(name, {}).setdefault(stage, []).append(ms)
-    float_detector = chains["rover-vision, float detector"]
-    for left, right in pairs:  # the naive chain once a pair: it takes seconds
-        for step, ms in naive_pair(left, right, rig, float_detector).items():
-            timings.setdefault("naive, float detector", {}).setdefault(step, []).append(ms)
+        chains[path.name] = Detector(path, DetectorConfig(threads=1))
+    float_detector = chains["float detector"]
+    results: dict[str, list[Perception]] = {name: [] for name in chains}
+    cpu_ms: dict[str, list[float]] = {name: [] for name in [*chains, NAIVE]}
+    naive: dict[str, list[float]] = {}
+    for detector in chains.values():
+        perceive_pair(*pairs[0], rig, detector)  # warm
+    # The naive chain (seconds a pair) runs once a pair, between the rounds of ours: the
+    # machine's load drifts over minutes, and a ratio of medians taken apart measures it.
+    for round_ in range(max(args.runs, len(pairs))):
+        if round_ < args.runs:
+            for name, detector in chains.items():
+                for left, right in pairs:  # pair after pair, as onboard
+                    start = time.process_time()
+                    results[name].append(perceive_pair(left, right, rig, detector))
+                    cpu_ms[name].append((time.process_time() - start) * 1e3)
+        if round_ < len(pairs):
+            start = time.process_time()
+            for step, ms in naive_pair(*pairs[round_], rig, float_detector).items():
+                naive.setdefault(step, []).append(ms)
+            cpu_ms[NAIVE].append((time.process_time() - start) * 1e3)
+    same = {  # the first round's objects of each pair
+        name: all(
+            same_objects(r.objects, reference_objects(*pair, rig, chains[name]))
+            for r, pair in zip(runs[: len(pairs)], pairs, strict=True)
+        )
+        for name, runs in results.items()
+    }
+    naive_ms = statistics.median(naive["pair"])
+    share = sift_split(pairs, chains["int8 detector"], MatchConfig())
     title = (
-        f"one thread, {len(pairs)} pairs (seed {args.seed}), median ms ({args.runs} runs of ours)"
+        f"one thread, {len(pairs)} pairs (seed {args.seed}), median ms a pair "
+        f"({args.runs} runs of ours, one of the naive chain)"
     )
     table = Table(title=title)
     table.add_column("chain")
-    table.add_column("step")
+    table.add_column("stage / step", no_wrap=True)
     table.add_column("median ms", justify="right")
-    for name, steps in timings.items():
-        for step, values in steps.items():
-            table.add_row(name, step, f"{statistics.median(values):.1f}")
-        if name in objects:
-            per_pair = objects[name] / args.runs / len(pairs)
-            table.add_row(name, "objects a pair", f"{per_pair:.1f}")
+    table.add_column("calls", justify="right")
+    for name, runs in results.items():
+        for step, ms, calls in profile_rows(runs, share):
+            table.add_row(f"ours, {name}", step, ms, calls)
+        pair_ms = statistics.median(r.milliseconds["pair"] for r in runs)
+        per_pair = sum(len(r.objects) for r in runs) / len(runs)
+        table.add_row(f"ours, {name}", "objects a pair", f"{per_pair:.1f}", "")
+        verdict = "same as the nightly functions'" if same[name] else "DIFFER from the nightly's"
+        table.add_row(f"ours, {name}", "objects, ranges", verdict, "")
+        table.add_row(
+            f"ours, {name}", "objects' ranges summed, m", fingerprint(runs, len(pairs)), ""
+        )
+        table.add_row(f"ours, {name}", "naive / ours", f"{naive_ms / pair_ms:.0f}x", "")
+        cpu_ratio = statistics.median(cpu_ms[NAIVE]) / statistics.median(cpu_ms[name])
+        table.add_row(f"ours, {name}", "naive / ours, CPU time", f"{cpu_ratio:.0f}x", "")
+    for step, values in naive.items():
+        table.add_row(NAIVE, step, f"{statistics.median(values):.1f}", "")
     Console().print(table)
     Console().print(throughput(rig))
 

@@ -10,7 +10,7 @@ trained on other classes or at another size needs no code change.
 from __future__ import annotations
 
 import ast
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +21,18 @@ import onnxruntime as ort
 from rovervision.onnx_session import file_sha256, open_session
 
 PAD_GREY = 114  # Ultralytics' letterbox fill; the model was trained on it
+
+# Told the name of each step of a stage as it ends: how the onboard chain profiles itself.
+Lap = Callable[[str], None]
+
+# the steps Detector.detect tells its `lap`
+STEP_PREPROCESS = "detect: preprocessing"
+STEP_INFERENCE = "detect: onnxruntime"
+STEP_DECODE = "detect: decode + NMS"
+
+
+def no_lap(step: str) -> None:
+    """A `Lap` that keeps nothing: the stages' default, where nobody profiles."""
 
 
 @dataclass(frozen=True)
@@ -204,21 +216,25 @@ class Detector:
         np.divide(np.stack(boxes_in)[:, None], np.float32(255), out=batch)
         return batch, list(fits)
 
-    def detect(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
-        """Detections for each image, all images in one batch (both of a stereo pair)."""
+    def detect(self, images: Sequence[np.ndarray], *, lap: Lap = no_lap) -> list[list[Detection]]:
+        """Detections for each image, all images in one batch (both of a stereo pair);
+        `lap` is told each step as it ends."""
         if not images:
             return []
         greys = [to_grey8(image) for image in images]
         batch, fits = self.preprocess(greys)
+        lap(STEP_PREPROCESS)
         outputs = self._run(batch)
+        lap(STEP_INFERENCE)
         results = []
         for grey, fit, output in zip(greys, fits, outputs, strict=True):
             boxes, scores, class_ids = decode(output, self.classes, self.conf)
             boxes = fit.to_image(boxes, grey.shape[1], grey.shape[0])
             results.append(
                 [
-                    Detection(self.classes[c], float(s), *map(float, b))
-                    for b, s, c in zip(boxes, scores, class_ids, strict=True)
+                    Detection(self.classes[c], s, *b)
+                    for b, s, c in zip(boxes.tolist(), scores.tolist(), class_ids, strict=True)
                 ]
             )
+            lap(STEP_DECODE)
         return results

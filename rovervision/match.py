@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from rovervision.camera import CameraModel, StereoRig, triangulate
-from rovervision.detect import Detection, to_grey8
+from rovervision.detect import Detection, Lap, no_lap, to_grey8
 
 # why an object was dropped
 NO_KEYPOINTS = "no_keypoints"  # SIFT found too few keypoints in the left box
@@ -34,6 +34,14 @@ OUTSIDE_OVERLAP = "outside_overlap"  # the box cannot be seen by the right camer
 NO_RIGHT_BOX = "no_right_box"  # no right detection where the box can appear
 FEW_MATCHES = "few_matches"  # fewer than min_matches survived the checks
 REASONS = (NO_KEYPOINTS, OUTSIDE_OVERLAP, NO_RIGHT_BOX, FEW_MATCHES)
+
+# the steps match_objects tells its `lap` (perceive's profile)
+STEP_REACH = "match: where each box can appear"
+STEP_CROPS = "match: box crops"
+STEP_SIFT = "match: SIFT keypoints + descriptors"
+STEP_MUTUAL = "match: mutual best"
+STEP_GEOMETRY = "match: geometric check"
+STEP_PAIRING = "match: box pairing"
 
 
 @dataclass(frozen=True)
@@ -73,34 +81,66 @@ class _Keypoints:
     descriptors: np.ndarray  # (N, 128) float32
 
 
-def _crop(image: np.ndarray, box: tuple[float, ...], margin: int) -> tuple[int, int, np.ndarray]:
+_NO_KEYPOINTS = _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
+
+
+@dataclass(frozen=True)
+class BoxCrop:
+    """The pixels SIFT sees for a box, and how their pixels map back to the image's."""
+
+    pixels: np.ndarray  # the crop, shrunk to `max_crop_px` where longer
+    x0: int  # the crop's corner in the image
+    y0: int
+    size: tuple[int, int]  # (width, height) of the crop before shrinking
+
+    @property
+    def shrunk(self) -> bool:
+        return self.pixels.shape[1] != self.size[0] or self.pixels.shape[0] != self.size[1]
+
+    def to_image(self, xy: np.ndarray) -> np.ndarray:
+        """Crop pixels (JPL: pixel centres) in full-image pixels."""
+        if self.shrunk:  # pixel centres: x = (x' + 0.5) * width / width' - 0.5
+            width, height = self.size
+            xy = (xy + 0.5) * (width / self.pixels.shape[1], height / self.pixels.shape[0]) - 0.5
+        return xy + (self.x0, self.y0)
+
+
+def box_crop(image: np.ndarray, box: tuple[float, ...], conf: MatchConfig) -> BoxCrop | None:
+    """The crop around `box` (with the margin) that SIFT runs on, or None where a side is
+    under 8 px: no keypoints are looked for there."""
     height, width = image.shape[:2]
-    x0 = max(0, int(np.floor(box[0])) - margin)
-    y0 = max(0, int(np.floor(box[1])) - margin)
-    x1 = min(width, int(np.ceil(box[2])) + margin)
-    y1 = min(height, int(np.ceil(box[3])) + margin)
-    return x0, y0, image[y0:y1, x0:x1]
+    x0 = max(0, int(np.floor(box[0])) - conf.margin_px)
+    y0 = max(0, int(np.floor(box[1])) - conf.margin_px)
+    x1 = min(width, int(np.ceil(box[2])) + conf.margin_px)
+    y1 = min(height, int(np.ceil(box[3])) + conf.margin_px)
+    crop = image[y0:y1, x0:x1]
+    if crop.shape[0] < 8 or crop.shape[1] < 8:
+        return None
+    height, width = crop.shape[:2]
+    scale = min(1.0, conf.max_crop_px / max(height, width))
+    if scale < 1.0:
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
+    return BoxCrop(crop, x0, y0, (width, height))
+
+
+def crop_keypoints(sift: cv2.SIFT, crop: BoxCrop | None) -> _Keypoints:
+    """SIFT keypoints of a box crop, in full-image pixels."""
+    if crop is None:
+        return _NO_KEYPOINTS
+    keypoints, descriptors = sift.detectAndCompute(crop.pixels, None)
+    if descriptors is None or not keypoints:
+        return _NO_KEYPOINTS
+    return _Keypoints(
+        crop.to_image(cv2.KeyPoint_convert(keypoints).astype(np.float64)), descriptors
+    )
 
 
 def box_keypoints(
     sift: cv2.SIFT, image: np.ndarray, box: tuple[float, ...], conf: MatchConfig
 ) -> _Keypoints:
     """SIFT keypoints of the crop around `box`, in full-image pixels (JPL: pixel centres)."""
-    x0, y0, crop = _crop(image, box, conf.margin_px)
-    if crop.shape[0] < 8 or crop.shape[1] < 8:
-        return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-    height, width = crop.shape[:2]
-    scale = min(1.0, conf.max_crop_px / max(height, width))
-    if scale < 1.0:
-        size = (max(1, round(width * scale)), max(1, round(height * scale)))
-        crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
-    keypoints, descriptors = sift.detectAndCompute(crop, None)
-    if descriptors is None or not keypoints:
-        return _Keypoints(np.zeros((0, 2)), np.zeros((0, 128), np.float32))
-    xy = np.array([k.pt for k in keypoints], np.float64)
-    if scale < 1.0:  # pixel centres: x = (x' + 0.5) * width / width' - 0.5
-        xy = (xy + 0.5) * (width / crop.shape[1], height / crop.shape[0]) - 0.5
-    return _Keypoints(xy + (x0, y0), descriptors)
+    return crop_keypoints(sift, box_crop(image, box, conf))
 
 
 def _reaches(
@@ -155,16 +195,17 @@ def _overlapping(region: np.ndarray, boxes: np.ndarray, slack: float) -> np.ndar
     )
 
 
-def _mutual(left: _Keypoints, right: _Keypoints) -> tuple[np.ndarray, np.ndarray]:
+def _mutual(
+    matcher: cv2.BFMatcher, left: _Keypoints, right: _Keypoints
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices of mutual-best descriptor pairs (each is the other's nearest), each pair of
     pixels once: SIFT gives a location one keypoint per dominant orientation, and copies on
     both sides match each other, which would count the same pixels twice."""
     if len(left.xy) == 0 or len(right.xy) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    matcher = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
     found = matcher.match(left.descriptors, right.descriptors)
-    li = np.array([m.queryIdx for m in found], int)
-    ri = np.array([m.trainIdx for m in found], int)
+    li = np.fromiter((m.queryIdx for m in found), int, len(found))
+    ri = np.fromiter((m.trainIdx for m in found), int, len(found))
     pixels = np.hstack([left.xy[li], right.xy[ri]])
     first: dict[tuple[float, ...], int] = {}  # each pair of pixels -> where it first comes
     for index, row in enumerate(map(tuple, pixels.tolist())):
@@ -225,8 +266,11 @@ def match_objects(
     right_boxes: Sequence[Detection],
     rig: StereoRig,
     conf: MatchConfig | None = None,
+    *,
+    lap: Lap = no_lap,
 ) -> PairMatches:
-    """The detected objects of a pair matched left to right, with their keypoint matches."""
+    """The detected objects of a pair matched left to right, with their keypoint matches;
+    `lap` is told each step as it ends (perceive's profile)."""
     conf = conf or MatchConfig()
     left_image, right_image = to_grey8(left_image), to_grey8(right_image)  # SIFT takes 8-bit
     # a model file need not say its image size (older CAHV files do not): the image does
@@ -234,17 +278,28 @@ def match_objects(
     # the strongest keypoints, before descriptors; the precise upscale maps pixel x to 2x
     # (the default is off by a quarter pixel, which a shrunk crop would magnify)
     sift = cv2.SIFT_create(nfeatures=conf.max_keypoints, enable_precise_upscale=True)
+    matcher = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+
+    def keypoints_of(image: np.ndarray, box: Detection) -> _Keypoints:
+        crop = box_crop(image, box.box, conf)
+        lap(STEP_CROPS)
+        found = crop_keypoints(sift, crop)
+        lap(STEP_SIFT)
+        return found
+
     right_points: dict[int, _Keypoints] = {}  # SIFT of a right box, once it is a candidate
 
     def keypoints_of_right(j: int) -> _Keypoints:
         if j not in right_points:
-            right_points[j] = box_keypoints(sift, right_image, right_boxes[j].box, conf)
+            right_points[j] = keypoints_of(right_image, right_boxes[j])
         return right_points[j]
 
     rejected: Counter[str] = Counter()
     mutual: list[_BoxMatches] = []
     right_xyxy = np.array([d.box for d in right_boxes], np.float64).reshape(-1, 4)
-    for i, region in enumerate(_reaches(rig.left, rig.right, left_boxes, right_size, conf)):
+    regions = _reaches(rig.left, rig.right, left_boxes, right_size, conf)
+    lap(STEP_REACH)
+    for i, region in enumerate(regions):
         if region is None:
             rejected[OUTSIDE_OVERLAP] += 1
             continue
@@ -256,26 +311,47 @@ def match_objects(
         if not near:
             rejected[NO_RIGHT_BOX] += 1
             continue
-        mine = box_keypoints(sift, left_image, left_boxes[i].box, conf)
+        mine = keypoints_of(left_image, left_boxes[i])
         if len(mine.xy) < conf.min_matches:
             rejected[NO_KEYPOINTS] += 1
             continue
-        pool = _Keypoints(
-            np.concatenate([right_points[j].xy for j in near]),
-            np.concatenate([right_points[j].descriptors for j in near]),
-        )
-        owner = np.concatenate([np.full(len(right_points[j].xy), j) for j in near])
-        mutual.append(_BoxMatches(i, mine, pool, owner, *_mutual(mine, pool)))
+        pool = _pool([right_points[j] for j in near])
+        owner = np.repeat(near, [len(right_points[j].xy) for j in near])
+        mutual.append(_BoxMatches(i, mine, pool, owner, *_mutual(matcher, mine, pool)))
+        lap(STEP_MUTUAL)
     accepted = _accepted_by_geometry(rig, mutual, conf)
+    lap(STEP_GEOMETRY)
+    objects = _pair_boxes(mutual, accepted, conf, rejected)
+    lap(STEP_PAIRING)
+    return PairMatches(objects, {reason: rejected.get(reason, 0) for reason in REASONS})
+
+
+def _pool(points: list[_Keypoints]) -> _Keypoints:
+    """The keypoints of several right boxes as one set (one match call for a left box)."""
+    if len(points) == 1:
+        return points[0]
+    return _Keypoints(
+        np.concatenate([p.xy for p in points]), np.concatenate([p.descriptors for p in points])
+    )
+
+
+def _pair_boxes(
+    mutual: list[_BoxMatches],
+    accepted: list[np.ndarray],
+    conf: MatchConfig,
+    rejected: Counter[str],
+) -> list[MatchedObject]:
+    """Each left box with the right box holding most of its accepted matches, strongest
+    support first, each box once; what is left short of support is counted in `rejected`."""
     candidates = []  # (support, left index, right index, px_left, px_right)
     for box, good in zip(mutual, accepted, strict=True):
         li, ri = box.li[good], box.ri[good]
         if len(li) < conf.min_matches:
             rejected[FEW_MATCHES] += 1
             continue
-        votes = Counter(box.owner[ri].tolist())
-        for j, support in votes.most_common():
-            chosen = box.owner[ri] == j
+        owners = box.owner[ri]
+        for j, support in Counter(owners.tolist()).most_common():
+            chosen = owners == j
             candidates.append(
                 (support, box.left, j, box.mine.xy[li[chosen]], box.pool.xy[ri[chosen]])
             )
@@ -290,4 +366,4 @@ def match_objects(
         objects.append(MatchedObject(i, j, px_left, px_right))
     rejected[FEW_MATCHES] += len({c[1] for c in candidates} - used_left)  # lost its right box
     objects.sort(key=lambda o: o.left)
-    return PairMatches(objects, {reason: rejected.get(reason, 0) for reason in REASONS})
+    return objects

@@ -9,7 +9,17 @@ import cv2
 import numpy as np
 import pytest
 
-from rovervision.detect import NMS_IOU, Detector, DetectorConfig, decode, letterbox, to_grey8
+from rovervision.detect import (
+    NMS_IOU,
+    STEP_DECODE,
+    STEP_INFERENCE,
+    STEP_PREPROCESS,
+    Detector,
+    DetectorConfig,
+    decode,
+    letterbox,
+    to_grey8,
+)
 from rovervision.shipped import DETECTOR, MODELS_ENV, models_dir, shipped_model
 from synth.generate import SynthOptions
 
@@ -112,6 +122,16 @@ def test_a_pair_in_one_batch_equals_each_image_alone(model, frames):
         assert 0 <= detection.x0 < detection.x1 <= 1024 and 0 <= detection.y0 < detection.y1 <= 1024
         assert detection.cls in CLASSES and 0.05 <= detection.score <= 1
     assert detector.detect([]) == []
+
+
+def test_detect_tells_its_steps_and_runs_the_pair_in_one_call(model, frames):
+    """The onboard profile's steps: one onnxruntime call for both images, one decode each;
+    being told them changes no detection."""
+    detector = Detector(model)
+    steps = []
+    told = detector.detect(frames, lap=steps.append)
+    assert steps == [STEP_PREPROCESS, STEP_INFERENCE, STEP_DECODE, STEP_DECODE]
+    assert told == detector.detect(frames)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("onnx") is None, reason="needs the onnx package")

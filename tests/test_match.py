@@ -14,7 +14,20 @@ from rovervision.camera import StereoRig, read_model
 from rovervision.detect import Detection
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.enhance import clahe
-from rovervision.match import REASONS, MatchConfig, box_keypoints, geometric_inliers, match_objects
+from rovervision.match import (
+    REASONS,
+    STEP_GEOMETRY,
+    STEP_MUTUAL,
+    STEP_PAIRING,
+    STEP_REACH,
+    STEP_SIFT,
+    MatchConfig,
+    box_crop,
+    box_keypoints,
+    crop_keypoints,
+    geometric_inliers,
+    match_objects,
+)
 from synth.generate import SynthOptions
 
 
@@ -176,3 +189,39 @@ def test_each_box_keeps_its_strongest_keypoints(pair):
     assert np.all(nearest < 1e-3)  # a subset of the same keypoints, not others
     found = match_objects(left, right, boxes, right_boxes, rig, MatchConfig(max_keypoints=8))
     assert found.objects and all(len(o.px_left) <= 9 for o in found.objects)
+
+
+def test_a_crop_maps_back_and_a_sliver_has_no_keypoints(pair):
+    """box_keypoints is SIFT on box_crop's pixels mapped back by the crop; a crop with a
+    side under 8 px is none, and gives no keypoints."""
+    (left, _), _, boxes, _, _ = pair
+    box = max(boxes, key=lambda d: (d.x1 - d.x0) * (d.y1 - d.y0))
+    conf = MatchConfig()
+    crop = box_crop(left, box.box, conf)
+    assert crop.shrunk and max(crop.pixels.shape) == conf.max_crop_px
+    sift = cv2.SIFT_create(nfeatures=conf.max_keypoints, enable_precise_upscale=True)
+    np.testing.assert_array_equal(
+        crop_keypoints(sift, crop).xy, box_keypoints(sift, left, box.box, conf).xy
+    )
+    corner = crop.to_image(np.array([[-0.5, -0.5]]))  # the crop's outer pixel edge
+    np.testing.assert_allclose(corner, [[crop.x0 - 0.5, crop.y0 - 0.5]])
+    far = crop.to_image(np.array([crop.pixels.shape[::-1]]) - 0.5)
+    np.testing.assert_allclose(far, [[crop.x0 + crop.size[0] - 0.5, crop.y0 + crop.size[1] - 0.5]])
+    sliver = MatchConfig(margin_px=0)
+    assert box_crop(left, (100.0, 100.0, 106.0, 140.0), sliver) is None
+    assert len(box_keypoints(sift, left, (100.0, 100.0, 106.0, 140.0), sliver).xy) == 0
+
+
+def test_match_tells_its_steps_and_they_change_nothing(pair):
+    (left, right), rig, left_boxes, right_boxes, _ = pair
+    steps = []
+    told = match_objects(left, right, left_boxes, right_boxes, rig, lap=steps.append)
+    plain = match_objects(left, right, left_boxes, right_boxes, rig)
+    assert told.rejected == plain.rejected and len(told.objects) == len(plain.objects)
+    for a, b in zip(told.objects, plain.objects, strict=True):
+        assert (a.left, a.right) == (b.left, b.right)
+        np.testing.assert_array_equal(a.px_right, b.px_right)
+    assert steps[0] == STEP_REACH and steps[-2:] == [STEP_GEOMETRY, STEP_PAIRING]
+    matched = len(left_boxes) - told.rejected["no_right_box"] - told.rejected["outside_overlap"]
+    assert steps.count(STEP_MUTUAL) == matched - told.rejected["no_keypoints"]
+    assert matched <= steps.count(STEP_SIFT) <= len(left_boxes) + len(right_boxes)

@@ -13,8 +13,9 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from rovervision.camera import StereoRig, read_model
-from rovervision.detect import Detector
-from rovervision.perceive import perceive_pair
+from rovervision.detect import STEP_INFERENCE, Detector
+from rovervision.match import STEP_SIFT
+from rovervision.perceive import STEP_CLAHE, perceive_pair
 from rovervision.shipped import DETECTOR, shipped_model
 from synth.generate import SynthOptions
 
@@ -81,6 +82,12 @@ def test_the_chain_reports_each_stage(drop):
     assert set(result.milliseconds) == {"enhance", "detect", "match", "triangulate", "pair"}
     stages = sum(v for k, v in result.milliseconds.items() if k != "pair")
     assert result.milliseconds["pair"] == pytest.approx(stages)
+    # each stage is the sum of its steps; one CLAHE per image, one detector call for both
+    for stage in ("enhance", "detect", "match", "triangulate"):
+        steps = [t.ms for s, t in result.steps.items() if s.startswith(f"{stage}:")]
+        assert steps and result.milliseconds[stage] == pytest.approx(sum(steps))
+    assert result.steps[STEP_CLAHE].calls == 2 and result.steps[STEP_INFERENCE].calls == 1
+    assert result.steps[STEP_SIFT].calls >= len(result.objects)
     found = len(result.detections[0])
     assert len(result.objects) + sum(result.rejected.values()) == found
     for o in result.objects:
