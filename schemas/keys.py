@@ -5,7 +5,8 @@ ASCII only, input keys in the order given), so the same stage, stage version, pa
 and inputs give the same key in any process on any Python version, and a change in any
 of them gives another key. Only plain JSON values are accepted: anything whose JSON text
 could depend on the library doing the encoding (numpy scalars, dates, NaN) is refused
-rather than guessed at.
+rather than guessed at. A subclass of float (numpy.float64 is one) is a float: the encoder
+writes it as the float it is, so it keys as that float does.
 """
 
 from __future__ import annotations

@@ -118,14 +118,15 @@ def test_canonical_json_refuses_non_json_naming_the_place(bad, data):
         artifact_key("stage", 1, {"p": value}, [])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="numpy.float64 subclasses float, so schemas/keys.py:_check_jsonable (line 31) accepts "
-    "it although the module promises numpy scalars are refused",
-)
-def test_canonical_json_refuses_numpy_float64():
-    with pytest.raises(TypeError):
-        canonical_json({"x": np.float64(0.5)})
+@given(st.floats(allow_nan=False, allow_infinity=False))
+def test_a_numpy_float64_keys_as_the_float_it_is(value):
+    """numpy.float64 subclasses float and is written as that float; other numpy scalars,
+    which are not floats or ints, are refused."""
+    assert canonical_json({"x": np.float64(value)}) == canonical_json({"x": value})
+    key = artifact_key("stage", 1, {"x": value}, [])
+    assert artifact_key("stage", 1, {"x": np.float64(value)}, []) == key
+    with pytest.raises(TypeError, match="numpy"):
+        canonical_json({"x": np.float32(value)})
 
 
 def test_canonical_json_refuses_a_circular_value_with_type_error():
