@@ -17,7 +17,14 @@ from storage.layout import check_segment
 
 # where ingest and enhance keep the quarantine rows of one run: under the key of the
 # artifact they were making (tasks/ingest.py, tasks/enhance.py)
-_QUARANTINE_OF = (("ingest", "products"), ("enhance", "enhanced"), ("depth", "depth"))
+# (stage, artifact) of the stages that write quarantine rows beside their artifact
+_QUARANTINE_OF = (
+    ("ingest", "products"),
+    ("enhance", "enhanced"),
+    ("depth", "depth"),
+    ("fuse", "site_models"),
+    ("place", "poses"),
+)
 
 
 def artifact_refs(result: Mapping[str, Any]) -> dict[str, ArtifactRef]:
@@ -50,8 +57,8 @@ def rows(
 
 
 def quarantine_rows(store: ArtifactStore, result: Mapping[str, Any]) -> list[dict]:
-    """The quarantine rows this run's ingest, enhance and depth wrote (item, stage, code,
-    message), in stage order, then by item."""
+    """The quarantine rows this run's stages wrote (item, stage, code, message), in stage
+    order, then by item."""
     found = []
     refs = artifact_refs(result)
     for stage, artifact in _QUARANTINE_OF:

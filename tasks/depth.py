@@ -28,10 +28,10 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import FuseConfig, fuse, sure_stereo
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
-from schemas import DEPTH, QUARANTINE, ArtifactRef, QuarantineEntry, artifact_key, entries_to_table
+from schemas import DEPTH, ArtifactRef, artifact_key
 from storage import IMAGE_PARTITIONS, ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
-from tasks.in_flight import CRASH_CODE, InFlight
+from tasks.in_flight import InFlight
 from tasks.readers import decode_image, model_sha256, pair_rigs, pairs_of
 
 STAGE = "depth"
@@ -123,17 +123,6 @@ def _result(depth: ArtifactRef, *, reused: bool, crashed: int = 0) -> StageResul
     if crashed:
         counts["pairs_native_crash"] = crashed
     return StageResult({"depth": depth}, counts, reused)
-
-
-def _crash_entry(pair_id: str) -> QuarantineEntry:
-    """The quarantine row of a pair an earlier run of this stage died on."""
-    return QuarantineEntry(
-        pair_id,
-        STAGE,
-        CRASH_CODE,
-        "an earlier run of the depth stage died in native code (OpenCV or onnxruntime) on "
-        "this pair; its range maps are left out so the rest of the drop gets theirs",
-    )
 
 
 def _keypoint_anchors(rows: list[dict], rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
@@ -234,8 +223,7 @@ def run(
     # each with its own models, would otherwise hold every frame's grids to the end
     stereo: StereoDepth | None = None
     total = store.manifest(enhanced).rows // 2
-    flight = InFlight(STAGE, output_key, store.uri)
-    crashed: list[QuarantineEntry] = []
+    flight = InFlight(STAGE, output_key, store, "OpenCV or onnxruntime")
     with store.writer(
         STAGE,
         DEPTH,
@@ -249,9 +237,7 @@ def run(
         for pair in pairs_of(store, enhanced):
             pair_id = pair[0]["pair_id"]
             rig = rigs.get(pair_id)
-            if pair_id in flight.crashed:
-                crashed.append(_crash_entry(pair_id))
-            elif len(pair) == 2 and rig is not None:
+            if len(pair) == 2 and rig is not None and not flight.crashed(pair_id):
                 if stereo is None or stereo.rig != rig:
                     stereo = StereoDepth(rig, conf.stereo)
                 keypoints = _keypoint_anchors(by_pair.get(pair_id, []), rig)
@@ -266,13 +252,11 @@ def run(
                 if progress:
                     progress(done, total)
         out.write(pa.Table.from_pylist(rows, schema=DEPTH.schema))
-        if crashed:
-            path = f"quarantine/{STAGE}/{output_key}.parquet"
-            store.put_file(path, entries_to_table(crashed), QUARANTINE)
+        flight.write_skipped()
         if progress:
             progress(done, total)
     flight.clear()
-    return _result(out.ref, reused=False, crashed=len(crashed))
+    return _result(out.ref, reused=False, crashed=len(flight.skipped))
 
 
 stage = Stage(STAGE, DepthConfig, INPUTS, run, key)

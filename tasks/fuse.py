@@ -26,10 +26,11 @@ from rovervision.fuse.visibility import View, seen_through
 from schemas import SITE_MODELS, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.in_flight import InFlight
 from tasks.readers import fused_maps, left_images, pair_rigs, read_poses
 
 STAGE = "fuse"
-STAGE_VERSION = 2  # 2: Poisson on one thread, so a mesh is a function of its cloud (issue 37)
+STAGE_VERSION = 2  # 2: Poisson on one thread, so a mesh is a function of its cloud
 INPUTS = ("poses", "pairs", "enhanced", "depth")
 
 
@@ -52,10 +53,14 @@ def key(conf: FuseConfig, inputs: Inputs, store: ArtifactStore) -> str:
     return artifact_key("site_models", STAGE_VERSION, asdict(conf), [inputs[n].key for n in INPUTS])
 
 
-def _result(models: ArtifactRef, store: ArtifactStore, *, reused: bool) -> StageResult:
+def _result(
+    models: ArtifactRef, store: ArtifactStore, *, reused: bool, crashed: int = 0
+) -> StageResult:
     table = store.read_table(models, columns=["kind", "count"]).to_pylist()
     clouds = [r["count"] for r in table if r["kind"] == "cloud"]
     counts = {"sites_fused": len(clouds), "cloud_points": int(sum(clouds))}
+    if crashed:
+        counts["sites_native_crash"] = crashed
     return StageResult({"site_models": models}, counts, reused)
 
 
@@ -103,6 +108,7 @@ def run(
         if row["site_ok"]:
             sites.setdefault(row["site_id"], []).append(pair_id)
     rigs = pair_rigs(store, inputs["pairs"])
+    flight = InFlight(STAGE, output_key, store, "Open3D")
     with store.writer(
         "site_models",
         SITE_MODELS,
@@ -111,12 +117,16 @@ def run(
         inputs=input_refs,
     ) as out:
         for done, (site, order) in enumerate(sorted(sites.items()), start=1):
+            if flight.crashed(site):
+                continue
             wanted = set(order)
             maps = fused_maps(store, inputs["depth"], wanted)
             images = left_images(store, inputs["enhanced"], wanted)
-            cloud, n_frames = site_cloud(conf, order, poses, rigs, maps, images)
-            if cloud is not None and len(cloud):
-                vertices, triangles = mesh_cloud(cloud, conf.mesh)
+            with flight.on(site):
+                cloud, n_frames = site_cloud(conf, order, poses, rigs, maps, images)
+                mesh = mesh_cloud(cloud, conf.mesh) if cloud is not None and len(cloud) else None
+            if mesh is not None:
+                vertices, triangles = mesh
                 rows = [
                     _model_row(site, "cloud", cloud_to_ply_bytes(cloud), len(cloud), n_frames),
                     _model_row(
@@ -131,7 +141,9 @@ def run(
             if progress:
                 progress(done, len(sites))
         out.write(pa.Table.from_pylist([], schema=SITE_MODELS.schema))
-    return _result(out.ref, store, reused=False)
+        flight.write_skipped()
+    flight.clear()
+    return _result(out.ref, store, reused=False, crashed=len(flight.skipped))
 
 
 def _model_row(site: str, kind: str, ply: bytes, count: int, n_frames: int) -> dict:

@@ -19,6 +19,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from schemas import QUARANTINE, QuarantineEntry, entries_to_table
+from storage import ArtifactStore
+
 CRASH_CODE = "native_crash"  # the quarantine code of a pair a stage's process died on
 
 
@@ -29,12 +32,16 @@ def journal_root() -> Path:
 
 
 class InFlight:
-    """The in-flight record of one stage run (its stage, output key and store)."""
+    """The in-flight record of one stage run (its stage, output key and store), and the
+    quarantine rows of the items (pairs, sites) earlier runs died on."""
 
-    def __init__(self, stage: str, output_key: str, store_uri: str, root: Path | None = None):
-        digest = hashlib.sha256(store_uri.encode()).hexdigest()[:16]
-        self.path = (root or journal_root()) / f"{stage}-{output_key}-{digest}.json"
+    def __init__(self, stage: str, output_key: str, store: ArtifactStore, libraries: str):
+        digest = hashlib.sha256(store.uri.encode()).hexdigest()[:16]
+        self.path = journal_root() / f"{stage}-{output_key}-{digest}.json"
+        self.stage, self.output_key, self.store = stage, output_key, store
+        self.libraries = libraries  # named in the quarantine rows
         self._crashed = self._read()
+        self.skipped: list[QuarantineEntry] = []
 
     def _read(self) -> list[str]:
         """The pairs earlier runs died on: those they had recorded as crashed, and the one in
@@ -48,9 +55,20 @@ class InFlight:
             crashed.append(state["current"])
         return crashed
 
-    @property
-    def crashed(self) -> frozenset[str]:
-        return frozenset(self._crashed)
+    def crashed(self, item: str) -> bool:
+        """Whether an earlier run died on `item`; if so it is counted as skipped here."""
+        if item not in self._crashed:
+            return False
+        self.skipped.append(
+            QuarantineEntry(
+                item,
+                self.stage,
+                CRASH_CODE,
+                f"an earlier run of the {self.stage} stage died in native code ({self.libraries})"
+                " on this item; it is left out so the rest of the run gets its results",
+            )
+        )
+        return True
 
     def _write(self, current: str | None) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -67,6 +85,13 @@ class InFlight:
             yield
         finally:
             self._write(None)
+
+    def write_skipped(self) -> None:
+        """The skipped items' quarantine rows, into the store beside the stage's artifact (to
+        be called before its commit)."""
+        if self.skipped:
+            path = f"quarantine/{self.stage}/{self.output_key}.parquet"
+            self.store.put_file(path, entries_to_table(self.skipped), QUARANTINE)
 
     def clear(self) -> None:
         """The stage committed: nothing of this run is in flight or owed."""

@@ -32,6 +32,7 @@ from rovervision.place.sites import DEFAULT_MAX_GAP_S
 from schemas import CHECKS, POSES, SITE_POINTS, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
+from tasks.in_flight import InFlight
 from tasks.readers import decode_image, fused_maps, pair_rigs, pairs_of, truth_digest
 
 STAGE = "place"
@@ -248,7 +249,9 @@ def _check_rows(site: str, placement: Placement) -> list[dict]:
     ]
 
 
-def _result(store: ArtifactStore, keys: dict[str, str], *, reused: bool) -> StageResult:
+def _result(
+    store: ArtifactStore, keys: dict[str, str], *, reused: bool, crashed: int = 0
+) -> StageResult:
     refs = {name: store.ref(name, key) for name, key in keys.items()}
     table = store.read_table(refs["poses"], columns=["site_id", "site_ok", "registered"])
     sites = {r["site_id"]: r["site_ok"] for r in table.to_pylist()}
@@ -257,6 +260,8 @@ def _result(store: ArtifactStore, keys: dict[str, str], *, reused: bool) -> Stag
         "sites_flagged": len(sites) - sum(sites.values()),
         "frames_placed": sum(table.column("registered").to_pylist()),
     }
+    if crashed:
+        counts["sites_native_crash"] = crashed
     return StageResult(refs, counts, reused)
 
 
@@ -296,21 +301,27 @@ def run(
         left_products = {pid: p["left_product_id"] for pid, p in pairs.items()}
         known = truth_poses(inputs["truth"], left_products)
     pose_rows, point_rows, check_rows = [], [], []
+    flight = InFlight(STAGE, output_key, store, "OpenCV or pycolmap")
     for done, (site, order) in enumerate(sites.items(), start=1):
-        if known is not None:
-            placement = _truth_placement(known, order)
-        elif conf.poses == "sfm":
-            frames = _frames(store, enhanced, set(order), rigs, attitude, times)
-            frames.sort(key=lambda f: order.index(f.pair_id))  # the adjustment's neighbours
-            placement = _adjusted(conf.adjust, conf.place, frames, place_site(frames, conf.place))
-        else:
-            placement = _odometry(conf, store, inputs, order, rigs, attitude, times)
+        if flight.crashed(site):
+            continue
+        with flight.on(site):
+            if known is not None:
+                placement = _truth_placement(known, order)
+            elif conf.poses == "sfm":
+                frames = _frames(store, enhanced, set(order), rigs, attitude, times)
+                frames.sort(key=lambda f: order.index(f.pair_id))  # the adjustment's neighbours
+                found = place_site(frames, conf.place)
+                placement = _adjusted(conf.adjust, conf.place, frames, found)
+            else:
+                placement = _odometry(conf, store, inputs, order, rigs, attitude, times)
         pose_rows += _pose_rows(site, order, pairs, placement, conf.poses)
         check_rows += _check_rows(site, placement)
         for (x, y, z), error in zip(placement.points, placement.point_errors):
             point_rows.append({"site_id": site, "x": x, "y": y, "z": z, "error_px": float(error)})
         if progress:
             progress(done, len(sites))
+    flight.write_skipped()
     for name, spec, rows, sources in (
         ("site_points", SITE_POINTS, point_rows, [poses_key]),
         ("place_checks", CHECKS, check_rows, [poses_key]),
@@ -320,7 +331,8 @@ def run(
             name, spec, stage_version=STAGE_VERSION, params=params, inputs=sources
         ) as out:
             out.write(pa.Table.from_pylist(rows, schema=spec.schema))
-    return _result(store, keys, reused=False)
+    flight.clear()
+    return _result(store, keys, reused=False, crashed=len(flight.skipped))
 
 
 stage = Stage(STAGE, PlaceStageConfig, INPUTS, run, key, artifact="poses")

@@ -570,7 +570,9 @@ def run(
     once if that set is committed (its label artifacts are, then, too)."""
     if store.exists(STAGE, output_key):
         ref = store.ref(STAGE, output_key)
-        return StageResult({"training_set": ref}, {"keypoints": ref.rows, "pairs_labelled": 0}, True)
+        return StageResult(
+            {"training_set": ref}, {"keypoints": ref.rows, "pairs_labelled": 0}, True
+        )
     plan = _drop_plan(conf, inputs, store)
     labelled = sum(label_group(store, conf.label, group, progress) for group in plan.to_label())
     ((rig_id, pairs),) = plan.by_rig().items()

@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -13,6 +16,9 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app
+from rovervision.fuse import MeshConfig
+from storage import open_store
+from storage.quarantine import read_quarantine
 from tasks import cross_check, fuse, place, terrain
 from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
 from training.eval_site import evaluate_site
@@ -257,3 +263,49 @@ def test_reconstruct_and_eval_site_commands(prefect_server, drop, tmp_path):
     assert summary["cloud_to_truth_p95_cm"] <= 0.969 * margin, summary
     assert summary["dem_rmse_cm"] <= 0.638 * margin, summary
     assert summary["completeness"] >= 1 - (1 - 0.708) * margin, summary
+
+
+# place and fuse, the fuse stage's Open3D meshing dying (SIGSEGV) on every site
+_CRASHING_FUSE = """
+import ctypes, json, sys
+from schemas import ArtifactRef
+from storage import open_store
+from rovervision.fuse import MeshConfig
+from tasks import fuse, place
+
+store = open_store(sys.argv[1])
+made = {n: ArtifactRef.from_dict(r) if isinstance(r, dict) else r
+        for n, r in json.loads(sys.argv[2]).items()}
+made |= place.stage.execute(place.PlaceStageConfig(poses="truth"),
+                            {n: made[n] for n in place.INPUTS if n in made}, store).outputs
+fuse.mesh_cloud = lambda cloud, conf: ctypes.string_at(0)
+fuse.stage.execute(fuse.FuseConfig(mesh=MeshConfig(depth=8)), {n: made[n] for n in fuse.INPUTS},
+                   store)
+"""
+# a mesh depth no other test fuses with: the shared store holds no such artifact yet
+
+
+def test_a_site_the_fuse_stage_died_on_is_quarantined_by_the_next_run(
+    staged, tmp_path, monkeypatch
+):
+    """Open3D dying on a site ends the run; the next fuse leaves that site out with a
+    quarantine row naming it, and the stage commits."""
+    store, made = staged
+    local = tmp_path / "store"
+    shutil.copytree(store.root, local)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    refs = json.dumps({n: r.to_dict() if hasattr(r, "to_dict") else r for n, r in made.items()})
+    command = [sys.executable, "-c", _CRASHING_FUSE, str(local), refs]
+    died = subprocess.run(command, capture_output=True, check=False)
+    assert died.returncode == -signal.SIGSEGV, died.stderr.decode()[-2000:]
+    store = open_store(str(local))
+    conf = place.PlaceStageConfig(poses="truth")
+    placed = place.stage.execute(conf, {n: made[n] for n in place.INPUTS if n in made}, store)
+    assert placed.reused  # the crashed run committed its placement
+    made = {**made, **placed.outputs}
+    conf = fuse.FuseConfig(mesh=MeshConfig(depth=8))
+    fused = fuse.stage.execute(conf, {n: made[n] for n in fuse.INPUTS}, store)
+    assert fused.counts == {"sites_fused": 0, "cloud_points": 0, "sites_native_crash": 1}
+    [site] = site_frames(read_poses(store, made["poses"]))
+    (row,) = read_quarantine(store).to_pylist()
+    assert (row["item"], row["stage"], row["code"]) == (site, "fuse", "native_crash")
