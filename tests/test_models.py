@@ -58,18 +58,16 @@ def test_physics_network_measures_any_point_the_pragyan_rig_sees():
 
 
 # Median error of the paper network on the CAHV-labelled keypoints of seed 4242's pair, as
-# measured by this test's own computation with the renderer in the tree on 2026-12-24 (1,478
-# keypoints, 0.406 cm, IQR 0.133-1.240 cm; the card's 0.237 cm on 759 keypoints came from an
-# earlier renderer), bounded with a 1.5x margin. The paper's own 2.26 cm would let a 5x regression by.
-PAPER_NET_MEDIAN_CM = 0.406
+# measured by this test's own computation with the shipped file (1,478 keypoints, 0.0081 cm,
+# IQR 0.0034-0.0189 cm), bounded with a 1.5x margin. The paper's own 2.26 cm would let a
+# 280x regression by.
+PAPER_NET_MEDIAN_CM = 0.0081
 PAPER_NET_MARGIN = 1.5
 
 
 def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
     """Keypoints of a synthetic pair of another seed, CAHV-labelled: within 1.5x of the
-    median measured on it (0.406 cm; the paper's figure is 2.26 cm). (Off the ground, e.g.
-    at random points in the air, it does far worse: it has learnt the ground as much as the
-    stereo geometry; its card says so.)"""
+    median measured on it (the paper's figure is 2.26 cm)."""
     import cv2
     import numpy as np
 

@@ -120,3 +120,46 @@ def test_flow_registers_promotes_once_and_writes_cards(prefect_server, data, tmp
     assert card.startswith("# distance-physics")
     assert file_sha256(tmp_path / "distance-physics.onnx") in card  # as tests/test_models.py asks
     assert (tmp_path / "distance-physics.eval.json").is_file()
+
+
+def test_inverse_depth_output_holds_near_and_far_points_alike(data, tmp_path):
+    """The paper network's inverse-depth output (its default) starts from the least-squares
+    fit of its quadratic features, so after a few epochs on a tiny set the median range error,
+    near and far, is a small inverse-depth step from the CAHV labels; the metres output trained
+    as long is far coarser. The graph takes raw pixels and gives metres either way."""
+    loaded, train, val = data
+    conf = AnnConfig(max_epochs=3, patience=2)
+    assert (conf.output, conf.lr) == ("inverse-depth", 1e-4)
+    assert (AnnConfig(variant="physics").output, AnnConfig(output="xyz").lr) == ("xyz", 1e-3)
+    origin = loaded.rig.left.center
+    label_range = np.linalg.norm(val.xyz - origin, axis=1)
+    errors = {}
+    for output in ("inverse-depth", "xyz"):
+        path = tmp_path / f"{output}.onnx"
+        result = train_ann(
+            AnnConfig(output=output, max_epochs=3, patience=2),
+            train,
+            val,
+            loaded.rig,
+            loaded.rig_id,
+            path,
+        )
+        network = DistanceNetwork(path)
+        assert result.metadata["variant"] == "paper" and network.rig_id == loaded.rig_id
+        assert f'"output": "{output}"' in result.metadata["config"]
+        predicted = network.predict(val.pixels[:, :2], val.pixels[:, 2:])
+        range_error = np.abs(np.linalg.norm(predicted - origin, axis=1) - label_range)
+        errors[output] = range_error / label_range**2  # an inverse-depth step, 1/m
+    assert label_range.max() > 5.0  # far points are in the set
+    # 3e-4 / m is a tenth of a pixel of disparity for the Pragyan rig (f B about 350 px m)
+    far = label_range > 3.0
+    assert np.median(errors["inverse-depth"]) < 2e-4
+    assert np.median(errors["inverse-depth"][far]) < 3e-4
+    assert np.median(errors["xyz"]) > 10 * np.median(errors["inverse-depth"])
+
+
+def test_outputs_other_than_the_variants_are_refused():
+    with pytest.raises(ValueError, match="unknown output 'depth'"):
+        AnnConfig(output="depth")
+    with pytest.raises(ValueError, match="paper network's only"):
+        AnnConfig(variant="physics", output="inverse-depth")
