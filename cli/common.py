@@ -1,22 +1,28 @@
 """What several commands share: the console, error exits, the `--debug` switch, Prefect's
-settings, the `[train]` extra check, progress bars and score cells. Cheap to import: `--help`
-loads it."""
+settings, the `[train]` extra check, progress bars, score cells, and the output of a command
+as tables or, with --json, as one JSON document. Cheap to import: `--help` loads it."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import logging
 import math
 import os
 import sys
 import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from datetime import date, datetime
 from pathlib import Path
-from typing import Annotated, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
-from rich.console import Console
+from rich.console import Console, JustifyMethod, RenderableType
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from typer.models import OptionInfo
 
 # Piped to a file or a log, a table keeps its full ids and unwrapped columns: rich would
 # otherwise lay it out for 80 columns
@@ -148,3 +154,140 @@ def progress_bars() -> Progress:
 def score_cell(value: float | None) -> str:
     """A score to three places; "-" where there is none (NaN, or null from a JSON)."""
     return "-" if value is None or math.isnan(value) else f"{value:.3f}"
+
+
+# A command's output: tables and lines for a person, or with --json one JSON document on
+# stdout for a script, holding the same rows and facts (ids in full, numbers as numbers)
+JSON_HELP = (
+    "Print one JSON document on stdout instead of the tables: ids in full, numbers as numbers, "
+    "units in the key names; progress, warnings and errors go to stderr."
+)
+# the commands whose --json names a file: `-` prints the document as JSON_HELP says
+JSON_FILE_HELP = (
+    "Write {what} here (JSON), and print the table. `--json -` prints it on stdout instead of "
+    "the table, as the --json flag of the other commands does (progress, warnings and errors "
+    "go to stderr)."
+)
+STDOUT = Path("-")
+
+
+def set_json_output(on: bool) -> None:
+    """Send everything the console prints to stderr (on), so that stdout holds the JSON
+    document alone, or back to stdout; cli.main sets it off around each run."""
+    console.stderr = on
+
+
+def _json_flag(value: bool) -> bool:
+    """--json given: the console goes to stderr at parsing, before the argument checks."""
+    if value:
+        set_json_output(True)
+    return value
+
+
+def _json_file(value: Path | None) -> Path | None:
+    """--json PATH given `-`: the document goes to stdout, the console to stderr."""
+    if value == STDOUT:
+        set_json_output(True)
+    return value
+
+
+JsonFlag = Annotated[bool, typer.Option("--json", help=JSON_HELP, callback=_json_flag)]
+
+
+def json_file_option(what: str) -> OptionInfo:
+    """The --json PATH option of a command that writes `what` as a JSON file; `-` prints it."""
+    return typer.Option("--json", help=JSON_FILE_HELP.format(what=what), callback=_json_file)
+
+
+def plain(value: Any) -> Any:
+    """`value` as strict JSON holds it: NaN and infinities as null, times as ISO 8601 text,
+    numpy numbers and arrays as Python's, tuples as lists and paths as text."""
+    if isinstance(value, dict):
+        return {str(key): plain(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain(item) for item in value]
+    if type(value).__module__ == "numpy":
+        return plain(value.tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, datetime | date):
+        return value.isoformat()
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def print_json(document: Any) -> None:
+    """`document` on stdout, the one thing printed there with --json."""
+    typer.echo(json.dumps(plain(document), indent=2, allow_nan=False))
+
+
+@dataclass(frozen=True)
+class Column:
+    """A table column: its header, and its cell's text made from one row (the JSON keeps the
+    row's own values)."""
+
+    header: str
+    cell: Callable[[Any], str]
+    justify: JustifyMethod = "left"
+    min_width: int | None = None
+    no_wrap: bool = False
+
+
+def rows_table(
+    title: str | None, columns: Sequence[Column], rows: Sequence[Any], show_header: bool = True
+) -> Table:
+    """A rich Table of `rows`, a cell a column."""
+    table = Table(title=title, show_header=show_header)
+    for column in columns:
+        table.add_column(
+            column.header,
+            justify=column.justify,
+            min_width=column.min_width,
+            no_wrap=column.no_wrap,
+        )
+    for row in rows:
+        table.add_row(*(column.cell(row) for column in columns))
+    return table
+
+
+class Output:
+    """What a command prints: tables and lines for a person, or with --json one document of
+    the same rows and facts, printed by `done`. Call `done` before an exit status other than
+    0 too, so that a script reads the document either way."""
+
+    def __init__(self, as_json: bool) -> None:
+        self.as_json = as_json
+        self.document: dict[str, Any] = {}
+
+    def put(self, key: str, value: Any) -> None:
+        """A fact for the JSON only: a person reads it in a table or line of its own."""
+        self.document[key] = value
+
+    def show(self, what: RenderableType) -> None:
+        """A table or a line for a person only."""
+        if not self.as_json:
+            console.print(what, soft_wrap=isinstance(what, str))
+
+    def fact(self, key: str, value: Any, line: str) -> None:
+        """`value` under `key` in the JSON; for a person, `line` says it."""
+        self.put(key, value)
+        self.show(line)
+
+    def table(
+        self,
+        key: str,
+        rows: list[Any],
+        columns: Sequence[Column],
+        title: str | None = None,
+        limit: int | None = None,
+        show_header: bool = True,
+    ) -> None:
+        """Every row under `key` in the JSON; for a person, a table of the first `limit`."""
+        self.put(key, rows)
+        self.show(rows_table(title, columns, rows[:limit], show_header))
+
+    def done(self) -> None:
+        """Print the JSON document (with --json; the tables are printed already)."""
+        if self.as_json:
+            print_json(self.document)

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from cli.checks import (
     check_drop,
@@ -21,7 +20,18 @@ from cli.checks import (
     check_output_folder,
     check_store,
 )
-from cli.common import console, fail, prefect_defaults, progress_bars, run_failed
+from cli.common import (
+    STDOUT,
+    Column,
+    console,
+    fail,
+    json_file_option,
+    prefect_defaults,
+    print_json,
+    progress_bars,
+    rows_table,
+    run_failed,
+)
 from synth.rigs import RIG_KINDS
 
 
@@ -126,6 +136,32 @@ def _store_rigs(store: str) -> list[str]:
     return sorted(rigs)
 
 
+SPLIT_COLUMNS = (
+    Column("rig", lambda row: row["rig_id"][:12]),
+    Column("set", lambda row: row["key"][:12]),
+    Column("split", lambda row: row["split"]),
+    *(
+        Column(header, lambda row, key=key: str(row[key]), "right")
+        for header, key in (
+            ("pairs", "pairs"),
+            ("keypoints", "keypoints"),
+            ("new pairs", "new_pairs"),
+        )
+    ),
+)
+
+
+def _split_rows(result: dict) -> list[dict]:
+    """A row a rig's split, from the flow's summary (the JSON), then the totals'."""
+    rows = [
+        {"rig_id": rig_id, "key": built["training_set"]["key"], "split": name, **counts}
+        for rig_id, built in result["rigs"].items()
+        for name, counts in built["splits"].items()
+    ]
+    totals = {key: result[key] for key in ("pairs", "keypoints", "new_pairs")}
+    return [*rows, {"rig_id": "all", "key": "", "split": "", **totals}]
+
+
 def build_training_set(
     store: Annotated[str, typer.Option(help="The artifact store: a folder or s3://bucket/prefix.")],
     drop: Annotated[
@@ -149,9 +185,7 @@ def build_training_set(
             "for evaluation."
         ),
     ] = None,
-    json_out: Annotated[
-        Path | None, typer.Option("--json", help="Also write the summary here (JSON).")
-    ] = None,
+    json_out: Annotated[Path | None, json_file_option("the summary")] = None,
 ) -> None:
     """Label whole-frame keypoints of every pair in the store by CAHV triangulation (only
     pairs not labelled before), one training set per rig, split by scene."""
@@ -164,7 +198,7 @@ def build_training_set(
         check_input_folder(folder, "--truth")
         if not (folder / "options.json").is_file():
             fail(f"{folder}: not a synthetic drop's truth folder (no options.json) (--truth)")
-    if json_out is not None:
+    if json_out not in (None, STDOUT):
         check_output_file(json_out, "--json")
     since, until = _iso_date(since, "--since"), _iso_date(until, "--until")
     if since and until and since > until:
@@ -192,23 +226,10 @@ def build_training_set(
         fail(str(err))
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("training set", err)
-    table = Table(title=f"training sets of {store}")
-    for column in ("rig", "set", "split", "pairs", "keypoints", "new pairs"):
-        table.add_column(column, justify="left" if column in ("rig", "set", "split") else "right")
-    for rig_id, built in result["rigs"].items():
-        for name, counts in built["splits"].items():
-            table.add_row(
-                rig_id[:12],
-                built["training_set"]["key"][:12],
-                name,
-                str(counts["pairs"]),
-                str(counts["keypoints"]),
-                str(counts["new_pairs"]),
-            )
-    table.add_row(
-        "all", "", "", str(result["pairs"]), str(result["keypoints"]), str(result["new_pairs"])
-    )
-    console.print(table)
+    if json_out == STDOUT:
+        print_json(result)
+        return
+    console.print(rows_table(f"training sets of {store}", SPLIT_COLUMNS, _split_rows(result)))
     skipped = ", ".join(f"{n} {reason}" for reason, n in result["skipped"].items())
     console.print(f"labelled now: {result['labelled']} pairs; left out: {skipped or 'none'}")
     if json_out is not None:

@@ -19,11 +19,17 @@ from cli.checks import (
 )
 from cli.common import (
     SCORE_NAMES,
+    STDOUT,
+    Column,
+    JsonFlag,
     MonoOption,
     MonoWeightsOption,
+    Output,
     console,
     fail,
+    json_file_option,
     prefect_defaults,
+    print_json,
     score_cell,
 )
 from rovervision.detect import DetectorConfig
@@ -72,7 +78,7 @@ def print_size_bands(scores: dict) -> None:
 
 
 def eval_detector(
-    json_out: Annotated[Path, typer.Option("--json", help="Where to write the scores (JSON).")],
+    json_out: Annotated[Path, json_file_option("the scores")],
     model: Annotated[
         Path | None, typer.Option(help="The detector ONNX model (default: the shipped one).")
     ] = None,
@@ -104,7 +110,8 @@ def eval_detector(
 
     if (coco is None) == (not synth):
         fail("give exactly one of --coco DIR and --synth DIR")
-    check_output_file(json_out, "--json")
+    if json_out != STDOUT:
+        check_output_file(json_out, "--json")
     if overlay is not None:
         check_output_folder(overlay, "--overlay")
     try:
@@ -127,6 +134,9 @@ def eval_detector(
         fail(str(err))
     data = str(coco) if coco else " + ".join(map(str, synth))
     scores = {**scores, "model": model_path.name, "data": data, "split": split}
+    if json_out == STDOUT:
+        print_json(scores)
+        return
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(scores), indent=2, allow_nan=False) + "\n")
     print_scores(scores, f"{model_path.name} on {data}")
@@ -137,9 +147,12 @@ def eval_distances(
     drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
     truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
     store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
-    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    json_out: Annotated[Path, json_file_option("the figures")],
     plots: Annotated[
-        Path | None, typer.Option(help="Folder for the PNG plots (default: beside the JSON).")
+        Path | None,
+        typer.Option(
+            help="Folder for the PNG plots (default: beside the JSON; none with --json -)."
+        ),
     ] = None,
     ann: Annotated[
         Path | None, typer.Option(help="The paper network (default: the shipped one).")
@@ -161,7 +174,8 @@ def eval_distances(
     check_drop(drop, "--drop")
     check_input_folder(truth, "--truth")
     check_store(store)
-    check_output_file(json_out, "--json")
+    if json_out != STDOUT:
+        check_output_file(json_out, "--json")
     if plots is not None:
         check_output_folder(plots, "--plots")
     for path, option in ((ann, "--ann"), (pinn, "--pinn")):
@@ -174,7 +188,6 @@ def eval_distances(
     from flows.training_set import training_set
     from schemas import ArtifactRef
     from storage import open_store
-    from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
     from training.eval_detector import json_safe
     from training.eval_distances import NoHeldOutPairs, evaluate
 
@@ -200,18 +213,14 @@ def eval_distances(
         fail(f"{drop}: no held-out pair: {err}{hint}")
     except (FileNotFoundError, LookupError, ValueError) as err:
         fail(str(err))
+    if json_out == STDOUT:
+        if plots is not None:
+            draw_distance_plots(arrays, plots)
+        print_json(summary)
+        return
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
-    folder = plots or json_out.parent
-    folder.mkdir(parents=True, exist_ok=True)
-    made = {
-        plot.__name__.removeprefix("plot_"): plot(arrays, folder)
-        for plot in (plot_true_vs_predicted, plot_error_by_distance)
-    }
-    drawn = [path for path in made.values() if path is not None]
-    skipped = [name for name, path in made.items() if path is None]
-    if skipped:
-        console.print(f"{folder}: no finite distances to draw, skipped {', '.join(skipped)}")
+    drawn = draw_distance_plots(arrays, plots or json_out.parent)
     table = Table(title=f"distances on the held-out pairs of {drop}, 1-10 m")
     table.add_column("figure")
     table.add_column("value", justify="right")
@@ -221,6 +230,22 @@ def eval_distances(
     console.print(table)
     print_distance_bands(summary)
     console.print(f"scores: {json_out}; plots: {', '.join(str(p) for p in drawn) or 'none'}")
+
+
+def draw_distance_plots(arrays: dict, folder: Path) -> list[Path]:
+    """The two PNG plots of eval-distances into `folder`; returns those drawn (a plot with
+    no finite distance is skipped, and said so)."""
+    from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
+
+    folder.mkdir(parents=True, exist_ok=True)
+    made = {
+        plot.__name__.removeprefix("plot_"): plot(arrays, folder)
+        for plot in (plot_true_vs_predicted, plot_error_by_distance)
+    }
+    skipped = [name for name, path in made.items() if path is None]
+    if skipped:
+        console.print(f"{folder}: no finite distances to draw, skipped {', '.join(skipped)}")
+    return [path for path in made.values() if path is not None]
 
 
 # The band table's rows: label, and the key of each band's median it shows.
@@ -260,18 +285,19 @@ def eval_depth(
     drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
     truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
     store: Annotated[str, typer.Option(help="The artifact store to run the flows into.")],
-    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    json_out: Annotated[Path, json_file_option("the figures")],
     method: Annotated[str, typer.Option(help="fused, stereo or mono (as `depth`).")] = "fused",
     mono: MonoOption = None,
     mono_weights: MonoWeightsOption = None,
 ) -> None:
     """Score the depth stage's maps against a synthetic drop's true ranges, 1-10 m and by band;
-    error maps and the error-by-range plot beside the JSON."""
+    error maps and the error-by-range plot beside the JSON (none with --json -)."""
     check_drop(drop, "--drop")
     if not (truth / "options.json").is_file():
         fail(f"{truth}: not a synthetic drop's truth folder (no options.json)")
     check_store(store)
-    check_output_file(json_out, "--json")
+    if json_out != STDOUT:
+        check_output_file(json_out, "--json")
     prefect_defaults()
     from flows.depth import depth_maps
     from schemas import ArtifactRef
@@ -286,11 +312,15 @@ def eval_depth(
                 drop=drop, store=store, method=method, mono=mono, mono_weights=weights
             )
         folder = json_out.parent
+        error_maps = None if json_out == STDOUT else folder / "depth-errors"
         summary = evaluate(
-            open_store(store), ArtifactRef.from_dict(made["depth"]), truth, folder / "depth-errors"
+            open_store(store), ArtifactRef.from_dict(made["depth"]), truth, error_maps
         )
     except (FileNotFoundError, LookupError, ValueError) as err:
         fail(str(err))
+    if json_out == STDOUT:
+        print_json(summary)
+        return
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
     plot = plot_error_by_range(summary, folder / "depth_error_by_range.png")
@@ -313,9 +343,31 @@ def eval_depth(
     console.print(f"scores: {json_out}; error maps: {folder / 'depth-errors'}; plot: {plot}")
 
 
+def _object_heights(row: dict) -> str:
+    low, high = row["object_height_min_m"], row["object_height_max_m"]
+    return "-" if low is None else f"{low:.2f} to {high:.2f}"
+
+
+GROUND_COLUMNS = (
+    Column("pair", lambda row: row["pair_id"]),
+    Column("keypoints", lambda row: str(row["keypoints"]), "right"),
+    Column(
+        "on plane",
+        lambda row: str(row["on_plane"]) if row["ground_ok"] else row["reason"],
+        "right",
+    ),
+    Column("camera height m", lambda row: f"{row['camera_height_m']:.3f}", "right"),
+    Column("tilt deg", lambda row: f"{row['tilt_deg']:.1f}", "right"),
+    Column("baseline m", lambda row: f"{row['baseline_m']:.4f}", "right"),
+    Column("objects", lambda row: str(row["objects"]), "right"),
+    Column("object heights m", _object_heights, "right"),
+)
+
+
 def check_geometry(
     store: Annotated[str, typer.Option(help="The artifact store the nightly flow wrote.")],
     pair: Annotated[str | None, typer.Option(help="One pair's id (default: every pair).")] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Whether each pair's camera models and matches agree with the ground it stands on: the
     left camera's height above the plane of the pair's keypoints, the plane's tilt from the
@@ -325,7 +377,7 @@ def check_geometry(
 
     from rovervision.ground import check_ground
     from storage import open_store
-    from tasks.stage_inputs import decode_image, pair_rigs
+    from tasks.readers import decode_image, pair_rigs
 
     opened = open_store(store)
     rigs, images, objects = {}, {}, {}
@@ -341,18 +393,7 @@ def check_geometry(
     wanted = [p for p in sorted(images) if rigs.get(p) is not None]
     if pair is not None and pair not in wanted:
         fail(f"{store}: no pair {pair!r} with its images and camera models")
-    table = Table(title=f"ground under the pairs of {store}")
-    for column in (
-        "pair",
-        "keypoints",
-        "on plane",
-        "camera height m",
-        "tilt deg",
-        "baseline m",
-        "objects",
-        "object heights m",
-    ):
-        table.add_column(column, justify="left" if column == "pair" else "right")
+    rows = []
     for pair_id in wanted:
         sides = sorted(images[pair_id], key=lambda r: r["side"])
         if len(sides) != 2:
@@ -360,19 +401,27 @@ def check_geometry(
         rig = rigs[pair_id]
         ground = check_ground(decode_image(sides[0]), decode_image(sides[1]), rig)
         found = objects.get(pair_id, [])
-        heights = "-"
+        heights = [None, None]
         if ground.ok and found:
             points = np.array([[o["x_m"], o["y_m"], o["z_m"]] for o in found])
             above = ground.height_above(points, rig.left.center)
-            heights = f"{above.min():.2f} to {above.max():.2f}"
-        table.add_row(
-            pair_id,
-            str(ground.n_points),
-            str(ground.n_inliers) if ground.ok else ground.reason,
-            f"{ground.camera_height_m:.3f}",
-            f"{ground.tilt_deg:.1f}",
-            f"{ground.baseline_m:.4f}",
-            str(len(found)),
-            heights,
+            heights = [float(above.min()), float(above.max())]
+        rows.append(
+            {
+                "pair_id": pair_id,
+                "keypoints": ground.n_points,
+                "ground_ok": ground.ok,
+                "on_plane": ground.n_inliers if ground.ok else None,
+                "reason": ground.reason,
+                "camera_height_m": ground.camera_height_m,
+                "tilt_deg": ground.tilt_deg,
+                "baseline_m": ground.baseline_m,
+                "objects": len(found),
+                "object_height_min_m": heights[0],
+                "object_height_max_m": heights[1],
+            }
         )
-    console.print(table)
+    out = Output(as_json)
+    out.put("store", store)
+    out.table("pairs", rows, GROUND_COLUMNS, f"ground under the pairs of {store}")
+    out.done()

@@ -19,7 +19,7 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from cli import camera, data, evaluate, prefect_server, reconstruct, run, store, train
-from cli.common import console, debugging, set_debugging
+from cli.common import console, debugging, set_debugging, set_json_output
 
 
 class Commands(TyperGroup):
@@ -31,6 +31,13 @@ class Commands(TyperGroup):
 
     def main(self, *args: Any, **kwargs: Any) -> Any:
         set_debugging(False)  # until the callback has read the options of this run
+        set_json_output(False)  # until a --json of this run sends the console to stderr
+        try:
+            return self._main(*args, **kwargs)
+        finally:
+            set_json_output(False)  # for whatever prints after, in this process
+
+    def _main(self, *args: Any, **kwargs: Any) -> Any:
         if not kwargs.get("standalone_mode", True):
             return super().main(*args, **kwargs)  # the caller handles every exception
         try:

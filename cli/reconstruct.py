@@ -3,22 +3,29 @@ maps, written under one folder per site, with the checks that say how far to tru
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from cli.checks import check_drop, check_input_folder, check_output_folder, check_store
 from cli.common import (
+    STDOUT,
+    Column,
     DropArgument,
+    JsonFlag,
     MonoOption,
     MonoWeightsOption,
+    Output,
     StoreOption,
     console,
     fail,
+    json_file_option,
     prefect_defaults,
+    print_json,
     require_extra,
+    rows_table,
     run_failed,
 )
 
@@ -79,6 +86,7 @@ def reconstruct(
     truth: TruthOption = None,
     mono: MonoOption = None,
     mono_weights: MonoWeightsOption = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Reconstruct a drop's sites: the nightly stages and depth (found in the store when they
     ran), placement, fusion into one cloud and mesh per site, terrain and hazard maps, the
@@ -103,10 +111,22 @@ def reconstruct(
         fail(str(err).strip("'\""))
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("reconstruction", err)
-    print_reconstruction(result, store)
+    out = Output(as_json)
+    print_reconstruction(out, result, store)
+    out.done()
 
 
-def print_reconstruction(result: dict, store: str) -> None:
+SITE_COLUMNS = (
+    Column("site", lambda row: row["site_id"]),
+    Column("frames placed", lambda row: f"{row['frames_placed']}/{row['frames']}", "right"),
+    Column("placement", lambda row: "ok" if row["site_ok"] else f"flagged: {row['site_reason']}"),
+    Column("cloud points", lambda row: str(row["cloud_points"]), "right"),
+    Column("checks failed", lambda row: f"{row['checks_failed']}/{row['checks']}", "right"),
+)
+CHECK_KEYS = ("check", "site_id", "pair_id", "value", "tolerance", "unit")
+
+
+def print_reconstruction(out: Output, result: dict, store: str) -> None:
     """Per site: frames placed, points, checks failed, and where the export put its files."""
     from schemas import ArtifactRef
     from storage import open_store
@@ -123,42 +143,48 @@ def print_reconstruction(result: dict, store: str) -> None:
     ).to_pylist():
         exported.setdefault(row["site_id"], []).append(row)
     points = {r["site_id"]: r["count"] for r in models if r["kind"] == "cloud"}
-    table = Table(title=f"sites reconstructed, store {store}")
-    for column in ("site", "frames placed", "placement", "cloud points", "checks failed"):
-        table.add_column(column, justify="left" if column in ("site", "placement") else "right")
     sites: dict[str, list[dict]] = {}
     for row in poses:
         sites.setdefault(row["site_id"], []).append(row)
-    for site, rows in sites.items():
-        placed = sum(r["registered"] for r in rows)
-        verdict = "ok" if rows[0]["site_ok"] else f"flagged: {rows[0]['site_reason']}"
-        failed = [c for c in checks if c["site_id"] == site and not c["passed"]]
-        table.add_row(
-            site,
-            f"{placed}/{len(rows)}",
-            verdict,
-            str(points.get(site, 0)),
-            f"{len(failed)}/{sum(c['site_id'] == site for c in checks)}",
-        )
-    console.print(table)
-    for check in (c for c in checks if not c["passed"]):
+    rows = [
+        {
+            "site_id": site,
+            "frames_placed": sum(r["registered"] for r in frames),
+            "frames": len(frames),
+            "site_ok": frames[0]["site_ok"],
+            "site_reason": frames[0]["site_reason"],
+            "cloud_points": points.get(site, 0),
+            "checks_failed": sum(c["site_id"] == site and not c["passed"] for c in checks),
+            "checks": sum(c["site_id"] == site for c in checks),
+        }
+        for site, frames in sites.items()
+    ]
+    out.put("store", store)
+    out.table("sites", rows, SITE_COLUMNS, f"sites reconstructed, store {store}")
+    failed = [{k: c[k] for k in CHECK_KEYS} for c in checks if not c["passed"]]
+    out.put("failed_checks", failed)
+    for check in failed:
         where = check["pair_id"] or "site"
         value = "-" if check["value"] is None else f"{check['value']:.4g}"
-        console.print(
+        out.show(
             f"  failed {check['check']} ({check['site_id']}, {where}): "
             f"{value} > {check['tolerance']:g} {check['unit']}"
         )
+    out.put("exports", [row for files in exported.values() for row in files])
     for site, files in exported.items():
         folder = files[0]["path"].rsplit("/", 1)[0]
-        console.print(f"{site}: {folder}  ({', '.join(f['name'] for f in files)})")
+        out.show(f"{site}: {folder}  ({', '.join(f['name'] for f in files)})")
     counts = result["counts"]
     if exported:
-        console.print(
+        out.put("files_written", counts["files_written"])
+        out.put("files_unchanged", counts["files_unchanged"])
+        out.show(
             f"files: {counts['files_written']} written, {counts['files_unchanged']} already there"
         )
     if "report" in result:
-        console.print(f"report: {result['report']}", soft_wrap=True)
+        out.fact("report", result["report"], f"report: {result['report']}")
     if "report_error" in result:
+        out.put("report_error", result["report_error"])
         console.print(
             f"[bold yellow]warning:[/bold yellow] the report was not written "
             f"({result['report_error']}); the run's artifacts are committed",
@@ -196,26 +222,29 @@ def combined(per_site: dict[str, dict]) -> dict:
     return out
 
 
+def _figure_cell(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4g}"
+
+
 def eval_site(
     drop: Annotated[str, typer.Option(help="A synthetic drop (folder holding nav/).")],
     truth: Annotated[Path, typer.Option(help="Its truth folder (DROP/truth).")],
     store: Annotated[str, typer.Option(help="The artifact store to run the flow into.")],
-    json_out: Annotated[Path, typer.Option("--json", help="Where to write the figures (JSON).")],
+    json_out: Annotated[Path, json_file_option("the figures")],
     site: SiteOption = None,
     poses: PosesOption = "odometry",
 ) -> None:
     """Score the reconstruction of a synthetic drop's sites against its truth: camera
     centres and rotations, the cloud's distance to the true surface, completeness, the
     DEM's RMSE in the 1-5 m ring, and the cross-checks."""
-    import json
-
     from cli.checks import check_output_file
 
     check_drop(drop, "--drop")
     if not (truth / "options.json").is_file():
         fail(f"{truth}: not a synthetic drop's truth folder (no options.json)")
     check_store(store)
-    check_output_file(json_out, "--json")
+    if json_out != STDOUT:
+        check_output_file(json_out, "--json")
     check_reconstruct_options(poses, truth, None, None)
     try:
         result = run_reconstruct(drop, store, site=site, poses=poses, truth=str(truth))
@@ -248,15 +277,19 @@ def eval_site(
         "checks": checks,
         "poses": poses,
     }
+    if json_out == STDOUT:
+        print_json(summary)
+        return
     json_out.parent.mkdir(parents=True, exist_ok=True)
     json_out.write_text(json.dumps(json_safe(summary), indent=2, allow_nan=False) + "\n")
-    table = Table(title=f"reconstruction of {drop} against its truth ({poses} poses)")
-    table.add_column("figure")
-    for name in per_site:
-        table.add_column(name, justify="right")
-    for figure in WORST:
-        cells = [per_site[s][figure] for s in per_site]
-        table.add_row(figure, *("-" if v is None else f"{v:.4g}" for v in cells))
-    console.print(table)
+    columns = [
+        Column("figure", lambda figure: figure),
+        *(
+            Column(name, lambda figure, name=name: _figure_cell(per_site[name][figure]), "right")
+            for name in per_site
+        ),
+    ]
+    title = f"reconstruction of {drop} against its truth ({poses} poses)"
+    console.print(rows_table(title, columns, list(WORST)))
     failed = sum(not c["passed"] for c in checks)
     console.print(f"checks: {len(checks) - failed} passed, {failed} failed; figures: {json_out}")

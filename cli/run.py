@@ -2,30 +2,35 @@
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.table import Table
 
 from cli.checks import check_drop, check_input_file, check_output_folder, check_store
 from cli.common import (
+    Column,
     DropArgument,
+    JsonFlag,
     MonoOption,
     MonoWeightsOption,
+    Output,
     StoreOption,
     console,
     fail,
     prefect_defaults,
     progress_bars,
     require_extra,
+    rows_table,
     run_failed,
 )
 from rovervision.archive.pairing import DEFAULT_WINDOW_S
 from rovervision.detect import DetectorConfig
+
+if TYPE_CHECKING:
+    from rovervision.distances import ObjectDistance
 
 NOTHING_INGESTED = 3  # the exit status of a run whose drop held no product
 
@@ -78,25 +83,35 @@ def progress_label(stage: str) -> str:
     return f"{stage}: {'labels' if stage == 'ingest' else 'pairs'}"
 
 
-def print_summary(result: dict, store: str) -> None:
-    from reports.sections import outcome_rows
+# the outcomes table shows reports.sections.outcome_rows: (label, count)
+OUTCOME_COLUMNS = (
+    Column("outcome", lambda row: row[0]),
+    Column("count", lambda row: str(row[1]), "right"),
+)
 
-    counts = result["counts"]
+
+def print_summary(out: Output, result: dict, store: str) -> None:
+    """The run's outcome counts (in the JSON by name, every main one there even at 0), its
+    store and report."""
+    from reports.sections import MAIN_COUNTS, outcome_rows
+
+    counts = {**dict.fromkeys(MAIN_COUNTS, 0), **result["counts"]}
     title = "nightly run"
     if result["reused"]:
         title = "drop already ingested: nothing written; outcomes of the run that ingested it"
-    table = Table(title=title)
-    table.add_column("outcome")
-    table.add_column("count", justify="right")
-    for label, count in outcome_rows(counts):
-        table.add_row(label, str(count))
-    console.print(table)
-    console.print(
+    out.put("reused", result["reused"])
+    out.put("counts", counts)
+    out.show(rows_table(title, OUTCOME_COLUMNS, outcome_rows(counts)))
+    out.put("store", store)
+    out.put("products_key", result["products"]["key"])
+    out.put("pairs_key", result["pairs"]["key"])
+    out.show(
         f"store: {store}  (products {result['products']['key']}, pairs {result['pairs']['key']})"
     )
     if "report" in result:
-        console.print(f"report: {result['report']}", soft_wrap=True)
+        out.fact("report", result["report"], f"report: {result['report']}")
     if "report_error" in result:
+        out.put("report_error", result["report_error"])
         console.print(
             f"[bold yellow]warning:[/bold yellow] the report was not written "
             f"({result['report_error']}); the run's artifacts are committed",
@@ -119,35 +134,78 @@ def warn_nothing_usable(counts: dict, drop: str, store: str) -> None:
     raise typer.Exit(NOTHING_INGESTED)
 
 
-def print_detections(result: dict, store: str, limit: int = 15) -> None:
-    """The detections table of the run: counts by class, then the highest-scoring boxes."""
+DETECTION_COLUMNS = (
+    Column("pair", lambda row: row["pair_id"]),
+    Column("side", lambda row: row["side"]),
+    Column("class", lambda row: row["class"]),
+    Column("score", lambda row: f"{row['score']:.2f}", "right"),
+    Column("box x0 y0 x1 y1 (px)", lambda row: " ".join(f"{v:.0f}" for v in row["box_px"])),
+)
+OBJECT_COLUMNS = (
+    Column("pair", lambda row: row["pair_id"].split("+")[0]),
+    Column("class", lambda row: row["class"]),
+    Column("score", lambda row: f"{row['score']:.2f}", "right"),
+    Column("range m", lambda row: f"{row['range_m']:.3f}", "right"),
+    Column("IQR m", lambda row: f"{row['range_q25_m']:.2f}-{row['range_q75_m']:.2f}", "right"),
+    Column(
+        "X Y Z (rig, m)",
+        lambda row: " ".join(f"{row[k]:.2f}" for k in ("x_m", "y_m", "z_m")),
+        "right",
+    ),
+    Column("kp", lambda row: str(row["n_keypoints"]), "right"),
+    Column("method", lambda row: row["method"], "right"),
+)
+OBJECT_KEYS = (
+    "pair_id",
+    "object",
+    "class",
+    "score",
+    "range_m",
+    "range_q25_m",
+    "range_q75_m",
+    "x_m",
+    "y_m",
+    "z_m",
+    "n_keypoints",
+    "method",
+)
+
+
+def print_detections(out: Output, result: dict, store: str, limit: int = 15) -> None:
+    """The detections table of the run: counts by class, then the highest-scoring boxes (the
+    JSON holds every box)."""
     from schemas import ArtifactRef
     from storage import open_store
 
     table = open_store(store).read_table(ArtifactRef.from_dict(result["detections"])).to_pylist()
-    if not table:
-        console.print("detections: none")
-        return
+    rows = [
+        {
+            **{k: row[k] for k in ("pair_id", "side", "product_id", "class", "score")},
+            "box_px": [row[k] for k in ("x0", "y0", "x1", "y1")],
+        }
+        for row in sorted(table, key=lambda row: -row["score"])
+    ]
     by_class: dict[str, int] = {}
-    for row in table:
+    for row in rows:
         by_class[row["class"]] = by_class.get(row["class"], 0) + 1
-    shown = sorted(table, key=lambda row: -row["score"])[:limit]
-    view = Table(
-        title=f"detections: {len(table)} ("
+    out.put("detections_by_class", dict(sorted(by_class.items())))
+    if not rows:
+        out.put("detections", rows)
+        out.show("detections: none")
+        return
+    title = (
+        f"detections: {len(rows)} ("
         + ", ".join(f"{n} {c}" for c, n in sorted(by_class.items()))
-        + f"); the {len(shown)} highest scores"
+        + f"); the {min(len(rows), limit)} highest scores"
     )
-    for column in ("pair", "side", "class", "score", "box x0 y0 x1 y1 (px)"):
-        view.add_column(column, justify="right" if column == "score" else "left")
-    for row in shown:
-        box = " ".join(f"{row[k]:.0f}" for k in ("x0", "y0", "x1", "y1"))
-        view.add_row(row["pair_id"], row["side"], row["class"], f"{row['score']:.2f}", box)
-    console.print(view)
-    console.print(f"model sha256 {table[0]['model_sha256'][:16]}...")
+    out.table("detections", rows, DETECTION_COLUMNS, title, limit)
+    sha = table[0]["model_sha256"]
+    out.fact("detector_sha256", sha, f"model sha256 {sha[:16]}...")
 
 
-def print_objects(result: dict, store: str, limit: int = 15) -> None:
-    """The objects table of the run (nearest first) and its rejection counts."""
+def print_objects(out: Output, result: dict, store: str, limit: int = 15) -> None:
+    """The objects table of the run, nearest first (the JSON holds every object), and its
+    rejection counts."""
     from schemas import ArtifactRef
     from storage import open_store
 
@@ -156,25 +214,15 @@ def print_objects(result: dict, store: str, limit: int = 15) -> None:
     refused: dict[str, int] = {}
     for row in opened.read_table(ArtifactRef.from_dict(result["match_rejections"])).to_pylist():
         refused[row["reason"]] = refused.get(row["reason"], 0) + row["objects"]
-    shown = sorted(objects, key=lambda row: row["range_m"])[:limit]
-    view = Table(title=f"objects: {len(objects)} with a distance; the {len(shown)} nearest")
-    for column in ("pair", "class", "score", "range m", "IQR m", "X Y Z (rig, m)", "kp", "method"):
-        view.add_column(column, justify="left" if column in ("pair", "class") else "right")
-    for row in shown:
-        xyz = " ".join(f"{row[k]:.2f}" for k in ("x_m", "y_m", "z_m"))
-        view.add_row(
-            row["pair_id"].split("+")[0],
-            row["class"],
-            f"{row['score']:.2f}",
-            f"{row['range_m']:.3f}",
-            f"{row['range_q25_m']:.2f}-{row['range_q75_m']:.2f}",
-            xyz,
-            str(row["n_keypoints"]),
-            row["method"],
-        )
-    console.print(view)
+    rows = [{k: row[k] for k in OBJECT_KEYS} for row in sorted(objects, key=lambda r: r["range_m"])]
+    title = f"objects: {len(rows)} with a distance; the {min(len(rows), limit)} nearest"
+    out.table("objects", rows, OBJECT_COLUMNS, title, limit)
     dropped = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in sorted(refused.items()))
-    console.print(f"objects dropped before triangulation: {dropped or 'none'}")
+    out.fact(
+        "objects_dropped",
+        dict(sorted(refused.items())),
+        f"objects dropped before triangulation: {dropped or 'none'}",
+    )
 
 
 def nightly(
@@ -200,6 +248,7 @@ def nightly(
             min=1, show_default=False, help="Pairs in each part, with --dask [default: 16]."
         ),
     ] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Run the nightly flow on a drop: ingest (products, pairs, quarantine), enhance, detect,
     match and triangulate (each object's distance)."""
@@ -221,7 +270,9 @@ def nightly(
         )
     except Exception as err:  # noqa: BLE001 - whatever failed the run, say what and exit non-zero
         run_failed("nightly run", err)
-    print_summary(result, store)
+    out = Output(as_json)
+    print_summary(out, result, store)
+    out.done()
     if nothing_usable(result["counts"]):
         warn_nothing_usable(result["counts"], drop, store)
 
@@ -231,8 +282,10 @@ def demo(
         Path, typer.Option("--out", help="Where to put the demo drop and store.")
     ] = Path("rover-vision-demo"),
     seed: Annotated[int, typer.Option(help="Seed of the generated drop.")] = 0,
+    as_json: JsonFlag = False,
 ) -> None:
-    """Generate a small synthetic drop and run the nightly flow on it."""
+    """Generate a small synthetic drop and run the nightly flow on it (the tables show the 15
+    highest-scoring detections and nearest objects; --json holds them all)."""
     drop, store = out / "drop", out / "store"
     check_output_folder(out, "--out")
     check_output_folder(drop, "--out")
@@ -245,17 +298,20 @@ def demo(
             # differently in every view, and placing the frames by SfM (reconstruct) fails
             options = SynthOptions(sites=1, frames=3, seed=seed, preview=True, supersample=True)
             generate(drop, options)
-    console.print(
-        f"drop:  {drop / 'nav'}  (truth in {drop / 'truth'}, preview {drop / 'preview.png'})"
-    )
+    out = Output(as_json)
+    out.put("drop", drop / "nav")
+    out.put("truth", drop / "truth")
+    out.put("preview", drop / "preview.png")
+    out.show(f"drop:  {drop / 'nav'}  (truth in {drop / 'truth'}, preview {drop / 'preview.png'})")
     try:
         result = run_nightly(str(drop), str(store), DEFAULT_WINDOW_S)
     except Exception as err:  # noqa: BLE001 - as in nightly
         run_failed("nightly run", err)
-    print_summary(result, str(store))
-    print_detections(result, str(store))
-    print_objects(result, str(store))
-    console.print(f"inspect: rover-vision store catalog {store}")
+    print_summary(out, result, str(store))
+    print_detections(out, result, str(store))
+    print_objects(out, result, str(store))
+    out.show(f"inspect: rover-vision store catalog {store}")
+    out.done()
 
 
 def depth(
@@ -275,6 +331,7 @@ def depth(
             help="Folder for preview PNGs (default: STORE/../depth-previews for a local store; none on S3)."
         ),
     ] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Dense range maps of a drop's left frames: ingest, enhance, detect, match (found in the
     store when the nightly flow ran) and depth, with a preview PNG per frame."""
@@ -310,10 +367,41 @@ def depth(
     folder = previews
     if folder is None and "://" not in store:
         folder = Path(store).parent / "depth-previews"
-    print_depth(result, store, folder)
+    out = Output(as_json)
+    print_depth(out, result, store, folder)
+    out.done()
 
 
-def print_depth(result: dict, store: str, previews: Path | None) -> None:
+def _alignment(row: dict) -> str:
+    """How a monocular map's fit to stereo went, in words ("" for a map that was not fitted)."""
+    if row["align_ok"] is None:
+        return ""
+    fit = "ok" if row["align_ok"] else f"flagged: {row['align_reason']}"
+    if row["align_residual"] is not None:
+        fit += f" ({row['align_inliers']}/{row['align_points']} points, residual {row['align_residual']:.3f})"
+    return fit
+
+
+DEPTH_COLUMNS = (
+    Column("frame", lambda row: row["product_id"]),
+    Column("map", lambda row: row["map"]),
+    Column("with range", lambda row: f"{row['valid_share']:.1%}", "right"),
+    Column("alignment", _alignment),
+)
+DEPTH_KEYS = (
+    "pair_id",
+    "product_id",
+    "map",
+    "valid_share",
+    "align_ok",
+    "align_reason",
+    "align_points",
+    "align_inliers",
+    "align_residual",
+)
+
+
+def print_depth(out: Output, result: dict, store: str, previews: Path | None) -> None:
     """The maps made, a row per frame and map, and the previews written."""
     import cv2
 
@@ -326,17 +414,14 @@ def print_depth(result: dict, store: str, previews: Path | None) -> None:
 
     opened = open_store(store)
     rows = opened.read_table(ArtifactRef.from_dict(result["depth"])).to_pylist()
-    table = Table(title=f"depth maps ({len(rows)}), store {store}")
-    for column in ("frame", "map", "with range", "alignment"):
-        table.add_column(column, justify="right" if column == "with range" else "left")
-    for row in rows:
-        fit = ""
-        if row["align_ok"] is not None:
-            fit = "ok" if row["align_ok"] else f"flagged: {row['align_reason']}"
-            if row["align_residual"] is not None:
-                fit += f" ({row['align_inliers']}/{row['align_points']} points, residual {row['align_residual']:.3f})"
-        table.add_row(row["product_id"], row["map"], f"{row['valid_share']:.1%}", fit)
-    console.print(table)
+    out.put("store", store)
+    out.table(
+        "maps",
+        [{k: row[k] for k in DEPTH_KEYS} for row in rows],
+        DEPTH_COLUMNS,
+        f"depth maps ({len(rows)}), store {store}",
+    )
+    out.put("previews", previews)
     for row in rows:
         if row["map"] == "stereo" and row["valid_share"] < NEARLY_EMPTY_SHARE:
             console.print(
@@ -359,7 +444,37 @@ def print_depth(result: dict, store: str, previews: Path | None) -> None:
         path = previews / f"{row['product_id']}.png"
         if not cv2.imwrite(str(path), preview(decode_image(images[row["product_id"]]), depth_map)):
             fail(f"{path}: could not write the preview", 1)
-    console.print(f"previews: {previews}")
+    out.show(f"previews: {previews}")
+
+
+PERCEIVE_COLUMNS = (
+    Column("#", lambda row: str(row["rank"]), "right"),
+    Column("class", lambda row: row["class"]),
+    Column("score", lambda row: f"{row['score']:.2f}", "right"),
+    Column("range m", lambda row: f"{row['range_m']:.3f}", "right"),
+    Column("IQR m", lambda row: f"{row['range_q25_m']:.2f}-{row['range_q75_m']:.2f}", "right"),
+    Column("X", lambda row: f"{row['x_m']:.2f}", "right"),
+    Column("Y", lambda row: f"{row['y_m']:.2f}", "right"),
+    Column("Z", lambda row: f"{row['z_m']:.2f}", "right"),
+    Column("kp", lambda row: str(row["n_keypoints"]), "right"),
+    Column(
+        "miss mm",
+        lambda row: "-" if math.isnan(row["miss_m"]) else f"{row['miss_m'] * 1e3:.1f}",
+        "right",
+    ),
+    Column(
+        "method",
+        lambda row: row["method"] + (" (beyond training)" if row["beyond_training"] else ""),
+        "right",
+    ),
+)
+
+
+def _object_row(rank: int, found: ObjectDistance) -> dict:
+    """An object of the onboard chain, its fields named as the store's objects table names
+    them (`class`), with its rank by range."""
+    row = asdict(found)
+    return {"rank": rank, "class": row.pop("cls"), **row}
 
 
 def _grey_image(path: Path):
@@ -387,7 +502,7 @@ def perceive(
         str,
         typer.Option(help="auto (the shipped network for this rig, else CAHV), cahv or ann."),
     ] = "auto",
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    as_json: JsonFlag = False,
 ) -> None:
     """Detect the objects of one pair and measure their distances (no Prefect, no store)."""
     from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch, read_model
@@ -413,50 +528,22 @@ def perceive(
     if method not in ("auto", "cahv", "ann") or (method == "ann" and network is None):
         fail(f"method {method!r}: no network for this rig, or unknown")
     result = perceive_pair(images[0], images[1], stereo, model, network)
-    if as_json:
-        rows = [
-            {
-                k: (None if isinstance(v, float) and math.isnan(v) else v)
-                for k, v in asdict(o).items()
-            }
-            for o in result.objects
-        ]
-        out = {"objects": rows, "rejected": result.rejected, "milliseconds": result.milliseconds}
-        typer.echo(json.dumps(out, indent=2))
-        return
-    table = Table(title=f"{left.name}: {len(result.objects)} objects (rig frame, metres)")
-    for column in (
-        "#",
-        "class",
-        "score",
-        "range m",
-        "IQR m",
-        "X",
-        "Y",
-        "Z",
-        "kp",
-        "miss mm",
-        "method",
-    ):
-        table.add_column(column, justify="left" if column == "class" else "right")
-    for k, o in enumerate(sorted(result.objects, key=lambda o: o.range_m), 1):
-        table.add_row(
-            str(k),
-            o.cls,
-            f"{o.score:.2f}",
-            f"{o.range_m:.3f}",
-            f"{o.range_q25_m:.2f}-{o.range_q75_m:.2f}",
-            f"{o.x_m:.2f}",
-            f"{o.y_m:.2f}",
-            f"{o.z_m:.2f}",
-            str(o.n_keypoints),
-            "-" if math.isnan(o.miss_m) else f"{o.miss_m * 1e3:.1f}",
-            o.method + (" (beyond training)" if o.beyond_training else ""),
-        )
-    console.print(table)
+    nearest = sorted(result.objects, key=lambda o: o.range_m)
+    rows = [_object_row(rank, found) for rank, found in enumerate(nearest, 1)]
+    out = Output(as_json)
+    out.table(
+        "objects", rows, PERCEIVE_COLUMNS, f"{left.name}: {len(rows)} objects (rig frame, metres)"
+    )
     dropped = ", ".join(f"{n} {r.replace('_', ' ')}" for r, n in result.rejected.items() if n)
     detections = sum(map(len, result.detections))
-    console.print(f"detections {detections} (left + right); dropped: {dropped or 'none'}")
-    console.print(
-        "ms: " + ", ".join(f"{stage} {ms:.0f}" for stage, ms in result.milliseconds.items())
+    out.fact(
+        "rejected",
+        result.rejected,
+        f"detections {detections} (left + right); dropped: {dropped or 'none'}",
     )
+    out.fact(
+        "milliseconds",
+        result.milliseconds,
+        "ms: " + ", ".join(f"{stage} {ms:.0f}" for stage, ms in result.milliseconds.items()),
+    )
+    out.done()

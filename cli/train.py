@@ -7,10 +7,19 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from cli.checks import check_output_file, check_output_folder, check_store
-from cli.common import SCORE_NAMES, console, fail, prefect_defaults, require_train_extra, score_cell
+from cli.common import (
+    SCORE_NAMES,
+    Column,
+    JsonFlag,
+    Output,
+    console,
+    fail,
+    prefect_defaults,
+    require_train_extra,
+    score_cell,
+)
 from training.train_detector import DetectorTrainConfig
 
 _TRAIN = DetectorTrainConfig()
@@ -149,6 +158,20 @@ def quantize_detector(
     )
 
 
+NETWORK_COLUMNS = (
+    Column("variant", lambda row: row["variant"]),
+    Column("vs CAHV median", lambda row: f"{row['vs_cahv_median_cm']:.4f} cm", "right"),
+    Column("IQR", lambda row: "{:.4f}-{:.4f} cm".format(*row["vs_cahv_iqr_cm"]), "right"),
+    Column("vs truth median", lambda row: f"{row['vs_truth_median_cm']:.4f} cm", "right"),
+    Column("sha256", lambda row: row["sha256"][:16], "right"),
+    Column(
+        "current",
+        lambda row: "promoted" if row["promoted"] else "kept the current one",
+        "right",
+    ),
+)
+
+
 def train_ann(
     store: Annotated[str, typer.Option(help="The store holding the training set.")],
     out: Annotated[
@@ -167,6 +190,7 @@ def train_ann(
         str | None,
         typer.Option("--rig", help="Only this rig's network (a rig id; default: every rig's)."),
     ] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Train the distance network (both variants), score it, write ONNX + card, register it."""
     require_train_extra("train-ann", "torch", "onnx")
@@ -183,17 +207,17 @@ def train_ann(
             )
     except (LookupError, ValueError, TypeError) as err:
         fail(str(err))
-    table = Table(title="distance networks, test split, 1-10 m")
-    for column in ("variant", "vs CAHV median", "IQR", "vs truth median", "sha256", "current"):
-        table.add_column(column, justify="left" if column == "variant" else "right")
-    for name, trained in result.items():
-        v, t = trained["scores"]["vs_cahv"], trained["scores"]["vs_truth"]
-        table.add_row(
-            name,
-            f"{v['median_cm']:.4f} cm",
-            f"{v['iqr_cm'][0]:.4f}-{v['iqr_cm'][1]:.4f} cm",
-            f"{t['median_cm']:.4f} cm",
-            trained["sha256"][:16],
-            "promoted" if trained["promoted"] else "kept the current one",
-        )
-    console.print(table)
+    rows = [
+        {
+            "variant": name,
+            "vs_cahv_median_cm": trained["scores"]["vs_cahv"]["median_cm"],
+            "vs_cahv_iqr_cm": trained["scores"]["vs_cahv"]["iqr_cm"],
+            "vs_truth_median_cm": trained["scores"]["vs_truth"]["median_cm"],
+            "sha256": trained["sha256"],
+            "promoted": trained["promoted"],
+        }
+        for name, trained in result.items()
+    ]
+    output = Output(as_json)
+    output.table("networks", rows, NETWORK_COLUMNS, "distance networks, test split, 1-10 m")
+    output.done()
