@@ -486,11 +486,37 @@ def _grey_image(path: Path):
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 
+# --rig files read as product labels, their model taken from the label: the Mars 2020 feed's
+# JSON, PDS3 labels (a PDS4 label's model is the drop's calibration file: give that)
+_LABELS_WITH_MODELS = (".json", ".lbl", ".img")
+
+
+def _camera_model(path: Path, units: str):
+    """A --rig file's camera model: a CAHV-family model file (in `units`), or a product label
+    that carries one (in metres, as labels give it), read as ingest reads it."""
+    from rovervision.camera import read_model
+
+    if path.suffix.lower() not in _LABELS_WITH_MODELS:
+        return read_model(path, units=units)  # type: ignore[arg-type]
+    from rovervision.archive.readers import read_product
+    from rovervision.archive.records import NotAProduct, ProductError
+    from storage.drops import open_drop
+
+    try:
+        return read_product(path.name, open_drop(str(path.parent)), {}, {}).model
+    except (ProductError, NotAProduct) as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
 def perceive(
     left: Annotated[Path, typer.Argument(help="Left NavCam image (PNG).")],
     right: Annotated[Path, typer.Argument(help="Right NavCam image (PNG).")],
     rig: Annotated[
-        tuple[Path, Path], typer.Option(help="Left and right camera model files (CAHV family).")
+        tuple[Path, Path],
+        typer.Option(
+            help="Left and right camera models: CAHV-family model files, or the images' "
+            "labels that carry them (Mars 2020 feed JSON, PDS3 .LBL)."
+        ),
     ],
     units: Annotated[str, typer.Option(help="Length unit of the model files: m or mm.")] = "m",
     detector: Annotated[
@@ -505,14 +531,14 @@ def perceive(
     as_json: JsonFlag = False,
 ) -> None:
     """Detect the objects of one pair and measure their distances (no Prefect, no store)."""
-    from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch, read_model
+    from rovervision.camera import CameraModelError, StereoRig, image_size_mismatch
     from rovervision.detect import Detector, DetectorConfig
     from rovervision.distance_net import shipped_network
     from rovervision.perceive import perceive_pair
     from rovervision.shipped import DETECTOR_FLIGHT, shipped_model
 
     try:
-        models = [read_model(path, units=units) for path in rig]  # type: ignore[arg-type]
+        models = [_camera_model(path, units) for path in rig]
         stereo = StereoRig(*models)
         model = Detector(
             detector or shipped_model(DETECTOR_FLIGHT), DetectorConfig(threads=threads)

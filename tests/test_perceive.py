@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -151,3 +152,23 @@ def test_cli_prints_json_and_names_bad_input(drop, tmp_path):
     assert bad.exit_code == 2 and "small.png" in bad.output and "1024x1024" in bad.output
     wrong_units = CliRunner().invoke(app, [*args, "--units", "km"])
     assert wrong_units.exit_code == 2
+
+
+FEED_PAIR = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_raw_api_pair"
+FEED_STEM = "NRF_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
+
+
+def test_perceive_takes_the_feeds_json_as_the_rig():
+    """A real Mars 2020 pair as the raw-image feed gives it: each image's JSON holds its
+    CAHVORE model, which --rig reads as ingest does (as the model ingest records)."""
+    if not FEED_PAIR.is_dir():
+        pytest.skip("the real Mars 2020 pair is in the project's shared folder, absent here")
+    left, right = (FEED_PAIR / f"N{side}F{FEED_STEM[3:]}" for side in "LR")
+    args = ["perceive", f"{left}.png", f"{right}.png", "--rig", f"{left}.json", f"{right}.json"]
+    result = CliRunner().invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    objects = json.loads(result.stdout)["objects"]
+    assert objects and all(1.0 < o["range_m"] < 20.0 for o in objects)
+    assert {o["method"] for o in objects} == {"cahv"}  # no network serves this rig
+    not_a_label = CliRunner().invoke(app, [*args[:4], f"{left}.png", f"{right}.json"])
+    assert not_a_label.exit_code == 2
