@@ -94,10 +94,10 @@ def figures(work: Path, seed: int, what: list[str], sites: int, frames: int) -> 
         dist = _scores(work, drop, "eval-distances", ["--pairs", "all"])
         found["objects median error % 1-10 m"] = dist.get("objects_vs_truth_median_pct")
         for band in BANDS:
-            ann = _band(dist, band, "ann_vs_cahv_median_cm")
+            paper = _band(dist, band, "paper_vs_cahv_median_cm")
             cahv = _band(dist, band, "cahv_vs_truth_median_cm")
             found[f"paper vs CAHV / CAHV vs truth {band} m"] = (
-                ann / cahv if ann is not None and cahv else None
+                paper / cahv if paper is not None and cahv else None
             )
     if "site" in what:
         site = _scores(work, _drop(work, seed, sites, frames, True), "eval-site", [])

@@ -182,7 +182,7 @@ def check_input_folder(path: Path, option: str) -> None:
 
 
 def check_input_file(path: Path, option: str) -> None:
-    """A file to read (`--detector`, `--ann`): there, a file, and readable."""
+    """A file to read (`--detector`, `--paper`): there, a file, and readable."""
     info = _stat(path.expanduser().absolute(), str(path))
     if info is None:
         fail(f"{path}: no such file ({option})")

@@ -154,10 +154,10 @@ def eval_distances(
             help="Folder for the PNG plots (default: beside the JSON; none with --json -)."
         ),
     ] = None,
-    ann: Annotated[
+    paper: Annotated[
         Path | None, typer.Option(help="The paper network (default: the shipped one).")
     ] = None,
-    pinn: Annotated[
+    physics: Annotated[
         Path | None, typer.Option(help="The physics-informed one (default: the shipped one).")
     ] = None,
     pairs: Annotated[
@@ -178,7 +178,7 @@ def eval_distances(
         check_output_file(json_out, "--json")
     if plots is not None:
         check_output_folder(plots, "--plots")
-    for path, option in ((ann, "--ann"), (pinn, "--pinn")):
+    for path, option in ((paper, "--paper"), (physics, "--physics")):
         if path is not None:
             check_input_file(path, option)
     from rovervision.shipped import shipped_model
@@ -193,8 +193,8 @@ def eval_distances(
 
     try:
         networks = {
-            "ann": ann or shipped_model("distance-paper.onnx"),
-            "pinn": pinn or shipped_model("distance-physics.onnx"),
+            "paper": paper or shipped_model("distance-paper.onnx"),
+            "physics": physics or shipped_model("distance-physics.onnx"),
         }
         with console.status(f"running the nightly and training-set flows on {drop}"):
             night = nightly(drop=drop, store=store)
@@ -250,11 +250,11 @@ def draw_distance_plots(arrays: dict, folder: Path) -> list[Path]:
 
 # The band table's rows: label, and the key of each band's median it shows.
 BAND_ROWS = {
-    "ANN vs CAHV cm": "ann_vs_cahv_median_cm",
-    "PINN vs CAHV cm": "pinn_vs_cahv_median_cm",
+    "paper vs CAHV cm": "paper_vs_cahv_median_cm",
+    "physics vs CAHV cm": "physics_vs_cahv_median_cm",
     "CAHV vs truth cm": "cahv_vs_truth_median_cm",
-    "ANN vs truth cm": "ann_vs_truth_median_cm",
-    "PINN vs truth cm": "pinn_vs_truth_median_cm",
+    "paper vs truth cm": "paper_vs_truth_median_cm",
+    "physics vs truth cm": "physics_vs_truth_median_cm",
     "CAHV vs truth %": "cahv_vs_truth_median_pct",
     "objects vs truth %": "objects_vs_truth_median_pct",
 }

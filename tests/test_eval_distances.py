@@ -12,11 +12,11 @@ from cli.main import app
 from synth.generate import SynthOptions, generate
 
 KEYS = {
-    "ann_vs_cahv_median_cm",
-    "ann_vs_cahv_iqr_cm",
-    "pinn_vs_cahv_median_cm",
+    "paper_vs_cahv_median_cm",
+    "paper_vs_cahv_iqr_cm",
+    "physics_vs_cahv_median_cm",
     "cahv_vs_truth_median_cm",
-    "ann_vs_truth_median_cm",
+    "paper_vs_truth_median_cm",
     "objects_vs_truth_median_pct",
     "n_points",
     "n_objects",
@@ -41,8 +41,8 @@ def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     figures = json.loads(out.read_text())
     assert KEYS <= set(figures) and figures["held_out_pairs"] == 3
-    assert figures["n_points"] > 200 and len(figures["ann_vs_cahv_iqr_cm"]) == 2
-    assert figures["ann_vs_cahv_median_cm"] <= 2.26 and figures["pinn_vs_cahv_median_cm"] <= 0.5
+    assert figures["n_points"] > 200 and len(figures["paper_vs_cahv_iqr_cm"]) == 2
+    assert figures["paper_vs_cahv_median_cm"] <= 2.26 and figures["physics_vs_cahv_median_cm"] <= 0.5
     assert figures["cahv_vs_truth_median_pct"] <= 1.0
     _check_bands(figures, result.output)
     for plot in ("true_vs_predicted.png", "error_by_distance.png"):
@@ -58,7 +58,7 @@ def _check_bands(figures: dict, output: str) -> None:
     assert [b["band_m"] for b in bands] == [[1, 2], [2, 5], [5, 10], [10, 20]]
     assert figures["sigma_d_px"] == 0.25 and bands[0]["n_points"] > 100
     for band in bands:
-        assert (band["ann_vs_cahv_median_cm"] is None) == (band["n_points"] == 0)
+        assert (band["paper_vs_cahv_median_cm"] is None) == (band["n_points"] == 0)
         assert (band["objects_vs_truth_median_pct"] is None) == (band["n_objects"] == 0)
         lo, hi = band["band_m"]
         near, far = band["stereo_limit_cm_at_edges"]

@@ -32,7 +32,7 @@ ERRORS_M = np.array([0.01, 0.03, 0.02, 0.05, 0.04, 0.06, 0.09, 0.5, 0.7])
 
 def _per_point() -> dict[str, np.ndarray]:
     per_point = {name: ERRORS_M.copy() for name in BAND_FIGURES.values()}
-    per_point["pinn_vs_truth"][1] = NAN  # a keypoint the truth cannot score: left out
+    per_point["physics_vs_truth"][1] = NAN  # a keypoint the truth cannot score: left out
     per_point["cahv_vs_truth_pct"] = ERRORS_M / TRUE_RANGE
     return per_point
 
@@ -51,11 +51,11 @@ def test_each_band_holds_its_keypoints_and_objects():
 
 def test_band_medians_are_those_of_its_keypoints():
     near, middle, far, _ = _bands()
-    assert near["ann_vs_cahv_median_cm"] == pytest.approx(2.0)  # 1, 3, 2 cm
-    assert near["pinn_vs_truth_median_cm"] == pytest.approx(1.5)  # 1, 2 cm: the NaN is out
+    assert near["paper_vs_cahv_median_cm"] == pytest.approx(2.0)  # 1, 3, 2 cm
+    assert near["physics_vs_truth_median_cm"] == pytest.approx(1.5)  # 1, 2 cm: the NaN is out
     assert middle["cahv_vs_truth_median_cm"] == pytest.approx(5.0)  # 5, 4, 6 cm
     assert middle["cahv_vs_truth_median_pct"] == pytest.approx(4 / 3)  # 2.5, 1.33, 1.20 %
-    assert far["ann_vs_truth_median_cm"] == pytest.approx(9.0)
+    assert far["paper_vs_truth_median_cm"] == pytest.approx(9.0)
     assert near["objects_vs_truth_median_pct"] == pytest.approx(2.0)
     assert far["objects_vs_truth_median_pct"] == pytest.approx(0.2)
 

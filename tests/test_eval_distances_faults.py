@@ -51,8 +51,8 @@ def staged(drop, tmp_path_factory):
 def _evaluate(staged, drop, splits):
     store, made = staged
     networks = {
-        "ann": shipped_model("distance-paper.onnx"),
-        "pinn": shipped_model("distance-physics.onnx"),
+        "paper": shipped_model("distance-paper.onnx"),
+        "physics": shipped_model("distance-physics.onnx"),
     }
     refs = (made[name] for name in ("training_set", "objects", "matches"))
     return evaluate(store, *refs, drop / "truth", networks, splits)
@@ -89,7 +89,7 @@ def test_nan_becomes_null_in_lists_and_dicts_alike():
 
 def _arrays(n: int, fill: float) -> dict:
     points = np.full((n, 3), fill)
-    return {"cahv": points, "truth": points, "origin": np.zeros(3), "ann": points, "pinn": points}
+    return {"cahv": points, "truth": points, "origin": np.zeros(3), "paper": points, "physics": points}
 
 
 @pytest.mark.parametrize("arrays", [_arrays(0, 1.0), _arrays(40, math.nan)], ids=["empty", "nan"])

@@ -12,7 +12,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
 
-NAMES = {"ann": "paper network", "pinn": "physics-informed network"}
+NAMES = {"paper": "paper network", "physics": "physics-informed network"}
 EDGES_M = np.array([0.5, 1, 1.5, 2, 3, 5, 7.5, 10, 15, 20])  # bins of the error plot
 
 
@@ -25,7 +25,7 @@ def plot_true_vs_predicted(arrays: dict, out: Path) -> Path | None:
     and no file, where no keypoint has both distances finite."""
     reference = _ranges(arrays["cahv"], arrays["origin"])
     predicted = {
-        name: _ranges(arrays[name], arrays["origin"]) for name in ("ann", "pinn") if name in arrays
+        name: _ranges(arrays[name], arrays["origin"]) for name in ("paper", "physics") if name in arrays
     }
     finite = np.isfinite(reference)
     if not any((finite & np.isfinite(ranges)).any() for ranges in predicted.values()):
@@ -62,7 +62,7 @@ def plot_error_by_distance(arrays: dict, out: Path) -> Path | None:
     origin = arrays["origin"]
     cahv, truth = _ranges(arrays["cahv"], origin), _ranges(arrays["truth"], origin)
     curves = {"CAHV vs truth": (cahv, truth)}
-    for name in ("ann", "pinn"):
+    for name in ("paper", "physics"):
         if name in arrays:
             predicted = _ranges(arrays[name], origin)
             curves[f"{NAMES[name]} vs CAHV"] = (predicted, cahv)

@@ -134,11 +134,11 @@ def _median_pct(fractions: np.ndarray) -> float | None:
 # Each band's median and the per-keypoint errors it is taken of (metres or fractions, so
 # x100 gives its cm or %).
 BAND_FIGURES = {
-    "ann_vs_cahv_median_cm": "ann_vs_cahv",
-    "pinn_vs_cahv_median_cm": "pinn_vs_cahv",
+    "paper_vs_cahv_median_cm": "paper_vs_cahv",
+    "physics_vs_cahv_median_cm": "physics_vs_cahv",
     "cahv_vs_truth_median_cm": "cahv_vs_truth",
-    "ann_vs_truth_median_cm": "ann_vs_truth",
-    "pinn_vs_truth_median_cm": "pinn_vs_truth",
+    "paper_vs_truth_median_cm": "paper_vs_truth",
+    "physics_vs_truth_median_cm": "physics_vs_truth",
     "cahv_vs_truth_median_pct": "cahv_vs_truth_pct",
 }
 
@@ -204,15 +204,15 @@ def evaluate(
     tied = object_scores(store, objects, matches, truth, test_pairs)
     per_object = tied[0][in_band(tied[1], BAND_M)]
     summary = {
-        "ann_vs_cahv_median_cm": summary_cm(errors["ann_vs_cahv"])["median_cm"],
-        "ann_vs_cahv_iqr_cm": summary_cm(errors["ann_vs_cahv"])["iqr_cm"],
-        "pinn_vs_cahv_median_cm": summary_cm(errors["pinn_vs_cahv"])["median_cm"],
+        "paper_vs_cahv_median_cm": summary_cm(errors["paper_vs_cahv"])["median_cm"],
+        "paper_vs_cahv_iqr_cm": summary_cm(errors["paper_vs_cahv"])["iqr_cm"],
+        "physics_vs_cahv_median_cm": summary_cm(errors["physics_vs_cahv"])["median_cm"],
         "cahv_vs_truth_median_cm": summary_cm(errors["cahv_vs_truth"])["median_cm"],
         "cahv_vs_truth_median_pct": _median_pct(errors["cahv_vs_truth_pct"]),
-        "ann_vs_truth_median_cm": summary_cm(errors["ann_vs_truth"])["median_cm"],
-        "pinn_vs_truth_median_cm": summary_cm(errors["pinn_vs_truth"])["median_cm"],
+        "paper_vs_truth_median_cm": summary_cm(errors["paper_vs_truth"])["median_cm"],
+        "physics_vs_truth_median_cm": summary_cm(errors["physics_vs_truth"])["median_cm"],
         "objects_vs_truth_median_pct": _median_pct(per_object),
-        "n_points": int(errors["ann_vs_cahv"].size),
+        "n_points": int(errors["paper_vs_cahv"].size),
         "n_objects": int(per_object.size),
         "held_out_pairs": len(test_pairs),
         "splits": list(splits),
