@@ -25,7 +25,7 @@ from rovervision.depth.align import (
     anchors_from_points,
     anchors_from_ranges,
 )
-from rovervision.depth.fuse import FuseConfig, fuse, sure_stereo
+from rovervision.depth.fuse import RangeFusionConfig, fuse, sure_stereo
 from rovervision.depth.maps import DEPTH_ANYTHING, MONO, SOURCE_NAMES
 from rovervision.depth.stereo import StereoConfig, StereoDepth
 from schemas import DEPTH, ArtifactRef, artifact_key
@@ -57,7 +57,7 @@ class DepthConfig:
     mono_weights: str | None = None
     stereo: StereoConfig = field(default_factory=StereoConfig)
     align: AlignConfig = field(default_factory=AlignConfig)
-    fuse: FuseConfig = field(default_factory=FuseConfig)
+    fuse: RangeFusionConfig = field(default_factory=RangeFusionConfig)
     threads: int = 2
     # rows are written once they hold this many bytes of maps: one real frame's maps are a
     # few tens of MB, so a count of pairs would let a chunk's memory grow with the frames' size

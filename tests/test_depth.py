@@ -16,7 +16,7 @@ from rovervision.depth.align import (
     anchors_from_ranges,
     fit_inverse_depth,
 )
-from rovervision.depth.fuse import FuseConfig, fuse
+from rovervision.depth.fuse import RangeFusionConfig, fuse
 from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
 from rovervision.depth.stereo import StereoConfig, StereoDepth
@@ -139,7 +139,7 @@ def test_fusion_keeps_sure_stereo_and_fills_the_rest_from_mono():
     mono_range = np.full(shape, 5.0, np.float32)
     mono_range[3, 3] = np.nan
     mono = RangeMap.from_layers(mono_range, np.full(shape, 0.3), MONO)
-    fused = fuse(stereo, mono, FuseConfig(shrink=1))
+    fused = fuse(stereo, mono, RangeFusionConfig(shrink=1))
     assert fused.source[0, 1] == STEREO and fused.range_m[0, 1] == 5.0
     assert fused.source[0, 0] == MONO and fused.range_m[0, 0] == pytest.approx(5.0)
     assert fused.source[2, 2] == MONO and fused.source[3, 3] == NONE
@@ -162,7 +162,7 @@ def test_fusion_corrects_the_monocular_map_by_the_stereo_around_it():
     columns = (np.arange(shape[1]) // 16) % 2 == 0
     stereo_range = np.where(columns, 4.0, np.nan) * np.ones(shape)
     stereo = RangeMap.from_layers(stereo_range, np.full(shape, 0.004), STEREO)
-    fused = fuse(stereo, mono, FuseConfig(scales_px=(8.0, 32.0), shrink=2))
+    fused = fuse(stereo, mono, RangeFusionConfig(scales_px=(8.0, 32.0), shrink=2))
     filled = fused.source == MONO
     assert filled.sum() == (~columns).sum() * shape[0]
     error = np.abs(fused.range_m[filled] - 4.0) / 4.0
@@ -176,7 +176,7 @@ def test_far_from_any_stereo_the_correction_fades_and_the_fit_band_stays():
     stereo_range = np.full(shape, np.nan)
     stereo_range[:, :32] = 4.0  # stereo only at the left edge
     stereo = RangeMap.from_layers(stereo_range, np.full(shape, 0.004), STEREO)
-    fused = fuse(stereo, mono, FuseConfig(scales_px=(8.0, 32.0), shrink=2))
+    fused = fuse(stereo, mono, RangeFusionConfig(scales_px=(8.0, 32.0), shrink=2))
     near, far = fused.range_m[:, 40], fused.range_m[:, -1]
     assert np.allclose(near, 4.0, rtol=0.02)  # corrected beside the stereo pixels
     assert np.allclose(far, 4.4, rtol=1e-4)  # left as aligned, with the fit's 10 % band

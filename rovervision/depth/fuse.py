@@ -22,7 +22,7 @@ from rovervision.depth.maps import RangeMap
 
 
 @dataclass(frozen=True)
-class FuseConfig:
+class RangeFusionConfig:
     """How the maps are combined (all enter the depth stage's key)."""
 
     max_stereo_error: float = 0.02  # stereo pixels surer than this share of range are kept
@@ -38,7 +38,7 @@ def sure_stereo(stereo: RangeMap, max_stereo_error: float) -> np.ndarray:
 
 
 def local_correction(
-    stereo: RangeMap, mono: RangeMap, conf: FuseConfig
+    stereo: RangeMap, mono: RangeMap, conf: RangeFusionConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pixel: the log factor that takes the monocular range to stereo's, its spread (one
     sigma, as a share of range), and how much of it the stereo pixels support (0-1)."""
@@ -68,11 +68,11 @@ def local_correction(
 
 
 def fuse(
-    stereo: RangeMap | None, mono: RangeMap | None, conf: FuseConfig | None = None
+    stereo: RangeMap | None, mono: RangeMap | None, conf: RangeFusionConfig | None = None
 ) -> RangeMap:
     """Sure stereo pixels, and the locally corrected monocular map at every other pixel it
     covers (stereo's unsure ranges where it covers none); each pixel keeps its source."""
-    conf = conf or FuseConfig()
+    conf = conf or RangeFusionConfig()
     maps = [m for m in (stereo, mono) if m is not None]
     if not maps:
         raise ValueError("fusion needs at least one range map")
