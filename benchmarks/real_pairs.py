@@ -1,6 +1,7 @@
 """Every real stereo pair through the reconstruct flow: its consistency and each stage's cost.
 
     python benchmarks/real_pairs.py [--realdata DIR] [--json PATH] [--pair NAME ...]
+    python benchmarks/real_pairs.py --stereo-seconds [--realdata DIR] [--pair NAME ...]
 
 `--realdata` is the project's shared real-data folder (default: `shared/realdata` beside the
 repository): its Mars 2020 NavCam pairs (`m2020_raw_api_pair/`, and each folder of
@@ -11,7 +12,8 @@ the ground stereo covers, dense stereo against the triangulated SIFT matches, th
 height above the stereo ground plane against its model's, the monocular map against the sure
 stereo, and the hazard map's verdicts. Each pair is reconstructed on its own (its own drop and
 store), stage by stage as the flow runs them, each stage's `run` in a fresh process so that
-its seconds and its peak memory are its own.
+its seconds and its peak memory are its own. `--stereo-seconds` times the depth stage's stereo
+alone instead, on each real pair beside synthetic 1024x1024 frames in the same run.
 """
 
 from __future__ import annotations
@@ -29,18 +31,22 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from rich import box
 from rich.console import Console
 from rich.table import Table
 
 from flows.reconstruct import reconstruct_stages
-from rovervision.camera import StereoRig
+from rovervision.camera import StereoRig, read_model
 from rovervision.camera.triangulate import triangulate
 from rovervision.depth.metrics import depth_scores
+from rovervision.depth.stereo import StereoDepth
+from rovervision.enhance import clahe
 from rovervision.terrain import HAZARD, SAFE, UNKNOWN
 from schemas import ArtifactRef
 from storage import ArtifactStore, open_store
+from synth.generate import SynthOptions, generate
 from tasks import depth, ingest
 from tasks.readers import pair_rigs, read_map, read_terrain
 
@@ -50,6 +56,8 @@ MONO_DEPTH = depth.DepthConfig(mono="mono")  # the shipped monocular network bes
 PLANE_RANGE_M = (2.0, 15.0)  # the ground the plane is fitted to: clear of the rover, not far
 MONO_BAND_M = (1.0, 20.0)
 SURE_STEREO = 0.02  # a sure stereo pixel's error band, as a share of its range
+SYNTHETIC_FRAMES = 3  # --stereo-seconds: rendered 1024x1024 pairs of the Pragyan rig...
+STEREO_ROUNDS = 3  # ...and the times each real pair is timed, a synthetic frame before it
 
 
 @dataclass(frozen=True)
@@ -266,6 +274,65 @@ def pair_figures(store: ArtifactStore, made: dict, mono_ref: ArtifactRef) -> dic
     return figures | hazard_shares(store, made["terrain"])
 
 
+def stereo_inputs(pair: RealPair, scratch: Path) -> tuple[StereoRig, np.ndarray, np.ndarray]:
+    """The pair's rig as ingest reads it (a drop and store of its own) and its two images, grey
+    and CLAHE-enhanced."""
+    drop = scratch / "drop"
+    drop.mkdir(parents=True)
+    for path in pair.files:
+        shutil.copy(path, drop)
+    store = open_store(str(scratch / "store"))
+    made = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs
+    [rig] = pair_rigs(store, made["pairs"]).values()
+    left, right = (clahe(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in (pair.left, pair.right))
+    return rig, left, right
+
+
+def synthetic_inputs(scratch: Path) -> tuple[StereoRig, list[tuple[np.ndarray, np.ndarray]]]:
+    """The Pragyan rig and SYNTHETIC_FRAMES rendered 1024x1024 pairs, CLAHE-enhanced."""
+    generate(scratch, SynthOptions(sites=1, frames=SYNTHETIC_FRAMES, seed=7, size=(1024, 1024)))
+    calibration = scratch / "nav" / "calibration"
+    rig = StereoRig(
+        *(read_model(calibration / f"ch3_nav_{s}_cahv.txt", units="mm") for s in ("left", "right"))
+    )
+    lefts = sorted(scratch.glob("nav/data/calibrated/*/*_ncl_*.png"))
+    rights = sorted(scratch.glob("nav/data/calibrated/*/*_ncr_*.png"))  # each after its left
+    frames = [
+        tuple(clahe(cv2.imread(str(p), cv2.IMREAD_UNCHANGED)) for p in pair)
+        for pair in zip(lefts, rights, strict=True)
+    ]
+    return rig, frames
+
+
+def stereo_seconds(pairs: list[RealPair], scratch: Path) -> dict:
+    """Median seconds of the depth stage's stereo a pair: synthetic frames and each real pair,
+    interleaved in one run (this machine's speed drifts between hours). A drop's synthetic
+    pairs share one rig, whose grids the stage makes once, so they are timed on one StereoDepth
+    made before; each real pair has its own models, so its StereoDepth is made in its time."""
+    rig, frames = synthetic_inputs(scratch / "synthetic")
+    warm = StereoDepth(rig)
+    warm.range_map(*frames[0])
+    reals = [stereo_inputs(p, scratch / f"stereo-{n}") for n, p in enumerate(pairs)]
+    synthetic: list[float] = []
+    real: dict[str, list[float]] = {p.name: [] for p in pairs}
+    for round_ in range(STEREO_ROUNDS):
+        for number, (pair, (real_rig, left, right)) in enumerate(zip(pairs, reals, strict=True)):
+            start = time.perf_counter()
+            warm.range_map(*frames[(round_ + number) % len(frames)])
+            middle = time.perf_counter()
+            StereoDepth(real_rig).range_map(left, right)
+            synthetic.append(middle - start)
+            real[pair.name].append(time.perf_counter() - middle)
+    per_pair = {name: statistics.median(seconds) for name, seconds in real.items()}
+    every = [s for seconds in real.values() for s in seconds]
+    return {
+        "synthetic_s": statistics.median(synthetic),
+        "real_s": statistics.median(every),
+        "ratio": statistics.median(every) / statistics.median(synthetic),
+        "pairs": per_pair,
+    }
+
+
 def _fmt(value, spec: str) -> str:
     missing = value is None or (isinstance(value, float) and np.isnan(value))
     return "-" if missing else format(value, spec)
@@ -384,12 +451,31 @@ NOTES = (
 )
 
 
+def print_stereo_seconds(console: Console, pairs: list[RealPair]) -> None:
+    """stereo_seconds' figures: each real pair's median seconds and its ratio to a synthetic
+    frame's, then all pairs together."""
+    with (
+        tempfile.TemporaryDirectory(prefix="rv-stereo-seconds-") as scratch,
+        console.status("timing stereo"),
+    ):
+        timed = stereo_seconds(pairs, Path(scratch))
+    console.print(f"synthetic 1024x1024 frame: {timed['synthetic_s']:.2f} s a pair")
+    for name, seconds in timed["pairs"].items():
+        console.print(f"{name}: {seconds:.2f} s, {seconds / timed['synthetic_s']:.2f}x")
+    console.print(f"all real pairs: {timed['real_s']:.2f} s a pair, {timed['ratio']:.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--realdata", type=Path, default=REALDATA, help="the shared real data")
     parser.add_argument("--json", type=Path, help="also write the rows here as JSON")
     parser.add_argument(
         "--pair", action="append", help="reconstruct only this pair (e.g. sol1280/01; repeatable)"
+    )
+    parser.add_argument(
+        "--stereo-seconds",
+        action="store_true",
+        help="time the depth stage's stereo on each pair beside synthetic frames, nothing else",
     )
     args = parser.parse_args()
     console = Console()
@@ -400,6 +486,9 @@ def main() -> None:
     chosen = [p for p in pairs if not args.pair or p.name in args.pair]
     if not chosen:
         parser.error(f"no pair {args.pair} (known: {', '.join(p.name for p in pairs)})")
+    if args.stereo_seconds:
+        print_stereo_seconds(console, chosen)
+        return
     rows = []
     with tempfile.TemporaryDirectory(prefix="rv-real-pairs-") as scratch:
         flat = flat_drop_pairing(pairs, Path(scratch))  # always every pair, tiles beside tiles

@@ -6,8 +6,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from camera_fixtures import distorted_models, isro_rig
 
-from rovervision.camera import StereoRig, read_model
+from rovervision.camera import StereoRig, linearize_pair, read_model
+from rovervision.camera.linearize import pixel_rays
+from rovervision.camera.triangulate import triangulate_rays
 from rovervision.depth import MONO, NONE, STEREO, RangeMap
 from rovervision.depth.align import (
     AlignConfig,
@@ -85,6 +88,37 @@ def test_a_finer_matching_scale_is_no_worse(frames):
     coarse = depth_scores(StereoDepth(rig).range_map(left, right).range_m, truth, (1.0, 10.0))
     fine = StereoDepth(rig, StereoConfig(scale=1.0)).range_map(left, right).range_m
     assert depth_scores(fine, truth, (1.0, 10.0))["abs_rel"] <= coarse["abs_rel"] * 1.2
+
+
+def test_the_aligned_pair_gives_each_disparity_its_point_in_closed_form():
+    """The closed form the stereo ranges take is the two aligned rays' intersection."""
+    pair = linearize_pair(*isro_rig(), scale=0.5)
+    width, height = pair.left.model.image_size
+    rng = np.random.default_rng(5)
+    pixels = rng.uniform([0.0, 0.0], [width - 1.0, height - 1.0], (2000, 2))
+    disparity = rng.uniform(0.5, 250.0, 2000)
+    right = pixels - np.stack([disparity, np.zeros_like(disparity)], axis=1)
+    rays = (*pair.left.model.unproject(pixels), *pair.right.model.unproject(right))
+    expected, miss = triangulate_rays(*rays)
+    assert np.nanmax(miss) < 1e-9  # aligned rays of one row meet
+    np.testing.assert_allclose(pair.points(pixels, disparity), expected, rtol=1e-8, atol=1e-9)
+    behind = pair.points(pixels[:5], -disparity[:5]) - pair.left.model.center
+    assert (behind @ pair.left.model.unit_axis < 0).all()  # no point for a negative disparity
+
+
+@pytest.mark.parametrize("kind", sorted(distorted_models()))
+def test_rays_solved_on_a_grid_are_the_exact_rays(kind):
+    model = distorted_models()[kind]
+    origins, directions = pixel_rays(model)
+    width, height = model.image_size
+    assert directions.shape == (width * height, 3)
+    pick = np.append(np.random.default_rng(0).choice(width * height, 20000, replace=False), -1)
+    pixels = np.stack([pick % (width * height) % width, pick % (width * height) // width], 1)
+    exact_origins, exact = model.unproject(pixels.astype(float))
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", exact, directions[pick]), -1.0, 1.0))
+    # measured: at most 0.0008 px (angle times the focal length) on these models; bound 2.5x
+    assert angle.max() * model.hs < 0.002
+    np.testing.assert_allclose(origins[pick], exact_origins, rtol=0, atol=1e-8)
 
 
 def _relative_of(truth: np.ndarray, rig: StereoRig) -> np.ndarray:

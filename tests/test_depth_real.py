@@ -56,6 +56,17 @@ def test_a_quadrant_tile_gets_a_dense_map(tile):
     assert found.valid[below].mean() > 0.75
 
 
+def test_the_tiles_rays_solved_on_a_grid_are_its_exact_rays(tile):
+    _, rig, depth, _ = tile
+    origins, directions = depth.rays
+    width, height = rig.left.image_size
+    pick = np.random.default_rng(1).choice(width * height, 20000, replace=False)
+    exact_origins, exact = rig.left.unproject(np.stack([pick % width, pick // width], 1) * 1.0)
+    angle = np.arccos(np.clip(np.einsum("ij,ij->i", exact, directions[pick]), -1.0, 1.0))
+    assert angle.max() * rig.left.hs < 0.002  # measured at most 0.0008 px; bound 2.5x
+    np.testing.assert_allclose(origins[pick], exact_origins, rtol=0, atol=1e-8)
+
+
 def test_the_pair_that_crashed_sgbm_gets_its_map():
     """Sol 903 took the depth stage down with a segmentation fault in SGBM: an aligned view
     around the tile's corner axis asked it for some 120,000 disparities."""

@@ -51,6 +51,23 @@ class EpipolarPair:
             right_image, interpolation
         )
 
+    def points(self, pixels: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """The points (N, 3) that left pixels (N, 2) see at their disparities (N,), NaN or
+        behind the cameras where a disparity is not positive.
+
+        The two models share A, H and V and their centres differ along H' alone, so the rays
+        of a left pixel and of the right pixel one disparity to its left meet where the depth
+        along A is the focal length times that offset over the disparity: the point in
+        closed form, with neither pixel unprojected."""
+        left, right = self.left.model, self.right.model
+        offset = float(left.h_prime @ (right.center - left.center))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = left.hs * offset / disparity
+        across = (pixels[:, 0] - left.hc) / left.hs
+        down = (pixels[:, 1] - left.vc) / left.vs
+        along = left.unit_axis + across[:, None] * left.h_prime + down[:, None] * left.v_prime
+        return left.center + depth[:, None] * along
+
 
 def _unit(vec: np.ndarray) -> np.ndarray:
     return vec / np.linalg.norm(vec)
@@ -61,6 +78,46 @@ def _project_pixels(aligned: CAHV, original: CameraModel, xs, ys, range_m: float
     pixels = np.stack([np.ravel(xs), np.ravel(ys)], axis=1).astype(np.float64)
     origins, directions = aligned.unproject(pixels)
     return original.project(origins + range_m * directions)
+
+
+def _coarse_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every `_GRID_STEP`-th pixel's x and y, the grid reaching past the last row and column."""
+    step = _GRID_STEP
+    cols, rows = -(-(width - 1) // step) + 1, -(-(height - 1) // step) + 1
+    return np.meshgrid(np.arange(cols) * step, np.arange(rows) * step)
+
+
+def _fine_positions(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's place on the coarse grid, remap's maps: quarters of a cell, which remap's
+    table of 1/32 steps holds exactly."""
+    return np.meshgrid(
+        np.arange(width, dtype=np.float32) / _GRID_STEP,
+        np.arange(height, dtype=np.float32) / _GRID_STEP,
+    )
+
+
+def pixel_rays(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Each pixel's ray, row-major: origins and unit directions, (height * width, 3) each.
+
+    A non-linear model (CAHVOR, CAHVORE) unprojects by Newton iteration, so its rays are
+    solved on every `_GRID_STEP`-th pixel and interpolated bilinearly between: they are smooth
+    over the whole image, which (unlike an aligned view) has no edge of the field of view.
+    """
+    width, height = _input_size(model)
+    if isinstance(model, CAHV):
+        xs, ys = np.meshgrid(
+            np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
+        )
+        return model.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
+    gx, gy = _coarse_grid(width, height)
+    pixels = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float64)
+    xs, ys = _fine_positions(width, height)
+    rays = []
+    for coarse in model.unproject(pixels):
+        fine = cv2.remap(coarse.reshape(*gx.shape, 3), xs, ys, cv2.INTER_LINEAR)
+        rays.append(fine.reshape(-1, 3))
+    origins, directions = rays
+    return origins, directions / np.linalg.norm(directions, axis=1, keepdims=True)
 
 
 def _source_map(aligned: CAHV, original: CameraModel, range_m: float) -> np.ndarray:
@@ -77,14 +134,10 @@ def _source_map(aligned: CAHV, original: CameraModel, range_m: float) -> np.ndar
         xs, ys = np.meshgrid(np.arange(width), np.arange(height))
         source = _project_pixels(aligned, original, xs, ys, range_m)
         return np.nan_to_num(source, nan=-1.0).reshape(height, width, 2).astype(np.float32)
-    step = _GRID_STEP
-    cols, rows = -(-(width - 1) // step) + 1, -(-(height - 1) // step) + 1
-    gx, gy = np.meshgrid(np.arange(cols) * step, np.arange(rows) * step)
-    coarse = _project_pixels(aligned, original, gx, gy, range_m).reshape(rows, cols, 2)
+    gx, gy = _coarse_grid(width, height)
+    coarse = _project_pixels(aligned, original, gx, gy, range_m).reshape(*gx.shape, 2)
     seen = np.isfinite(coarse).all(axis=2)
-    xs, ys = np.meshgrid(
-        np.arange(width, dtype=np.float32) / step, np.arange(height, dtype=np.float32) / step
-    )
+    xs, ys = _fine_positions(width, height)
     fine = cv2.remap(np.nan_to_num(coarse).astype(np.float32), xs, ys, cv2.INTER_LINEAR)
     whole = cv2.remap(seen.astype(np.float32), xs, ys, cv2.INTER_LINEAR) > 1.0 - 1e-6
     exact = ~whole

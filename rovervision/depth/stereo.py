@@ -13,8 +13,9 @@ speckle filter drop unsure matches; matches beside a disparity jump go too. Each
 is then refined by least squares over a window (`subpixel.refine`), which removes SGBM's
 pull towards whole pixels and gives the disparity's own error: the band is that error, never
 below `sigma_px`. Each disparity map, affine in the image for a plane, is interpolated onto
-the original left pixels, and each pixel's point comes from triangulating the two aligned
-rays, so its range is along its own ray.
+the original left pixels, and each pixel's point is where the two aligned rays meet (in
+closed form: the aligned views differ only in their centres), so its range is along its own
+ray.
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from rovervision.camera import StereoRig, linearize_pair
-from rovervision.camera.linearize import EpipolarPair
-from rovervision.camera.triangulate import triangulate_rays
+from rovervision.camera import CAHV, StereoRig, linearize_pair
+from rovervision.camera.linearize import EpipolarPair, pixel_rays
 from rovervision.depth.maps import STEREO, RangeMap
 from rovervision.depth.sky import sky_mask
 from rovervision.depth.subpixel import SubpixelConfig, refine
@@ -86,7 +86,7 @@ class _Matching:
     def back(self) -> np.ndarray:
         """For each original left pixel, where it lies in the aligned left image."""
         origins, directions = self.stereo.rays
-        at = self.pair.left.model.project(origins + 10.0 * directions)
+        at = _cahv_project(self.pair.left.model, origins + 10.0 * directions)
         width, height = self.stereo.size
         return np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
 
@@ -147,13 +147,13 @@ class _Matching:
         """Matches whose blocks lie inside both originals: a block on the edge of the black
         that surrounds an aligned view matches the other view's edge, at a false disparity."""
         left, right = self.covered
-        ys, xs = np.nonzero(np.isfinite(disparity) & left)
-        at = np.rint(xs - disparity[ys, xs]).astype(np.int64)
-        ok = (at >= 0) & (at < disparity.shape[1])
-        ok[ok] = right[ys[ok], at[ok]]
-        kept = np.full(disparity.shape, np.nan, np.float32)
-        kept[ys[ok], xs[ok]] = disparity[ys[ok], xs[ok]]
-        return kept
+        width = disparity.shape[1]
+        with np.errstate(invalid="ignore"):
+            at = np.rint(np.arange(width, dtype=np.float32) - disparity)
+            ok = left & (at >= 0) & (at < width)  # NaN compares false: unmatched stay out
+        column = np.where(ok, at, 0).astype(np.intp)
+        ok &= np.take_along_axis(right, column, axis=1)
+        return np.where(ok, disparity, np.float32(np.nan)).astype(np.float32)
 
     def ranges(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Range along each original left pixel's ray (NaN: none), and its error band."""
@@ -163,10 +163,7 @@ class _Matching:
         flat = near.ravel()
         keep = np.isfinite(flat)
         at = self.back.reshape(-1, 2)[keep].astype(np.float64)
-        o_left, d_left = self.pair.left.model.unproject(at)
-        shifted = at - np.stack([flat[keep], np.zeros(keep.sum())], 1)
-        o_right, d_right = self.pair.right.model.unproject(shifted)
-        points, _ = triangulate_rays(o_left, d_left, o_right, d_right)
+        points = self.pair.points(at, flat[keep].astype(np.float64))
         origins, directions = self.stereo.rays
         ranges = np.full(flat.shape, np.nan)
         ranges[keep] = np.einsum("ij,ij->i", points - origins[keep], directions[keep])
@@ -193,12 +190,10 @@ class StereoDepth:
 
     @cached_property
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Each original left pixel's own ray: origins and unit directions (row-major)."""
-        width, height = self.size
-        xs, ys = np.meshgrid(
-            np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
-        )
-        return self.rig.left.unproject(np.stack([xs.ravel(), ys.ravel()], axis=1))
+        """Each original left pixel's own ray: origins and unit directions (row-major), a
+        distorted model's solved on a grid (`pixel_rays`): a real tile's own models make them
+        anew for every pair."""
+        return pixel_rays(self.rig.left)
 
     def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
         """The left image's range map from the pair (enhanced or raw grey images)."""
@@ -221,6 +216,18 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     return image
+
+
+def _cahv_project(model: CAHV, points: np.ndarray) -> np.ndarray:
+    """`model.project` of many points (N, 3) by three dot products a row: OpenBLAS splits the
+    one (N, 3) x (3, 3) product it would take across threads, which on busy cores costs
+    several times the product itself."""
+    offsets = points - model.center
+    h, v, a = (np.einsum("ij,j->i", offsets, axis) for axis in (model.h, model.v, model.a))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = np.stack([h / a, v / a], axis=1)
+    pixels[~(a > 0)] = np.nan
+    return pixels
 
 
 def _drop_edges(disparity: np.ndarray, window: int, ratio: float, min_jump_px: float) -> np.ndarray:
