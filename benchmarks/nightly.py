@@ -25,7 +25,10 @@ and the flow run's own (its start and end, its table of outcomes).
 Then the onboard chain (rovervision.perceive) runs on the same pairs, read as the store
 holds them, on one thread, each pair once after a warm-up: with the flow's detector model
 (the same perception: its objects are the flow's) and with the int8 flight build (as it
-flies). Overhead is (flow seconds - onboard seconds) / onboard seconds.
+flies). Overhead is (flow seconds - onboard seconds) / onboard seconds. The goals line gives
+the flow's seconds over the one-thread chain's with the flow's detector, and the flow's
+seconds outside its stages' run()s (start-up, the report, Prefect's task machinery) as a
+share of the flow, with the load average at the end.
 """
 
 from __future__ import annotations
@@ -184,6 +187,8 @@ def _timed_step(clock: Clock, name: str, function: Callable) -> Callable:
     (no Prefect task: its run is all of it)."""
 
     def timed(*args, **kwargs):
+        if clock.current == name:  # called by the step itself (the report's writer): counted
+            return function(*args, **kwargs)
         clock.current, clock.thread = name, threading.get_ident()
         start, cpu = time.perf_counter(), time.process_time()
         try:
@@ -313,6 +318,20 @@ def run_flow(drop: Path, store: Path, console: Console) -> tuple[dict, float, fl
     return result, seconds, cpu, clock
 
 
+def goals(flow_seconds: float, clock: Clock, stages, chain_seconds: float) -> str:
+    """The issue's two goals as this run measured them: the flow's time against the one-thread
+    chain's with the flow's detector (at most 0.67), and the share of the flow outside its
+    stages' run()s, the report and Prefect's task machinery included (at most 10 %)."""
+    inside = sum(clock.run.get(stage.name, 0.0) for stage in stages)
+    ratio = flow_seconds / chain_seconds if chain_seconds > 0 else float("nan")
+    return (
+        f"goals: flow / one-thread chain (flow's detector) = {ratio:.2f} (at most 0.67); "
+        f"outside the stages = {flow_seconds - inside:.2f} s, "
+        f"{_share(flow_seconds - inside, flow_seconds)} of the flow (at most 10 %); "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+
+
 def _share(part: float, whole: float) -> str:
     return f"{part / whole:.0%}" if whole > 0 else "-"
 
@@ -418,6 +437,7 @@ def main() -> None:
         f"{60 * pairs / stages_seconds:.0f} pairs/min, {stages_seconds:.2f} s",
         soft_wrap=True,
     )
+    console.print(goals(flow_seconds, clock, stages, same["pair"]), soft_wrap=True)
     for name, chain in chains.items():
         seconds = chain["seconds"]["pair"]
         line = (

@@ -16,13 +16,17 @@ import numpy as np
 from reports import html
 from reports.contact_sheet import pair_tile
 from reports.run_artifacts import artifact_refs, quarantine_rows, ref, rejection_counts, rows
-from reports.truth import error_by_distance_png, in_band, measured_vs_true_png, true_distances
+from reports.truth import error_by_distance_svg, in_band, measured_vs_true_svg, true_distances
 from storage import ArtifactStore
 
 MAX_PAIRS = 24  # tiles on the contact sheet
 MAX_OBJECT_ROWS = 100
 MAX_QUARANTINE_ROWS = 50
 TILE_JPEG_QUALITY = 82
+SVG = "image/svg+xml"  # the figures of distances
+# what a tile draws of a detection, and of an object
+DETECTION_COLUMNS = ("pair_id", "side", "class", "x0", "y0", "x1", "y1")
+OBJECT_BOX_COLUMNS = ("pair_id", "class", "left_x0", "left_y0", "left_x1", "left_y1", "range_m")
 
 Section = tuple[str, str, html.Html]
 
@@ -143,18 +147,20 @@ def contact_sheet(
     store: ArtifactStore, result: Mapping[str, Any], max_pairs: int = MAX_PAIRS
 ) -> Section:
     """The first `max_pairs` pairs (in time order): left image, boxes, distances."""
-    enhanced = rows(store, result, "enhanced", ["pair_id", "side"])
-    pair_ids = sorted({r["pair_id"] for r in enhanced if r["side"] == "left"})
-    chosen = pair_ids[:max_pairs]
-    from tasks.readers import left_images  # enhanced images, as they are stored
+    from tasks.readers import enhanced_sides, left_images  # enhanced images, as they are stored
 
-    images = left_images(store, ref(result, "enhanced"), set(chosen))
+    enhanced = ref(result, "enhanced")
+    pair_ids = sorted(
+        {pair_id for pair_id, side in enhanced_sides(store, enhanced) if side == "left"}
+    )
+    chosen = pair_ids[:max_pairs]
+    images = left_images(store, enhanced, set(chosen))
     detections: dict[str, list[dict]] = {}
-    for row in rows(store, result, "detections"):
+    for row in rows(store, result, "detections", DETECTION_COLUMNS):
         if row["side"] == "left" and row["pair_id"] in images:
             detections.setdefault(row["pair_id"], []).append(row)
     objects: dict[str, list[dict]] = {}
-    for row in rows(store, result, "objects"):
+    for row in rows(store, result, "objects", OBJECT_BOX_COLUMNS):
         if row["pair_id"] in images:
             objects.setdefault(row["pair_id"], []).append(row)
     tiles = []
@@ -275,12 +281,12 @@ def distances(store: ArtifactStore, result: Mapping[str, Any], truth: str) -> Se
         html.gallery(
             [
                 html.figure(
-                    html.data_uri(measured_vs_true_png(found), "image/png"),
+                    html.data_uri(measured_vs_true_svg(found), SVG),
                     "measured against true distance",
                     "measured against true distance, per object",
                 ),
                 html.figure(
-                    html.data_uri(error_by_distance_png(found), "image/png"),
+                    html.data_uri(error_by_distance_svg(found), SVG),
                     "relative distance error against true distance",
                     "relative error against true distance",
                 ),

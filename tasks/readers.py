@@ -78,12 +78,7 @@ def pairs_of(
     wanted = None if columns is None else list(dict.fromkeys([*IMAGE_COLUMNS, *columns]))
     pending: dict[str, list[dict]] = {}
     sides: dict[str, set[str]] = {}
-    # only which pair has which sides, so the files are not checked here: each is checked
-    # (sha256) below, as it is read for its rows
-    listed = store.read_table(enhanced, columns=["pair_id", "side"], verify=False)
-    for pair_id, side in zip(
-        listed.column("pair_id").to_pylist(), listed.column("side").to_pylist()
-    ):
+    for pair_id, side in enhanced_sides(store, enhanced):
         sides.setdefault(pair_id, set()).add(side)
     for table in store.iter_tables(enhanced, columns=wanted):
         for row in _rows(table):
@@ -149,13 +144,25 @@ def detections_by_image(rows: list[dict]) -> dict[tuple[str, str], list[Detectio
 
 
 def left_images(store: ArtifactStore, enhanced: ArtifactRef, pair_ids: set[str]) -> dict:
-    """pair_id -> its enhanced left image, for the pairs asked."""
-    images = {}
+    """pair_id -> its enhanced left image, for the pairs asked; the stored chunks after the
+    one holding the last of them are not read."""
+    images: dict[str, np.ndarray] = {}
+    if not pair_ids:
+        return images
     for table in store.iter_tables(enhanced, columns=list(IMAGE_COLUMNS)):
         for row in _rows(table):  # pixels as views: only the images asked for are copied
             if row["side"] == "left" and row["pair_id"] in pair_ids:
                 images[row["pair_id"]] = decode_image(row)
+        if len(images) == len(pair_ids):
+            break
     return images
+
+
+def enhanced_sides(store: ArtifactStore, enhanced: ArtifactRef) -> list[tuple[str, str]]:
+    """(pair_id, side) of each enhanced image, from its two small columns alone: the files
+    are checked (sha256) where their pixels are read, not to list them."""
+    listed = store.read_table(enhanced, columns=["pair_id", "side"], verify=False)
+    return list(zip(listed.column("pair_id").to_pylist(), listed.column("side").to_pylist()))
 
 
 def read_map(row: dict, layer: str = "range_m") -> np.ndarray:

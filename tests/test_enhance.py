@@ -11,7 +11,7 @@ from schemas import MANIFEST, get_spec
 from storage import layout, open_store
 from synth.generate import SynthOptions
 from tasks import enhance, ingest
-from tasks.readers import IMAGE_COLUMNS, decode_image, pairs_of
+from tasks.readers import IMAGE_COLUMNS, decode_image, left_images, pairs_of
 
 
 def test_clahe_spreads_a_dim_low_contrast_image():
@@ -71,7 +71,9 @@ def test_other_parameters_are_another_artifact(ingested):
     store, ingest_out = ingested
     inputs = {"pairs": ingest_out["pairs"]}
     a = enhance.stage.execute(enhance.EnhanceConfig(), inputs, store).outputs["enhanced"]
-    b = enhance.stage.execute(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs["enhanced"]
+    b = enhance.stage.execute(enhance.EnhanceConfig(clip_limit=3.0), inputs, store).outputs[
+        "enhanced"
+    ]
     assert a.key != b.key
 
 
@@ -95,9 +97,9 @@ def test_threads_change_neither_the_key_nor_the_rows(ingested, tmp_path):
 
 def test_pairs_of_reads_the_columns_asked_and_views_the_pixels(ingested):
     store, ingest_out = ingested
-    ref = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": ingest_out["pairs"]}, store).outputs[
-        "enhanced"
-    ]
+    ref = enhance.stage.execute(
+        enhance.EnhanceConfig(), {"pairs": ingest_out["pairs"]}, store
+    ).outputs["enhanced"]
     whole = {(r["pair_id"], r["side"]): r for r in store.read_table(ref).to_pylist()}
     pairs = list(pairs_of(store, ref, columns=["mission"]))
     assert len(pairs) == ingest_out["pairs"].rows
@@ -108,6 +110,31 @@ def test_pairs_of_reads_the_columns_asked_and_views_the_pixels(ingested):
             assert not row["pixels"].flags.writeable  # a view of the chunk read
             full = whole[(row["pair_id"], row["side"])]
             np.testing.assert_array_equal(decode_image(row), decode_image(full))
+
+
+def test_left_images_reads_no_chunk_after_the_last_pair_asked(ingested, monkeypatch):
+    store, ingest_out = ingested
+    conf = enhance.EnhanceConfig(chunk_pairs=1)  # a stored chunk a pair
+    ref = enhance.stage.execute(conf, {"pairs": ingest_out["pairs"]}, store).outputs["enhanced"]
+    pairs = list(pairs_of(store, ref))
+    assert len(pairs) == 3 and len(store.manifest(ref).files) == 3
+    read, real = [], store.read_file
+
+    def reading(path, *args, **kwargs):
+        read.append(path)
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(store, "read_file", reading)
+    first = pairs[0][0]
+    images = left_images(store, ref, {first["pair_id"]})
+    assert list(images) == [first["pair_id"]]
+    np.testing.assert_array_equal(images[first["pair_id"]], decode_image(first))
+    assert len([path for path in read if not path.endswith(layout.MANIFEST_NAME)]) == 1
+    read.clear()
+    assert set(left_images(store, ref, {pair[0]["pair_id"] for pair in pairs})) == {
+        pair[0]["pair_id"] for pair in pairs
+    }
+    assert len([path for path in read if not path.endswith(layout.MANIFEST_NAME)]) == 3
 
 
 def test_decode_image_reads_16_bit_pixels_and_refuses_a_short_row():
