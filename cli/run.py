@@ -526,7 +526,7 @@ def perceive(
     threads: Annotated[int, typer.Option(help="onnxruntime threads.")] = DetectorConfig().threads,
     method: Annotated[
         str,
-        typer.Option(help="auto (the shipped network for this rig, else CAHV), cahv or ann."),
+        typer.Option(help="auto (the shipped network for this rig, else CAHV), cahv or network."),
     ] = "auto",
     as_json: JsonFlag = False,
 ) -> None:
@@ -551,7 +551,7 @@ def perceive(
         if problem:
             fail(f"{path}: {problem}")
     network = shipped_network(stereo.rig_id) if method != "cahv" else None
-    if method not in ("auto", "cahv", "ann") or (method == "ann" and network is None):
+    if method not in ("auto", "cahv", "network") or (method == "network" and network is None):
         fail(f"method {method!r}: no network for this rig, or unknown")
     result = perceive_pair(images[0], images[1], stereo, model, network)
     nearest = sorted(result.objects, key=lambda o: o.range_m)

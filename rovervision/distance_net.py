@@ -15,7 +15,7 @@ import numpy as np
 
 from rovervision.onnx_session import file_sha256, open_session
 
-ANN_METHOD = "ann"
+NETWORK_METHOD = "network"
 
 
 @dataclass
@@ -36,7 +36,7 @@ class DistanceNetwork:
         self.variant = meta["variant"]
         self.rig_id = meta["rig_id"]
         self.range_m = (float(meta["range_min_m"]), float(meta["range_max_m"]))
-        self.name = ANN_METHOD
+        self.name = NETWORK_METHOD
         self.model_sha256 = file_sha256(self.path)
 
     def predict(self, px_left: np.ndarray, px_right: np.ndarray) -> np.ndarray:

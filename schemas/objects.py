@@ -73,7 +73,7 @@ OBJECTS = register(
                 ("y_m", pa.float64()),
                 ("z_m", pa.float64()),
                 ("miss_m", pa.float64()),  # median ray miss distance (null for the network)
-                ("method", pa.string()),  # cahv | ann
+                ("method", pa.string()),  # cahv | network
                 ("model_sha256", pa.string()),  # the distance network's (null for cahv)
                 ("beyond_training", pa.bool_()),  # the network never saw this distance
                 ("detector_sha256", pa.string()),

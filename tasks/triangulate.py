@@ -1,9 +1,9 @@
 """Stage 5, triangulate: the matched keypoints of every object to 3D, and per object its
 distance, as the `objects` table (the paper's figure 2, with method and model ids).
 
-Methods: `cahv` (least squares on the pair's own camera models), `ann` (the distance
+Methods: `cahv` (least squares on the pair's own camera models), `network` (the distance
 network serving the pair's rig: tasks.networks) and `auto`, the default: the network where
-one serves the rig, CAHV otherwise. `ann` also triangulates a rig no network serves by CAHV,
+one serves the rig, CAHV otherwise. `network` also triangulates a rig no network serves by CAHV,
 and counts those objects and rigs in its outcomes; it refuses pairs no network serves at all,
 whose objects would be CAHV's alone. The networks chosen (their sha256 per rig, null for
 CAHV) are part of the key, so promoting a new network gives a new objects table.
@@ -27,8 +27,8 @@ from tasks.networks import network_for_rig
 from tasks.readers import detections_by_image, pair_rigs, rig_ids
 
 STAGE = "triangulate"
-STAGE_VERSION = 2  # 2: objects numbered as the match table numbers them
-METHODS = ("auto", "cahv", "ann")
+STAGE_VERSION = 3  # 3: the network method is named `network`
+METHODS = ("auto", "cahv", "network")
 INPUTS = ("pairs", "detections", "matches")
 
 
@@ -49,15 +49,15 @@ class TriangulateConfig:
 def networks_by_rig(
     conf: TriangulateConfig, store: ArtifactStore, rig_ids: set[str | None]
 ) -> dict[str | None, DistanceNetwork | None]:
-    """The network each rig is triangulated with (None: CAHV). `ann` with no network for
+    """The network each rig is triangulated with (None: CAHV). `network` with no network for
     any rig of the pairs is refused: its objects would be CAHV's, under another key."""
     if conf.method == "cahv":
         return dict.fromkeys(rig_ids)
     chosen = {rig: network_for_rig(store, rig) for rig in rig_ids}
     known = sorted(rig for rig in chosen if rig is not None)
-    if conf.method == "ann" and known and all(chosen[rig] is None for rig in known):
+    if conf.method == "network" and known and all(chosen[rig] is None for rig in known):
         raise LookupError(
-            f"method 'ann': no distance network serves any rig of the pairs ({', '.join(known)}); "
+            f"method 'network': no distance network serves any rig of the pairs ({', '.join(known)}); "
             "auto or cahv triangulates them by CAHV"
         )
     return chosen
@@ -114,9 +114,9 @@ def _result(
     *,
     reused: bool,
 ) -> StageResult:
-    """Counts the objects, and under `ann` the objects and rigs CAHV stood in for."""
+    """Counts the objects, and under `network` the objects and rigs CAHV stood in for."""
     counts = {"objects": objects.rows}
-    if conf.method == "ann":
+    if conf.method == "network":
         methods = store.read_table(objects, columns=["method"]).column("method").to_pylist()
         counts["objects_cahv_fallback"] = methods.count("cahv")
         counts["rigs_cahv_fallback"] = sum(

@@ -120,14 +120,14 @@ def test_auto_uses_the_network_serving_the_rig(staged):
     auto = _objects(triangulate.TriangulateConfig(), store, pairs, detections, matches)
     by_network = store.read_table(auto).to_pylist()
     physics = DistanceNetwork(shipped_model("distance-physics.onnx"))
-    assert {o["method"] for o in by_network} == {"ann"}  # the shipped network for this rig
+    assert {o["method"] for o in by_network} == {"network"}  # the shipped network for this rig
     assert {o["model_sha256"] for o in by_network} == {physics.model_sha256}
     assert all(o["miss_m"] is None for o in by_network)
     assert not any(o["beyond_training"] for o in by_network if 1 <= o["range_m"] <= 19)
     for a, b in zip(by_cahv, by_network, strict=True):
         assert b["range_m"] == pytest.approx(a["range_m"], abs=1e-3)
-    ann = triangulate.TriangulateConfig(method="ann")
-    explicit = _objects(ann, store, pairs, detections, matches)
+    network = triangulate.TriangulateConfig(method="network")
+    explicit = _objects(network, store, pairs, detections, matches)
     assert explicit.key != auto.key  # the method is part of the key, the network too
 
 

@@ -115,7 +115,7 @@ def test_cli_prints_json_and_names_bad_input(drop, tmp_path):
     assert result.exit_code == 0, result.output
     out = json.loads(result.output)
     assert set(out) == {"objects", "rejected", "milliseconds"}
-    assert {o["method"] for o in out["objects"]} <= {"ann"}  # the shipped network for Pragyan
+    assert {o["method"] for o in out["objects"]} <= {"network"}  # the shipped network for Pragyan
     # measured (2026-12-24, the command's detector and network): 14 objects, 11 tied to the
     # truth, median range error 0.27 % (max 4.6 %); bounded as in the test above
     assert len(out["objects"]) >= MEASURED_OBJECTS - OBJECTS_MARGIN, len(out["objects"])

@@ -54,7 +54,7 @@ def test_paper_network_learns_distances_and_exports(data, tmp_path):
     result = train_ann(conf, train, val, data.rig, data.rig_id, tmp_path / "paper.onnx")
     assert result.metadata["variant"] == "paper" and result.metadata["rig_id"] == data.rig_id
     network = DistanceNetwork(result.onnx)
-    assert network.rig_id == data.rig_id and network.name == "ann"
+    assert network.rig_id == data.rig_id and network.name == "network"
     predicted, miss = network.points(train.pixels[:, :2], train.pixels[:, 2:])
     assert miss is None and predicted.shape == train.xyz.shape
     start = np.mean(np.abs(train.xyz - train.xyz.mean(axis=0)))  # predicting the mean

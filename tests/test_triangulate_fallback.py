@@ -1,4 +1,4 @@
-"""`triangulate --method ann` on a drop whose rigs are not all served by a network: CAHV for
+"""`triangulate --method network` on a drop whose rigs are not all served by a network: CAHV for
 the rigs no network serves, counted in the stage's outcomes; a drop no network serves at
 all is refused."""
 
@@ -67,10 +67,10 @@ def three_rigs(synth_drop, tmp_path_factory):
     return store, inputs, pair_id, unserved
 
 
-def test_ann_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
+def test_network_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
     store, inputs, served, unserved = three_rigs
-    ann = triangulate.TriangulateConfig(method="ann")
-    result = triangulate.stage.execute(ann, inputs, store)
+    by_network = triangulate.TriangulateConfig(method="network")
+    result = triangulate.stage.execute(by_network, inputs, store)
     objects = store.read_table(result.outputs["objects"]).to_pylist()
     by_cahv = store.read_table(
         triangulate.stage.execute(triangulate.TriangulateConfig(method="cahv"), inputs, store).outputs[
@@ -81,7 +81,7 @@ def test_ann_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
     on_network = [o for o in objects if o["pair_id"] == served]
     fallen_back = [o for o in objects if o["pair_id"] == unserved]
     assert on_network and len(fallen_back) == len(on_network)
-    assert {(o["method"], o["model_sha256"]) for o in on_network} == {("ann", physics.model_sha256)}
+    assert {(o["method"], o["model_sha256"]) for o in on_network} == {("network", physics.model_sha256)}
     assert {(o["method"], o["model_sha256"], o["rig_id"]) for o in fallen_back} == {
         ("cahv", None, UNSERVED_RIG)
     }
@@ -92,8 +92,8 @@ def test_ann_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
         "objects_cahv_fallback": len(fallen_back),
         "rigs_cahv_fallback": 2,  # the idle rig has no matches, and is no reason to refuse
     }
-    assert triangulate.key(ann, inputs, store) == result.outputs["objects"].key
-    again = triangulate.stage.execute(ann, inputs, store)
+    assert triangulate.key(by_network, inputs, store) == result.outputs["objects"].key
+    again = triangulate.stage.execute(by_network, inputs, store)
     assert again.reused and again.counts == result.counts
 
 
@@ -103,11 +103,11 @@ def test_auto_keeps_its_outcomes(three_rigs):
     assert result.counts == {"objects": result.outputs["objects"].rows}
 
 
-def test_ann_refuses_a_drop_no_network_serves(three_rigs):
+def test_network_refuses_a_drop_no_network_serves(three_rigs):
     store, inputs, _, _ = three_rigs
     rows = store.read_table(inputs["pairs"]).to_pylist()
     unserved = [{**row, "rig_id": UNSERVED_RIG} for row in rows]
     only_unserved = _written(store, inputs["pairs"], PAIRS, unserved, "every rig unserved")
-    ann = triangulate.TriangulateConfig(method="ann")
+    by_network = triangulate.TriangulateConfig(method="network")
     with pytest.raises(LookupError, match=f"no distance network serves any rig.*{UNSERVED_RIG}"):
-        triangulate.key(ann, {**inputs, "pairs": only_unserved}, store)
+        triangulate.key(by_network, {**inputs, "pairs": only_unserved}, store)
