@@ -293,7 +293,7 @@ class _NoConfig:
 def _failing_stage(name: str, failure: Exception, times: int, tries: list[int]) -> Stage:
     """A stage whose run raises `failure` on its first `times` tries, then succeeds."""
 
-    def run(conf, inputs, store, progress=None) -> StageResult:
+    def run(conf, inputs, store, output_key, progress=None) -> StageResult:
         tries.append(1)
         if len(tries) <= times:
             raise failure
