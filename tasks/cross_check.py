@@ -16,7 +16,7 @@ import pyarrow as pa
 
 from rovervision.camera.triangulate import triangulate
 from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
-from rovervision.place.colmap import triangulate_known
+from rovervision.place.colmap import ColmapCamera, known_cameras, triangulate_known
 from schemas import CHECKS, ArtifactRef, artifact_key
 from storage import ArtifactStore
 from tasks._stage import Inputs, Progress, Stage, StageResult
@@ -88,13 +88,14 @@ def _keypoints(store: ArtifactStore, matches: ArtifactRef) -> dict[str, dict[int
     }
 
 
-def triangulation_checks(conf, site, pair_id, rig, keypoints) -> list[dict]:
-    """pycolmap against CAHV on the pair's matched keypoints (distance over range)."""
+def triangulation_checks(conf, site, pair_id, rig, keypoints, cameras=None) -> list[dict]:
+    """pycolmap against CAHV on the pair's matched keypoints (distance over range);
+    `cameras`, the rig's `known_cameras` where the caller has them."""
     if not keypoints:
         return []
     points = np.concatenate(list(keypoints.values()))
     ours, _ = triangulate(rig.left, rig.right, points[:, :2], points[:, 2:])
-    theirs = triangulate_known(rig, points[:, :2], points[:, 2:])
+    theirs = triangulate_known(rig, points[:, :2], points[:, 2:], cameras)
     gap = np.linalg.norm(ours - theirs, axis=1) / np.linalg.norm(ours - rig.left.center, axis=1)
     gap = gap[np.isfinite(gap)]
     detail = f"{len(gap)} keypoints"
@@ -114,6 +115,14 @@ def triangulation_checks(conf, site, pair_id, rig, keypoints) -> list[dict]:
             site, pair_id, "colmap_vs_cahv_p95", p95, conf.triangulation_p95, "ratio", detail
         ),
     ]
+
+
+def _cameras_of(rig, made: dict) -> tuple[ColmapCamera, ColmapCamera]:
+    """The rig's `known_cameras`, made once a rig in `made` (rig_id -> cameras): pairs of
+    one rig would linearize the same models again."""
+    if rig.rig_id not in made:
+        made[rig.rig_id] = known_cameras(rig)
+    return made[rig.rig_id]
 
 
 def _map_at(range_m: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -200,9 +209,10 @@ def sfm_cloud_check(conf, site, points: np.ndarray, cloud) -> list[dict]:
 
 
 def _depth_layers(store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]) -> dict:
-    """pair_id -> {map name: range (H, W)} of the pairs asked."""
+    """pair_id -> {map name: range (H, W)} of the pairs asked; the bands and sources, which
+    no check reads, are left in the files."""
     layers: dict[str, dict[str, np.ndarray]] = {}
-    for table in store.iter_tables(depth):
+    for table in store.iter_tables(depth, columns=["pair_id", "map", "width", "height", "range_m"]):
         for row in table.to_pylist():
             if row["pair_id"] in pair_ids:
                 layers.setdefault(row["pair_id"], {})[row["map"]] = read_map(row)
@@ -234,21 +244,24 @@ def run(
         inputs["objects"], columns=["pair_id", "object", "range_m"]
     ).to_pylist():
         objects.setdefault(row["pair_id"], []).append(row)
-    clouds = read_site_clouds(store, inputs["site_models"])
     sparse: dict[str, list] = {}
     for r in store.read_table(inputs["site_points"]).to_pylist():
         sparse.setdefault(r["site_id"], []).append((r["x"], r["y"], r["z"]))
+    # only SfM's points are checked against the clouds: odometry's sites need none read
+    clouds = read_site_clouds(store, inputs["site_models"]) if sparse else {}
     rows = store.read_table(inputs["place_checks"]).to_pylist()
     sites: dict[str, list[str]] = {}
     for pair_id, row in poses.items():
         sites.setdefault(row["site_id"], []).append(pair_id)
+    cameras: dict[str, tuple[ColmapCamera, ColmapCamera]] = {}  # made once a rig
     for done, (site, order) in enumerate(sorted(sites.items()), start=1):
         layers = _depth_layers(store, inputs["depth"], set(order))
         for pair_id in order:
             rig, maps = rigs.get(pair_id), layers.get(pair_id, {})
             found = keypoints.get(pair_id, {})
-            if rig is not None:
-                rows += triangulation_checks(conf, site, pair_id, rig, found)
+            if rig is not None and found:
+                views = _cameras_of(rig, cameras)
+                rows += triangulation_checks(conf, site, pair_id, rig, found, views)
             rows += object_checks(
                 conf, site, pair_id, objects.get(pair_id, []), found, maps.get("fused")
             )

@@ -26,7 +26,14 @@ import pyarrow.parquet as pq
 from rovervision.onnx_session import file_sha256
 from rovervision.place import FramePose, PairTime, attitude_deg, group_sites, site_from_rover
 from rovervision.place.adjust import AdjustConfig, adjust_placement, frame_features
-from rovervision.place.odometry import OdometryConfig, image_features, place_by_odometry
+from rovervision.place.odometry import (
+    Matcher,
+    MatchMemo,
+    OdometryConfig,
+    image_features,
+    mutual_matches,
+    place_by_odometry,
+)
 from rovervision.place.sfm import PlaceCheck, PlaceConfig, Placement, SiteFrame, place_site
 from rovervision.place.sites import DEFAULT_MAX_GAP_S
 from schemas import CHECKS, POSES, SITE_POINTS, artifact_key
@@ -193,21 +200,29 @@ def _odometry(conf, store, inputs, order, rigs, attitude, times) -> Placement:
     ranges = [(maps[f.pair_id].range_m, maps[f.pair_id].error_m) for f in chain]
     limits = conf.odometry.place
     lefts = [image_features(f.left, limits.max_features) for f in chain]
-    placement = place_by_odometry(chain, ranges, conf.odometry, lefts)
-    placement = _adjusted(conf.adjust, limits, chain, placement, lefts)
+    match = MatchMemo()  # the adjustment matches consecutive lefts again
+    placement = place_by_odometry(chain, ranges, conf.odometry, lefts, match)
+    placement = _adjusted(conf.adjust, limits, chain, placement, lefts, match)
     if len(chain) < len(order) and placement.ok:  # a frame with no images or map: not placed
         reason = f"{len(order) - len(chain)} of {len(order)} frames have no images or range map"
         placement = dataclasses.replace(placement, ok=False, reason=reason)
     return placement
 
 
-def _adjusted(conf: AdjustConfig, limits: PlaceConfig, frames, placement, lefts=None):
+def _adjusted(
+    conf: AdjustConfig,
+    limits: PlaceConfig,
+    frames,
+    placement,
+    lefts=None,
+    match: Matcher = mutual_matches,
+):
     """The placement refined over the whole site, where asked and where it was placed
     (a flagged site is not fused: refining it would change nothing downstream)."""
     if not (conf.enabled and placement.ok):
         return placement
     features = frame_features(frames, limits.max_features, lefts)
-    return adjust_placement(frames, placement, features, conf, limits)
+    return adjust_placement(frames, placement, features, conf, limits, match)
 
 
 def _pose_rows(site: str, order: list[str], pairs: dict, placement: Placement, method: str):

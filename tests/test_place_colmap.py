@@ -9,7 +9,12 @@ from camera_fixtures import pinhole
 
 from rovervision.camera.rig import StereoRig
 from rovervision.camera.triangulate import triangulate
-from rovervision.place.colmap import colmap_camera, sift_features, triangulate_known
+from rovervision.place.colmap import (
+    colmap_camera,
+    known_cameras,
+    sift_features,
+    triangulate_known,
+)
 from synth.rigs import make_rig
 
 
@@ -105,6 +110,18 @@ def test_triangulate_known_agrees_with_our_triangulation(noise_px):
         np.testing.assert_allclose(theirs, points, atol=1e-9)
     else:  # COLMAP's linear solution and our midpoint differ at second order in the noise
         assert np.median(apart) < 1e-4 and np.percentile(apart, 95) < 1e-3
+
+
+def test_triangulate_known_with_the_rigs_cameras_made_once_gives_the_same_points():
+    made = make_rig("isro", (512, 512))
+    rig = StereoRig(made.left, made.right)
+    rng = np.random.default_rng(4)
+    points = np.column_stack([np.full(50, 4.0), rng.uniform(-1, 1, 50), rng.uniform(-0.5, 0.2, 50)])
+    left, right = rig.left.project(points), rig.right.project(points)
+    cameras = known_cameras(rig)
+    np.testing.assert_array_equal(
+        triangulate_known(rig, left, right, cameras), triangulate_known(rig, left, right)
+    )
 
 
 def test_triangulate_known_refuses_unequal_lists():

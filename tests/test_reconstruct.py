@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from rovervision.fuse import MeshConfig
+from rovervision.place.colmap import known_cameras
 from storage import open_store
 from storage.quarantine import read_quarantine
 from tasks import cross_check, fuse, place, terrain
@@ -83,6 +84,24 @@ def test_truth_poses_give_a_cloud_and_dem_on_the_true_surface(drop, staged):
     assert all(c["passed"] for c in median), median
     again = _downstream(store, dict(staged[1]), place.PlaceStageConfig(poses="truth"))[1]
     assert all(result.reused for result in again.values())  # every stage found its artifact
+
+
+def test_the_cross_check_makes_each_rigs_cameras_once_and_checks_alike(staged, monkeypatch):
+    store, made = staged
+    made = _downstream(store, dict(made), place.PlaceStageConfig(poses="truth"))[0]
+    linearized = []
+
+    def counted(rig):
+        linearized.append(rig.rig_id)
+        return known_cameras(rig)
+
+    monkeypatch.setattr(cross_check, "known_cameras", counted)
+    conf = cross_check.CrossCheckConfig(triangulation_p95=0.0021)  # another key: it runs
+    rerun = cross_check.stage.execute(conf, {n: made[n] for n in cross_check.INPUTS}, store)
+    assert not rerun.reused and linearized and len(linearized) == len(set(linearized))
+    columns = ["pair_id", "check", "value", "passed"]
+    before = store.read_table(made["checks"], columns=columns).to_pylist()
+    assert store.read_table(rerun.outputs["checks"], columns=columns).to_pylist() == before
 
 
 def test_a_site_that_fails_placement_is_flagged_and_not_fused(drop, staged, tmp_path):

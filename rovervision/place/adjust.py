@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from rovervision.place.colmap import ColmapCamera
-from rovervision.place.odometry import image_features, mutual_matches, one_acquisition
+from rovervision.place.odometry import Matcher, image_features, mutual_matches, one_acquisition
 from rovervision.place.poses import FramePose
 from rovervision.place.sfm import (
     PlaceCheck,
@@ -122,21 +122,21 @@ def _across_frames(a: ColmapCamera, a_xy, b: ColmapCamera, b_xy, pairs, conf: Ad
     return pairs[np.asarray(found["inlier_mask"], bool)]
 
 
-def _matched(descriptors_a, descriptors_b, a_xy, b_xy) -> np.ndarray:
+def _matched(match: Matcher, descriptors_a, descriptors_b, a_xy, b_xy) -> np.ndarray:
     """Mutual matches whose keypoints both have COLMAP pixels."""
-    pairs = mutual_matches(descriptors_a, descriptors_b)
+    pairs = match(descriptors_a, descriptors_b)
     keep = np.isfinite(a_xy[pairs[:, 0]]).all(axis=1) & np.isfinite(b_xy[pairs[:, 1]]).all(axis=1)
     return pairs[keep]
 
 
-def _verified_matches(views, features, xy, groups, conf: AdjustConfig):
+def _verified_matches(views, features, xy, groups, conf: AdjustConfig, match: Matcher):
     """(image a, image b, (M, 2) keypoint indices) of every verified image pair: each pair's
     own two images, and the left (right) images of each frame with the left (right) images
     of the frames of the next `reach` acquisitions."""
     out = []
     for index, (left, right) in enumerate(features):
         a, b = 2 * index, 2 * index + 1
-        pairs = _matched(left[1], right[1], xy[a], xy[b])
+        pairs = _matched(match, left[1], right[1], xy[a], xy[b])
         epipolar = _within_pair(views[index], xy[a], xy[b], pairs)
         out.append((a, b, pairs[epipolar <= conf.max_epipolar_px]))
     for g, group in enumerate(groups):
@@ -145,7 +145,8 @@ def _verified_matches(views, features, xy, groups, conf: AdjustConfig):
             for j in later:
                 for side in (0, 1):
                     a, b = 2 * i + side, 2 * j + side
-                    pairs = _matched(features[i][side][1], features[j][side][1], xy[a], xy[b])
+                    descriptors = features[i][side][1], features[j][side][1]
+                    pairs = _matched(match, *descriptors, xy[a], xy[b])
                     cameras = _camera(views[i], side), _camera(views[j], side)
                     out.append(
                         (a, b, _across_frames(cameras[0], xy[a], cameras[1], xy[b], pairs, conf))
@@ -205,7 +206,7 @@ def _params(views) -> np.ndarray:
     return np.array([_camera(v, side).camera.params for v in views for side in (0, 1)])
 
 
-def _tracks(views, features, groups, rover_from_site, conf: AdjustConfig) -> Tracks:
+def _tracks(views, features, groups, rover_from_site, conf: AdjustConfig, match: Matcher) -> Tracks:
     """The verified matches tied into tracks, each point triangulated from all its
     observations with the placed poses; observations far from their point are dropped."""
     xy = [
@@ -217,7 +218,7 @@ def _tracks(views, features, groups, rover_from_site, conf: AdjustConfig) -> Tra
     for g, group in enumerate(groups):
         for i in group:
             group_of_image[[2 * i, 2 * i + 1]] = g
-    matches = _verified_matches(views, features, xy, groups, conf)
+    matches = _verified_matches(views, features, xy, groups, conf, match)
     track, image, keypoint = _components(matches, np.array([len(p) for p in xy]), group_of_image)
     observed = np.concatenate(xy)[keypoint]
     cams = _cams_from_site(views, groups, rover_from_site)
@@ -362,12 +363,15 @@ def adjust_placement(
     features: Sequence[tuple[Features, Features]],
     conf: AdjustConfig = AdjustConfig(),
     place: PlaceConfig | None = None,
+    match: Matcher = mutual_matches,
 ) -> Placement:
     """`placement` of `frames` (traverse order; `features` each frame's, as `frame_features`
     gives them) refined by one bundle adjustment of its placed frames, with an
     `adjust_reprojection` check (the median error after; NaN and failed where the frames
     share too few points or the solver fails, the poses then kept) and the attitude check
-    (`place`'s tolerance, PlaceConfig's by default) taken again. A placement of one acquisition comes back as it was."""
+    (`place`'s tolerance, PlaceConfig's by default) taken again; `match` matches the
+    features (odometry's `MatchMemo`, where it matched them before). A placement of one
+    acquisition comes back as it was."""
     start = time.perf_counter()
     placed = [i for i, f in enumerate(frames) if f.pair_id in placement.poses]
     frames, features = [frames[i] for i in placed], [features[i] for i in placed]
@@ -376,7 +380,7 @@ def adjust_placement(
         return placement
     views = rig_cameras(frames)
     initial = [_rover_from_site(placement.poses[frames[g[0]].pair_id]) for g in groups]
-    tracks = _tracks(views, features, groups, initial, conf)
+    tracks = _tracks(views, features, groups, initial, conf, match)
     found = None
     if len(tracks.points) >= conf.min_points:
         found = bundle_adjust(views, groups, initial, tracks, conf)

@@ -103,16 +103,29 @@ def colmap_camera(model: CameraModel, camera_id: int = 1) -> ColmapCamera:
     )
 
 
-def triangulate_known(rig: StereoRig, left_px: np.ndarray, right_px: np.ndarray) -> np.ndarray:
+def known_cameras(rig: StereoRig) -> tuple[ColmapCamera, ColmapCamera]:
+    """The rig's left and right cameras as `triangulate_known` uses them; a caller that
+    triangulates pair after pair of one rig makes them once, as linearizing a skewed or
+    distorted model is the costly part."""
+    return colmap_camera(rig.left), colmap_camera(rig.right)
+
+
+def triangulate_known(
+    rig: StereoRig,
+    left_px: np.ndarray,
+    right_px: np.ndarray,
+    cameras: tuple[ColmapCamera, ColmapCamera] | None = None,
+) -> np.ndarray:
     """Rover-frame points (N, 3) seen at JPL pixels left_px and right_px (each (N, 2)) of
     the rig's original images, triangulated by COLMAP with the cameras known: the
-    cross-check of our own triangulation. NaN where COLMAP finds no point.
+    cross-check of our own triangulation. NaN where COLMAP finds no point. `cameras` are
+    the rig's `known_cameras`, where the caller has them.
     """
     left_px = np.asarray(left_px, dtype=np.float64).reshape(-1, 2)
     right_px = np.asarray(right_px, dtype=np.float64).reshape(-1, 2)
     if len(left_px) != len(right_px):
         raise ValueError(f"{len(left_px)} left pixels but {len(right_px)} right pixels")
-    views = [colmap_camera(model) for model in (rig.left, rig.right)]
+    views = cameras or known_cameras(rig)
     normalized = [
         view.camera.cam_from_img(view.colmap_pixels(px))
         for view, px in zip(views, (left_px, right_px))

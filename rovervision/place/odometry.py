@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -32,6 +32,7 @@ from rovervision.place.sfm import (
 )
 
 RATIO = 0.8  # Lowe's ratio test on the two nearest descriptors
+Matcher = Callable[[np.ndarray, np.ndarray], np.ndarray]  # descriptors, descriptors -> (M, 2)
 
 
 @dataclass(frozen=True)
@@ -52,22 +53,61 @@ def image_features(image: np.ndarray, max_features: int):
     return np.array([k.pt for k in found], float) - OPENCV_SIFT_OFFSET_PX, descriptors
 
 
+def _squared_distances(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """(len(first), len(second)) squared L2 distances from one float32 matrix product.
+
+    SIFT descriptors are integers of norm about 512, so every sum here is an integer below
+    2^24 and exact in float32: the distances are OpenCV BFMatcher's to the bit, and one
+    matrix serves the matches both ways, where BFMatcher computes them again to match back."""
+    a, b = np.asarray(first, np.float32), np.asarray(second, np.float32)
+    squared = a @ b.T
+    squared *= -2.0
+    squared += np.einsum("ij,ij->i", a, a)[:, None]
+    squared += np.einsum("ij,ij->i", b, b)[None, :]
+    return np.maximum(squared, 0.0, out=squared)
+
+
+def _ratio_passed(squared: np.ndarray) -> np.ndarray:
+    """(K, 2) (row, nearest column) of the rows whose nearest column passes Lowe's ratio
+    test against the second nearest, on the distances as BFMatcher rounds them (float32);
+    `squared` is left as it was."""
+    rows = np.arange(len(squared))
+    nearest = np.argmin(squared, axis=1)
+    best = squared[rows, nearest]
+    squared[rows, nearest] = np.inf
+    second = squared.min(axis=1)
+    squared[rows, nearest] = best
+    distance = np.sqrt(np.stack([best, second])).astype(np.float64)
+    passed = np.flatnonzero(distance[0] < RATIO * distance[1])
+    return np.column_stack([passed, nearest[passed]])
+
+
 def mutual_matches(first: np.ndarray, second: np.ndarray) -> np.ndarray:
-    """(M, 2) indices of mutual best matches that pass the ratio test. Only the descriptors
-    that passed it are matched back (a fraction of them: the adjustment matches each image
-    several times)."""
+    """(M, 2) indices of mutual best matches that pass the ratio test: the matches of
+    OpenCV's brute-force matcher (k=2, then back from the second's matched descriptors),
+    both ways from one distance matrix, as the adjustment matches each image several times."""
     if len(first) < 2 or len(second) < 2:
         return np.zeros((0, 2), int)
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    forward = matcher.knnMatch(first, second, k=2)
-    passed = [(a.queryIdx, a.trainIdx) for a, b in forward if a.distance < RATIO * b.distance]
-    pairs = np.array(passed, int).reshape(-1, 2)
-    candidates = np.unique(pairs[:, 1])
+    squared = _squared_distances(first, second)
+    pairs = _ratio_passed(squared)
     backward = np.full(len(second), -1)
-    if len(candidates):
-        back = matcher.match(second[candidates], first)
-        backward[candidates[[m.queryIdx for m in back]]] = [m.trainIdx for m in back]
+    candidates = np.unique(pairs[:, 1])
+    backward[candidates] = np.argmin(squared[:, candidates], axis=0)
     return pairs[backward[pairs[:, 1]] == pairs[:, 0]]
+
+
+class MatchMemo:
+    """`mutual_matches` that matches each (first, second) pair of descriptor arrays once, by
+    identity: the adjustment matches again the consecutive left images odometry matched."""
+
+    def __init__(self) -> None:
+        self._found: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+        key = (id(first), id(second))
+        if key not in self._found:  # the arrays are held too, so no other array takes an id
+            self._found[key] = (first, second, mutual_matches(first, second))
+        return self._found[key][2]
 
 
 def _points(frame: SiteFrame, ranges, errors, pixels: np.ndarray, max_error_m: float):
@@ -83,11 +123,11 @@ def _points(frame: SiteFrame, ranges, errors, pixels: np.ndarray, max_error_m: f
     return origins + r[:, None] * directions
 
 
-def _next_from(frame, following, camera, ranges, errors, features, conf: OdometryConfig):
+def _next_from(frame, following, camera, ranges, errors, features, conf: OdometryConfig, match):
     """rover_next_from_rover (4x4) and the inlier count, or (None, inliers) when unsure;
     `camera` is the COLMAP camera of the following frame's left model."""
     (px_a, desc_a), (px_b, desc_b) = features
-    pairs = mutual_matches(desc_a, desc_b)
+    pairs = match(desc_a, desc_b)
     points = _points(frame, ranges, errors, px_a[pairs[:, 0]], conf.max_error_m)
     known = np.isfinite(points).all(axis=1)
     if known.sum() < conf.min_inliers:
@@ -117,12 +157,15 @@ def place_by_odometry(
     range_maps: Sequence[tuple[np.ndarray, np.ndarray]],
     conf: OdometryConfig = OdometryConfig(),
     left_features: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+    match: Matcher = mutual_matches,
 ) -> Placement:
     """Poses of `frames` (in traverse order) chained from the first, whose frame is the
     site's (level by its inclinometer, yaw 0); `range_maps` are each frame's fused (range,
     band) maps of its left image; `left_features`, each left image's `image_features` where
-    the caller has them (the adjustment uses them again). The chain stops at the first frame
-    it cannot place: the registered check then fails with the share placed."""
+    the caller has them (the adjustment uses them again), and `match` its matcher (a
+    `MatchMemo` shared with the adjustment finds each pair of them once). The chain stops
+    at the first frame it cannot place: the registered check then fails with the share
+    placed."""
     seconds = {"features": 0.0, "odometry": 0.0}
     if not frames:
         return Placement({}, np.empty((0, 3)), np.empty(0), (), False, "no frame to place", seconds)
@@ -152,11 +195,11 @@ def place_by_odometry(
             continue
         pair = (features[index - 1], features[index])
         step, inliers = _next_from(
-            before, frame, camera_of(frame), *range_maps[index - 1], pair, conf
+            before, frame, camera_of(frame), *range_maps[index - 1], pair, conf, match
         )
         if step is None:  # the other way round: the later frame's ranges, the earlier's pixels
             back, back_inliers = _next_from(
-                frame, before, camera_of(before), *range_maps[index], pair[::-1], conf
+                frame, before, camera_of(before), *range_maps[index], pair[::-1], conf, match
             )
             if back is not None:
                 step, inliers = np.linalg.inv(back), back_inliers
