@@ -127,6 +127,7 @@ HOLD = (
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crashed(
     drop: Path, home: Path, tmp_path: Path
 ):
@@ -181,6 +182,7 @@ def test_sigkill_takes_the_server_along_and_the_next_command_marks_the_run_crash
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_commands_started_at_once_all_run(drop: Path, tmp_path: Path):
     """Commands started at the same moment on one PREFECT_HOME (two nightly runs of one cron
     line) each start a server on its one database: their migrations of a new database

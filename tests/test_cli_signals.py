@@ -56,6 +56,7 @@ def _flow_run_states(home: Path) -> list[tuple[str, list[str]]]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sigterm_stops_training_worker_and_prefect_server(synth_drop, tmp_path):
     drop = synth_drop(
         SynthOptions(

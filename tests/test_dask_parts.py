@@ -49,6 +49,7 @@ def _rows(store, ref: dict) -> list[dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(
     prefect_server, drop, parted_run, tmp_path
 ):
@@ -71,6 +72,7 @@ def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_parts_done_before_a_crash_are_found(prefect_server, drop, parted_run, tmp_path):
     """A run whose parts were committed but never joined (it died) joins them; none is
     computed again, and the joined artifacts are those of a run in one piece."""
@@ -112,6 +114,7 @@ def _assert_same_artifacts(store: Path, result: dict, parted_run: tuple[Path, di
 
 
 @pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.parametrize("dask", ["local:2", None], ids=["in-parts", "in-one-piece"])
 def test_a_run_in_parts_that_died_after_enhance_resumes(
     prefect_server, drop, parted_run, tmp_path, dask
@@ -133,6 +136,7 @@ def test_a_run_in_parts_that_died_after_enhance_resumes(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_run_in_one_piece_that_died_after_enhance_resumes_in_parts(
     prefect_server, drop, parted_run, tmp_path
 ):

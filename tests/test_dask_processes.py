@@ -127,6 +127,7 @@ def _rows(store: Path, ref: dict) -> list[dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.timeout(600)
 def test_a_worker_killed_mid_run_leaves_a_run_that_a_rerun_completes(
     prefect_server, drop, whole, cluster, tmp_path
@@ -149,6 +150,7 @@ def test_a_worker_killed_mid_run_leaves_a_run_that_a_rerun_completes(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 @pytest.mark.timeout(600)
 def test_a_cluster_with_every_worker_lost_fails_the_run(
     prefect_server, drop, cluster, tmp_path, monkeypatch

@@ -314,6 +314,7 @@ def _check_detector(deployed: Deployed, run, data: Path, out: Path, conf: dict) 
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_deployments_register_as_the_yaml_says(deployed: Deployed):
     assert set(deployed.deployments) == {d["name"] for d in SPEC["deployments"]}
     for spec in SPEC["deployments"]:
@@ -331,6 +332,7 @@ def test_the_deployments_register_as_the_yaml_says(deployed: Deployed):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_worker_runs_the_nightly_and_reconstruct_ones(deployed: Deployed, nightly_store):
     drop, store = nightly_store
     run = deployed.run_of("nightly")  # the one triggered; no schedule fired
@@ -356,6 +358,7 @@ def test_a_worker_runs_the_nightly_and_reconstruct_ones(deployed: Deployed, nigh
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_worker_runs_the_retrain_and_detector_ones_at_once(
     deployed: Deployed, nightly_store, synth_drop
 ):

@@ -16,6 +16,7 @@ pytest.importorskip("onnx")
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_retrain_builds_trains_and_promotes_once(prefect_server, tmp_path):
     from flows.retrain import retrain_distances
 

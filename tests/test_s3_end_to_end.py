@@ -100,6 +100,7 @@ def _same_run(result: dict, places: dict[str, str]) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_flows_on_s3_make_what_they_make_locally(
     prefect_server, synth_drop, s3_server, tmp_path, monkeypatch
 ):
