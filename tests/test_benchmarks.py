@@ -26,6 +26,7 @@ def test_benchmark_script_starts(script):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_nightly_benchmark_times_every_stage_on_a_small_drop():
     """benchmarks/nightly.py end to end on two small pairs: the flow under Prefect's
     temporary server, every stage in its table, the onboard chain beside it."""
@@ -74,6 +75,7 @@ def test_real_pairs_ground_plane_keeps_the_rocks_out():
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_real_pairs_benchmark_on_one_real_pair(tmp_path):
     """benchmarks/real_pairs.py on the sol-1280 pair: paired alone and in the flat drop of every
     pair, every stage costed, and the JSON rows beside the table."""

@@ -197,6 +197,7 @@ def demo_run(prefect_api, synth_drop, tmp_path_factory) -> tuple[Path, dict]:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_demo_and_nightly_hold_the_stores_tables(demo_run, prefect_server):
     out, demo = demo_run
     store = open_store(str(out / "store"))
@@ -216,6 +217,7 @@ def test_demo_and_nightly_hold_the_stores_tables(demo_run, prefect_server):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_check_geometry(demo_run):
     out, demo = demo_run
     pairs = {o["pair_id"] for o in demo["objects"]}
@@ -226,6 +228,7 @@ def test_check_geometry(demo_run):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_perceive(synth_drop):
     drop = synth_drop(SITE) / "nav"
     left, right = (  # the first pair's
@@ -242,6 +245,7 @@ def test_perceive(synth_drop):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_depth_and_eval_depth(demo_run, prefect_server, tmp_path):
     out, _ = demo_run
     store = tmp_path / "store"
@@ -260,6 +264,7 @@ def test_depth_and_eval_depth(demo_run, prefect_server, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_build_training_set_prints_what_it_writes(demo_run, prefect_server, tmp_path):
     out, _ = demo_run
     store = tmp_path / "store"
@@ -277,6 +282,7 @@ def test_build_training_set_prints_what_it_writes(demo_run, prefect_server, tmp_
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_reconstruct_and_eval_site(demo_run, prefect_server, tmp_path):
     out, _ = demo_run
     store = tmp_path / "store"

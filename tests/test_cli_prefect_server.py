@@ -272,6 +272,7 @@ def _run_state(api: str, kind: str, run_id: str) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_sweep_marks_only_runs_whose_command_is_gone(server: str):
     """A run is marked Crashed only where its command's process is gone from this host:
     ended, or its pid now another process's (another start time)."""
@@ -327,6 +328,7 @@ def test_the_sweep_marks_only_runs_whose_command_is_gone(server: str):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_command_leaves_prefects_server_package_to_its_server(
     drop: Path, home: Path, tmp_path: Path
 ):
@@ -349,6 +351,7 @@ def test_the_command_leaves_prefects_server_package_to_its_server(
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_configured_api_starts_no_server(drop: Path, home: Path, server: str, tmp_path: Path):
     """With PREFECT_API_URL set, the command runs its flow there and starts nothing."""
     before = {run["id"] for run in _post(f"{server}/flow_runs/filter", {})}
@@ -384,6 +387,7 @@ def test_a_configured_api_starts_no_server(drop: Path, home: Path, server: str, 
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_failed_flow_run_prints_one_line_and_debug_its_traceback(
     drop: Path, home: Path, tmp_path: Path
 ):

@@ -24,6 +24,7 @@ KEYS = {
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
     generate(tmp_path / "drop", SynthOptions(sites=1, frames=3, seed=3100))
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))

@@ -100,6 +100,7 @@ def test_plots_of_no_finite_distance_are_skipped(arrays, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_command_says_no_pair_is_held_out_and_suggests_all(drop, tmp_path, monkeypatch):
     monkeypatch.setenv("PREFECT_HOME", str(tmp_path / "prefect"))
     out = tmp_path / "eval" / "distances.json"

@@ -21,6 +21,7 @@ onnx = pytest.importorskip("onnx")
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_tiny_training_flow_offline(prefect_server, synth_drop, tmp_path):
     from dataclasses import asdict
 
