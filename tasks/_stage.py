@@ -147,11 +147,9 @@ def _inputs_to_json(inputs: Inputs) -> dict[str, Any]:
     }
 
 
-def committed_cache_key(context, artifact: str, key: str, store_uri: str) -> str:
-    """`artifact`'s `key` in `store_uri` if committed there, else a key of this run alone."""
-    if open_store(store_uri).exists(artifact, key):
-        return f"{artifact}-{hashlib.sha256(store_uri.encode()).hexdigest()[:16]}-{key}"
-    return f"{artifact}-pending-{context.task_run.id}"
+def committed_cache_key(artifact: str, key: str, store_uri: str) -> str:
+    """The cache key of `artifact`'s `key` committed in `store_uri`."""
+    return f"{artifact}-{hashlib.sha256(store_uri.encode()).hexdigest()[:16]}-{key}"
 
 
 def _botocore_transient(err: BaseException) -> bool:
@@ -211,9 +209,13 @@ class Stage:
             conf = config_from_dict(config, parameters["conf"])
             store_uri = parameters["store_uri"]
             inputs = _inputs_from_json(parameters["inputs"])
-            output_key = key(conf, inputs, open_store(store_uri))
+            store = open_store(store_uri)
+            output_key = key(conf, inputs, store)
+            if store.exists(artifact, output_key):
+                return committed_cache_key(artifact, output_key, store_uri)
+            # not committed: the body runs, and takes the key from here
             self._keys[str(context.task_run.id)] = output_key
-            return committed_cache_key(context, artifact, output_key, store_uri)
+            return f"{artifact}-pending-{context.task_run.id}"
 
         def body(conf: dict, inputs: dict, store_uri: str) -> dict:
             # the key the cache policy computed for this task run, else (no cache policy)

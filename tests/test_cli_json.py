@@ -196,6 +196,14 @@ def demo_run(prefect_api, synth_drop, tmp_path_factory) -> tuple[Path, dict]:
     return out, document
 
 
+@pytest.fixture()
+def demo_store(demo_run, tmp_path) -> tuple[Path, Path]:
+    """The demo's --out folder, and a copy of its store for the test's own artifacts."""
+    out, _ = demo_run
+    shutil.copytree(out / "store", tmp_path / "store")
+    return out, tmp_path / "store"
+
+
 @pytest.mark.slow
 @pytest.mark.long
 def test_demo_and_nightly_hold_the_stores_tables(demo_run, prefect_server):
@@ -246,10 +254,8 @@ def test_perceive(synth_drop):
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_depth_and_eval_depth(demo_run, prefect_server, tmp_path):
-    out, _ = demo_run
-    store = tmp_path / "store"
-    shutil.copytree(out / "store", store)  # the depth stage's artifacts stay this test's
+def test_depth_and_eval_depth(demo_store, prefect_server, tmp_path):
+    out, store = demo_store
     made = _json("depth", str(out / "drop"), "--store", str(store))
     assert made["previews"] == str(tmp_path / "depth-previews")
     assert {row["map"] for row in made["maps"]} == {"stereo", "fused"}
@@ -265,10 +271,8 @@ def test_depth_and_eval_depth(demo_run, prefect_server, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_build_training_set_prints_what_it_writes(demo_run, prefect_server, tmp_path):
-    out, _ = demo_run
-    store = tmp_path / "store"
-    shutil.copytree(out / "store", store)
+def test_build_training_set_prints_what_it_writes(demo_store, prefect_server, tmp_path):
+    _, store = demo_store
     args = ["build-training-set", "--store", str(store), "--json"]
     written = runner.invoke(app, [*args, str(tmp_path / "summary.json")])
     assert written.exit_code == 0, written.output
@@ -283,10 +287,8 @@ def test_build_training_set_prints_what_it_writes(demo_run, prefect_server, tmp_
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_reconstruct_and_eval_site(demo_run, prefect_server, tmp_path):
-    out, _ = demo_run
-    store = tmp_path / "store"
-    shutil.copytree(out / "store", store)
+def test_reconstruct_and_eval_site(demo_store, prefect_server, tmp_path):
+    out, store = demo_store
     truth = ["--poses", "truth", "--truth", str(out / "drop" / "truth")]
     args = [str(out / "drop"), "--store", str(store)]
     made = _json("reconstruct", *args, "--out", str(tmp_path / "sites"), *truth)
