@@ -16,14 +16,13 @@ import numpy as np
 from reports import html
 from reports.contact_sheet import pair_tile
 from reports.run_artifacts import artifact_refs, quarantine_rows, ref, rejection_counts, rows
-from reports.truth import error_by_distance_svg, in_band, measured_vs_true_svg, true_distances
+from reports.truth import error_by_distance_png, in_band, measured_vs_true_png, true_distances
 from storage import ArtifactStore
 
 MAX_PAIRS = 24  # tiles on the contact sheet
 MAX_OBJECT_ROWS = 100
 MAX_QUARANTINE_ROWS = 50
 TILE_JPEG_QUALITY = 82
-SVG = "image/svg+xml"  # the figures of distances
 # what a tile draws of a detection, and of an object
 DETECTION_COLUMNS = ("pair_id", "side", "class", "x0", "y0", "x1", "y1")
 OBJECT_BOX_COLUMNS = ("pair_id", "class", "left_x0", "left_y0", "left_x1", "left_y1", "range_m")
@@ -281,12 +280,12 @@ def distances(store: ArtifactStore, result: Mapping[str, Any], truth: str) -> Se
         html.gallery(
             [
                 html.figure(
-                    html.data_uri(measured_vs_true_svg(found), SVG),
+                    html.data_uri(measured_vs_true_png(found), "image/png"),
                     "measured against true distance",
                     "measured against true distance, per object",
                 ),
                 html.figure(
-                    html.data_uri(error_by_distance_svg(found), SVG),
+                    html.data_uri(error_by_distance_png(found), "image/png"),
                     "relative distance error against true distance",
                     "relative error against true distance",
                 ),

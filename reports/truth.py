@@ -11,8 +11,9 @@ done here.
 
 from __future__ import annotations
 
+import io
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import partial
@@ -22,7 +23,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from reports.plots import scatter_svg
 from rovervision.distance_metrics import BAND_M
 
 
@@ -135,46 +135,62 @@ def in_band(found: list[TrueDistance]) -> list[TrueDistance]:
     return [d for d in found if BAND_M[0] <= d.true_range_m <= BAND_M[1]]
 
 
-def _by_method(
-    found: list[TrueDistance], y: Callable[[TrueDistance], float]
-) -> dict[str, tuple[list[float], list[float]]]:
-    """Per method, in name order: its objects' true distances and `y` of each."""
-    series: dict[str, tuple[list[float], list[float]]] = {}
-    for d in sorted(found, key=lambda d: d.method):
-        xs, ys = series.setdefault(d.method, ([], []))
-        xs.append(d.true_range_m)
-        ys.append(y(d))
-    return series
+def _png(figure) -> bytes:
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=100)
+    return buffer.getvalue()
 
 
-def measured_vs_true_svg(found: list[TrueDistance]) -> bytes:
+def _axes(size: tuple[float, float]):
+    # imported here: matplotlib is slow to import and only these figures use it
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=size, dpi=100)
+    FigureCanvasAgg(figure)
+    return figure, figure.add_subplot()
+
+
+def measured_vs_true_png(found: list[TrueDistance]) -> bytes:
     """Each object's measured distance against its true one, by method, with the identity."""
+    figure, axes = _axes((5.6, 5.0))
+    for method in sorted({d.method for d in found}):
+        chosen = [d for d in found if d.method == method]
+        axes.scatter(
+            [d.true_range_m for d in chosen], [d.range_m for d in chosen], s=14, label=method
+        )
     top = max([d.true_range_m for d in found] + [d.range_m for d in found] + [1.0]) * 1.05
-    return scatter_svg(
-        _by_method(found, lambda d: d.range_m),
-        title="objects: measured against true distance",
-        x_label="true distance (m)",
-        y_label="measured distance (m)",
-        x_limits=(0.0, top),
-        y_limits=(0.0, top),
-        line=("identity", (0.0, 0.0), (top, top)),
-    )
+    axes.plot([0, top], [0, top], color="black", linewidth=0.8, label="identity")
+    axes.set_xlim(0, top)
+    axes.set_ylim(0, top)
+    axes.set_xlabel("true distance (m)")
+    axes.set_ylabel("measured distance (m)")
+    axes.set_title("objects: measured against true distance")
+    axes.legend()
+    figure.tight_layout()
+    return _png(figure)
 
 
-def error_by_distance_svg(found: list[TrueDistance]) -> bytes:
+def error_by_distance_png(found: list[TrueDistance]) -> bytes:
     """Each object's relative distance error (%) against its true distance, the scored
     1-10 m band shaded."""
-    right = max([d.true_range_m for d in found] + [BAND_M[1]]) * 1.05
-    top = max([d.relative_error * 100 for d in found] + [1.0]) * 1.05
-    return scatter_svg(
-        _by_method(found, lambda d: d.relative_error * 100),
-        title="objects: relative distance error",
-        x_label="true distance (m)",
-        y_label="|measured - true| / true (%)",
-        x_limits=(0.0, right),
-        y_limits=(0.0, top),
-        band=(f"scored band {BAND_M[0]:g}-{BAND_M[1]:g} m", *BAND_M),
-    )
+    figure, axes = _axes((5.6, 5.0))
+    axes.axvspan(*BAND_M, color="#dfe8f1", label=f"scored band {BAND_M[0]:g}-{BAND_M[1]:g} m")
+    for method in sorted({d.method for d in found}):
+        chosen = [d for d in found if d.method == method]
+        axes.scatter(
+            [d.true_range_m for d in chosen],
+            [d.relative_error * 100 for d in chosen],
+            s=14,
+            label=method,
+        )
+    axes.set_xlabel("true distance (m)")
+    axes.set_ylabel("|measured - true| / true (%)")
+    axes.set_title("objects: relative distance error")
+    axes.set_ylim(bottom=0)
+    axes.legend()
+    figure.tight_layout()
+    return _png(figure)
 
 
 def truth_beside(drop: str) -> str | None:

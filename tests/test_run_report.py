@@ -8,7 +8,6 @@ import os
 import shutil
 from datetime import timedelta
 from pathlib import Path
-from xml.etree import ElementTree
 
 import cv2
 import numpy as np
@@ -16,7 +15,6 @@ import pytest
 
 from reports import html, write_nightly_report
 from reports.contact_sheet import pair_tile
-from reports.plots import BOTTOM, HEIGHT, LEFT, RIGHT, TOP, WIDTH, scatter_svg, ticks
 from reports.publish import report_path, save_report
 from reports.sections import MAX_OBJECT_ROWS
 from reports.truth import true_distances
@@ -81,43 +79,6 @@ def test_a_tile_scales_the_left_image_and_draws_the_boxes():
     assert (tile != 90).any(axis=2).sum() > 200  # boxes and the label were drawn
     assert (tile[40, 20:81] == (0, 220, 255)).all()  # the rock's box, thin, at twice the size
     assert (tile[200:202, 100:181] == (255, 200, 0)).all()  # the crater's, thick
-
-
-def test_a_scatter_plot_is_svg_with_a_dot_for_each_point_and_its_words_escaped():
-    svg = scatter_svg(
-        {"cahv <b>": ([1.0, 2.0], [1.5, 2.5]), "ann & co": ([3.0], [3.0])},
-        title="objects: <measured> & true",
-        x_label="true distance (m)",
-        y_label="measured distance (m)",
-        x_limits=(0.0, 4.0),
-        y_limits=(0.0, 4.0),
-        line=("identity", (0.0, 0.0), (4.0, 4.0)),
-        band=("scored band", 1.0, 10.0),
-    )
-    root = ElementTree.fromstring(svg)  # well-formed: every word escaped
-    svg_ns = "{http://www.w3.org/2000/svg}"
-    assert (root.get("width"), root.get("height")) == ("560", "500")
-    dots = [c for c in root.iter(f"{svg_ns}circle") if "cx" in c.attrib]
-    assert len(dots) == 3  # the points; the legend's marks sit at their origin
-    groups = [g for g in root.iter(f"{svg_ns}g") if g.get("fill") and len(g)]
-    assert [len(g) for g in groups] == [2, 1] and groups[0].get("fill") != groups[1].get("fill")
-    words = [t.text for t in root.iter(f"{svg_ns}text")]
-    for shown in ("objects: <measured> & true", "cahv <b>", "ann & co", "identity", "scored band"):
-        assert shown in words
-    assert words.count("4") == 2 and "0" in words  # the axes' ends are ticked
-    # the first point: x 1 of 0-4 a quarter across the plotting area, y 1.5 up from its foot
-    first = dots[0]
-    width, height = WIDTH - LEFT - RIGHT, HEIGHT - TOP - BOTTOM
-    assert float(first.get("cx")) == pytest.approx(LEFT + width / 4, abs=0.1)
-    assert float(first.get("cy")) == pytest.approx(TOP + height * (1 - 1.5 / 4), abs=0.1)
-
-
-@pytest.mark.parametrize(
-    ("low", "high", "expected"),
-    [(0, 10, [0, 2, 4, 6, 8, 10]), (0, 0.37, [0.05 * i for i in range(8)]), (3, 3, [3])],
-)
-def test_ticks_are_round_values_inside_the_limits(low, high, expected):
-    assert ticks(low, high) == pytest.approx(expected)
 
 
 # --- the store's bytes and the sweep ----------------------------------------------------
