@@ -162,10 +162,11 @@ class _CameraBase(abc.ABC):
 
     # --- the linear part of the projection ---
     def _linear_project(self, p: np.ndarray) -> np.ndarray:
-        hva = p @ self._hva
-        w = hva[:, 2]
+        # three dot products a row, not one (N, 3) x (3, 3) product: OpenBLAS splits that
+        # product across its threads, which on busy cores costs several times the work
+        h, v, w = (np.einsum("ij,j->i", p, axis) for axis in self._hva.T)
         with np.errstate(divide="ignore", invalid="ignore"):
-            pixels = hva[:, :2] / w[:, None]
+            pixels = np.stack([h / w, v / w], axis=1)
         pixels[~(w > 0)] = np.nan
         return pixels
 

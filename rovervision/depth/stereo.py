@@ -28,7 +28,7 @@ from functools import cached_property
 import cv2
 import numpy as np
 
-from rovervision.camera import CAHV, StereoRig, linearize_pair
+from rovervision.camera import StereoRig, linearize_pair
 from rovervision.camera.linearize import EpipolarPair, pixel_rays
 from rovervision.depth.maps import STEREO, RangeMap
 from rovervision.depth.sky import sky_mask
@@ -86,7 +86,7 @@ class _Matching:
     def back(self) -> np.ndarray:
         """For each original left pixel, where it lies in the aligned left image."""
         origins, directions = self.stereo.rays
-        at = _cahv_project(self.pair.left.model, origins + 10.0 * directions)
+        at = self.pair.left.model.project(origins + 10.0 * directions)
         width, height = self.stereo.size
         return np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
 
@@ -216,18 +216,6 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     return image
-
-
-def _cahv_project(model: CAHV, points: np.ndarray) -> np.ndarray:
-    """`model.project` of many points (N, 3) by three dot products a row: OpenBLAS splits the
-    one (N, 3) x (3, 3) product it would take across threads, which on busy cores costs
-    several times the product itself."""
-    offsets = points - model.center
-    h, v, a = (np.einsum("ij,j->i", offsets, axis) for axis in (model.h, model.v, model.a))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pixels = np.stack([h / a, v / a], axis=1)
-    pixels[~(a > 0)] = np.nan
-    return pixels
 
 
 def _drop_edges(disparity: np.ndarray, window: int, ratio: float, min_jump_px: float) -> np.ndarray:
