@@ -202,21 +202,15 @@ def site_before_placement(synth_drop, tmp_path_factory) -> tuple[Path, ArtifactS
     """The rendered site of the reconstruction tests (1 site, 3 supersampled 512 px pairs) and
     a store holding the stages before placement, run once a session: (drop, store, made).
     Tests add their own placements to the store; what is there they only read."""
+    from flows.stages import OBJECTS, shared_stages
     from synth.generate import SynthOptions
-    from tasks import depth, detect, enhance, ingest, match, triangulate
+    from tasks import depth
 
     # supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
     # differently in every view, and SfM finds too few matches between frames
     drop = synth_drop(SynthOptions(sites=1, frames=3, seed=41, size=(512, 512), supersample=True))
     store = open_store(str(tmp_path_factory.mktemp("site-store")))
     made = {"drop": str(drop), "truth": str(drop / "truth")}
-    for module, conf in (
-        (ingest, ingest.IngestConfig()),
-        (enhance, enhance.EnhanceConfig()),
-        (detect, detect.DetectConfig()),
-        (match, match.MatchStageConfig()),
-        (triangulate, triangulate.TriangulateConfig()),
-        (depth, depth.DepthConfig()),
-    ):
-        made |= module.stage.execute(conf, made, store).outputs
+    for stage, conf in [*shared_stages(OBJECTS), (depth.stage, depth.DepthConfig())]:
+        made |= stage.execute(conf, made, store).outputs
     return drop, store, made

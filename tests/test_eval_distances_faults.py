@@ -12,11 +12,12 @@ from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
 from cli.main import app
+from flows.stages import OBJECTS, shared_stages
 from rovervision.shipped import shipped_model
 from rovervision.training_set import split_of
 from storage import open_store
 from synth.generate import SynthOptions, generate
-from tasks import detect, enhance, ingest, match, training_set, triangulate
+from tasks import training_set
 from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
 from training.eval_detector import json_safe
 from training.eval_distances import NoHeldOutPairs, evaluate
@@ -36,15 +37,11 @@ def staged(drop, tmp_path_factory):
     """The nightly and training-set stages on `drop`, run without Prefect."""
     store = open_store(str(tmp_path_factory.mktemp("eval-faults-store")))
     made = {"drop": str(drop), "truth": str(drop / "truth")}
-    for stage, conf in (
-        (ingest, ingest.IngestConfig()),
-        (enhance, enhance.EnhanceConfig()),
-        (detect, detect.DetectConfig()),
-        (match, match.MatchStageConfig()),
-        (triangulate, triangulate.TriangulateConfig()),
-        (training_set, training_set.TrainingSetConfig()),
-    ):
-        made.update(stage.stage.execute(conf, made, store).outputs)
+    for stage, conf in [
+        *shared_stages(OBJECTS),
+        (training_set.stage, training_set.TrainingSetConfig()),
+    ]:
+        made.update(stage.execute(conf, made, store).outputs)
     return store, made
 
 
