@@ -13,7 +13,7 @@ pull:
 deployments:
   - name: nightly
     description: The night's NavCam archive drop to products, pairs, detections and the objects table.
-    entrypoint: flows/nightly.py:nightly
+    entrypoint: roverpipeline/flows/nightly.py:nightly
     work_pool:
       name: rover-vision
     parameters:
@@ -30,7 +30,7 @@ deployments:
 
   - name: retrain-distances
     description: Rebuild the distance network's training sets from every pair the store holds (one per rig), train both variants (paper, physics) and promote each only where it beats the rig's current network on the same held-out pairs.
-    entrypoint: flows/retrain.py:retrain_distances
+    entrypoint: roverpipeline/flows/retrain.py:retrain_distances
     work_pool:
       name: rover-vision
     parameters:
@@ -47,7 +47,7 @@ deployments:
 
   - name: reconstruct-sites
     description: Reconstruct every landing site of the week's drop (frames placed by stereo odometry, fused cloud, mesh, DEM, hazard maps, cross-checks) and write each site's files (PLY, GeoTIFF, PNG, checks.json) under out/<site id>/; run it on demand with site set to one site id, or a "START/END" window, to redo one site.
-    entrypoint: flows/reconstruct.py:reconstruct
+    entrypoint: roverpipeline/flows/reconstruct.py:reconstruct
     work_pool:
       name: rover-vision
     parameters:
@@ -64,7 +64,7 @@ deployments:
 
   - name: train-detector
     description: Train the YOLO11n detector on the YOLO data set and score it (run on demand, ideally on a GPU worker).
-    entrypoint: flows/train_detector.py:train_detector
+    entrypoint: roverpipeline/flows/train_detector.py:train_detector
     work_pool:
       name: rover-vision
     parameters:

@@ -19,8 +19,8 @@ from pycocotools import mask as coco_mask
 from rich.console import Console
 from rich.table import Table
 
+from roverpipeline.training.eval_detector import LabelledImage, coco_images, detected, synth_images
 from rovervision.detect import Detector, DetectorConfig
-from training.eval_detector import LabelledImage, coco_images, detected, synth_images
 
 MIN_SCORE = 0.1
 MIN_OVERLAP = 0.1

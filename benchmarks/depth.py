@@ -33,6 +33,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.camera import StereoRig, read_model
 from rovervision.depth.align import align, anchors_from_ranges
 from rovervision.depth.fuse import fuse
@@ -40,7 +41,6 @@ from rovervision.depth.maps import DEPTH_ANYTHING
 from rovervision.depth.metrics import BANDS_M, MAIN_BAND_M, depth_scores
 from rovervision.depth.stereo import StereoConfig, StereoDepth
 from rovervision.enhance import clahe
-from synth.generate import SynthOptions, generate
 
 
 def load(root: Path) -> tuple[StereoRig, list]:
@@ -114,7 +114,7 @@ def mono_rows(args, temp: Path, rig: StereoRig, frames, stereo, truths, notes) -
     try:
         import torch
 
-        from training.export_depth_anything import export, load_model, torch_predict
+        from roverpipeline.training.export_depth_anything import export, load_model, torch_predict
 
         torch.set_num_threads(1)
         if not real:

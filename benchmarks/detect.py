@@ -20,10 +20,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.enhance import clahe
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions, generate
 
 
 def timings(fn, runs: int, warmup: int = 5) -> list[float]:

@@ -18,9 +18,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from storage import open_store
-from synth.generate import SynthOptions, generate
-from tasks.ingest import IngestConfig, stage
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks.ingest import IngestConfig, stage
 
 
 def main() -> None:

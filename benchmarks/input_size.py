@@ -19,7 +19,7 @@ import onnx
 from rich.console import Console
 from rich.table import Table
 
-from training.eval_detector import coco_images, evaluate_model, synth_images
+from roverpipeline.training.eval_detector import coco_images, evaluate_model, synth_images
 
 SIZES = (480, 640, 736, 800, 960)
 

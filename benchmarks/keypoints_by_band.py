@@ -30,13 +30,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks import enhance, ingest, training_set
+from roverpipeline.tasks.readers import set_rig
 from rovervision.distance_metrics import RANGE_BANDS_M, in_band
 from rovervision.enhance import clahe
 from rovervision.training_set import off_edges
-from storage import open_store
-from synth.generate import SynthOptions, generate
-from tasks import enhance, ingest, training_set
-from tasks.readers import set_rig
 
 CHANGE = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chandai_lunar_scene_coco"
 SIZE = 432  # the Chang'e export's images are 432x432

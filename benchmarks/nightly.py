@@ -18,7 +18,7 @@ time. Of the wall time:
 - Prefect: the task's time outside the stage's run() (cache keys, states, results).
 
 Where the flow writes a run report after its stages (its functions named `*report*` in
-flows.nightly), that is a row of its own. The flow's row is the flow call's wall time; its
+roverpipeline.flows.nightly), that is a row of its own. The flow's row is the flow call's wall time; its
 Prefect share is all of it outside the stages' run()s and the report: the tasks' overhead
 and the flow run's own (its start and end, its table of outcomes).
 
@@ -124,8 +124,8 @@ def instrumented(stages, clock: Clock) -> Iterator[None]:
     image coding timed into `clock` while inside; all put back on leaving."""
     import cv2
 
-    import storage.drops
-    from storage.store import ArtifactStore
+    import roverpipeline.storage.drops
+    from roverpipeline.storage.store import ArtifactStore
 
     undo: list[Callable[[], None]] = []
 
@@ -147,22 +147,30 @@ def instrumented(stages, clock: Clock) -> Iterator[None]:
     for name in store_methods:
         patch(ArtifactStore, name, _timed(clock.io_call, getattr(ArtifactStore, name)))
     patch(ArtifactStore, "iter_tables", _timed_iterator(clock, ArtifactStore.iter_tables))
-    patch(storage.drops.Drop, "read", _timed(clock.io_call, storage.drops.Drop.read))
+    patch(
+        roverpipeline.storage.drops.Drop,
+        "read",
+        _timed(clock.io_call, roverpipeline.storage.drops.Drop.read),
+    )
     for stage in stages:
         module = __import__(stage.run.__module__, fromlist=["_"])
-        if getattr(module, "read_uri", None) is storage.drops.read_uri:
-            patch(module, "read_uri", _timed(clock.io_call, storage.drops.read_uri))
-    patch(storage.drops, "read_uri", _timed(clock.io_call, storage.drops.read_uri))
+        if getattr(module, "read_uri", None) is roverpipeline.storage.drops.read_uri:
+            patch(module, "read_uri", _timed(clock.io_call, roverpipeline.storage.drops.read_uri))
+    patch(
+        roverpipeline.storage.drops,
+        "read_uri",
+        _timed(clock.io_call, roverpipeline.storage.drops.read_uri),
+    )
     for name in ("imdecode", "imencode"):
         patch(cv2, name, _timed(clock.coding_call, getattr(cv2, name)))
     for stage in stages:
         patch(stage, "run", _timed_run(stage, clock))
         patch(stage, "task", _timed_task(clock, stage.name, stage.task))
-    import flows.nightly
+    import roverpipeline.flows.nightly
 
-    for name, function in list(vars(flows.nightly).items()):
+    for name, function in list(vars(roverpipeline.flows.nightly).items()):
         if REPORT in name and callable(function):  # the run's report, written by the flow
-            patch(flows.nightly, name, _timed_step(clock, REPORT, function))
+            patch(roverpipeline.flows.nightly, name, _timed_step(clock, REPORT, function))
     try:
         yield
     finally:
@@ -255,10 +263,10 @@ def onboard(store, made: dict, models: dict[str, str]) -> tuple[dict[str, dict],
     import cv2
     import numpy as np
 
+    from roverpipeline.storage.drops import read_uri
+    from roverpipeline.tasks.readers import pair_rigs
     from rovervision.detect import Detector, DetectorConfig
     from rovervision.perceive import perceive_pair
-    from storage.drops import read_uri
-    from tasks.readers import pair_rigs
 
     rigs = pair_rigs(store, made["pairs"])
     columns = ["product_id", "source_uri"]
@@ -300,7 +308,7 @@ def onboard(store, made: dict, models: dict[str, str]) -> tuple[dict[str, dict],
 
 def nightly_stages() -> list:
     """The nightly flow's stages, in its order."""
-    from tasks import detect, enhance, ingest, match, triangulate
+    from roverpipeline.tasks import detect, enhance, ingest, match, triangulate
 
     return [module.stage for module in (ingest, enhance, detect, match, triangulate)]
 
@@ -308,7 +316,7 @@ def nightly_stages() -> list:
 def run_flow(drop: Path, store: Path, console: Console) -> tuple[dict, float, float, Clock]:
     """The nightly flow on `drop` into `store`, instrumented: its result, its seconds, the
     process's CPU seconds in it and the clock of its stages."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     clock = Clock()
     with console.status("nightly flow"), instrumented(nightly_stages(), clock):
@@ -347,14 +355,14 @@ def main() -> None:
     console = Console(width=max(Console().width, 120))
     with tempfile.TemporaryDirectory(prefix="rv-nightly-bench-") as scratch:
         quiet_prefect(Path(scratch) / "prefect")
+        from roverpipeline.schemas import ArtifactRef
+        from roverpipeline.storage import open_store
+        from roverpipeline.tasks.detect import DetectConfig
         from rovervision.shipped import DETECTOR_FLIGHT, shipped_model
-        from schemas import ArtifactRef
-        from storage import open_store
-        from tasks.detect import DetectConfig
 
         drop = args.drop
         if drop is None:
-            from synth.generate import SynthOptions, generate
+            from roverpipeline.synth.generate import SynthOptions, generate
 
             drop = Path(scratch) / "drop"
             options = SynthOptions(

@@ -15,7 +15,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from training.eval_detector import coco_images, evaluate_model, synth_images
+from roverpipeline.training.eval_detector import coco_images, evaluate_model, synth_images
 
 OVERLAPS = (0.45, 0.5, 0.55, 0.6, 0.65, 0.7)
 

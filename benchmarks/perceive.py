@@ -36,6 +36,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.camera import StereoRig, read_model, triangulate
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.distance_net import DistanceNetwork
@@ -44,7 +45,6 @@ from rovervision.enhance import clahe
 from rovervision.match import STEP_SIFT, MatchConfig, box_crop, geometric_inliers, match_objects
 from rovervision.perceive import STAGES, Perception, perceive_pair
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
-from synth.generate import SynthOptions, generate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from camera import loop_triangulate

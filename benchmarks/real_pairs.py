@@ -37,18 +37,18 @@ from rich import box
 from rich.console import Console
 from rich.table import Table
 
-from flows.reconstruct import reconstruct_stages
+from roverpipeline.flows.reconstruct import reconstruct_stages
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import ArtifactStore, open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks import depth, ingest
+from roverpipeline.tasks.readers import pair_rigs, read_map, read_terrain
 from rovervision.camera import StereoRig, read_model
 from rovervision.camera.triangulate import triangulate
 from rovervision.depth.metrics import depth_scores
 from rovervision.depth.stereo import StereoDepth
 from rovervision.enhance import clahe
 from rovervision.terrain import HAZARD, SAFE, UNKNOWN
-from schemas import ArtifactRef
-from storage import ArtifactStore, open_store
-from synth.generate import SynthOptions, generate
-from tasks import depth, ingest
-from tasks.readers import pair_rigs, read_map, read_terrain
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 STAGES = {stage.name: (stage, conf) for stage, conf in reconstruct_stages()}

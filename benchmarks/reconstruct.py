@@ -19,11 +19,11 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from flows.reconstruct import reconstruct_stages
-from storage import open_store
-from synth.generate import SynthOptions, generate
-from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
-from training.eval_site import evaluate_site
+from roverpipeline.flows.reconstruct import reconstruct_stages
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
+from roverpipeline.training.eval_site import evaluate_site
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from synth.generate import SynthOptions, generate
+from roverpipeline.synth.generate import SynthOptions, generate
 
 
 def main() -> None:

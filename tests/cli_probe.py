@@ -11,6 +11,6 @@ MODULES_AT_EXIT = (
     "        json.dump(sorted(sys.modules), file)\n"
     "atexit.register(report)  # first registered: runs last\n"
     "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
-    "from cli.main import main\n"
+    "from roverpipeline.cli.main import main\n"
     "main()\n"
 )

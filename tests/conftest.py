@@ -23,10 +23,10 @@ import boto3
 import pytest
 from moto.server import ThreadedMotoServer
 
-from storage import ArtifactStore, open_store
+from roverpipeline.storage import ArtifactStore, open_store
 
 if TYPE_CHECKING:
-    from synth.generate import SynthOptions
+    from roverpipeline.synth.generate import SynthOptions
 
 BUCKET = "rover-vision-test"
 CREDENTIALS = {"access_key": "testing", "secret_key": "testing", "region": "us-east-1"}
@@ -181,7 +181,7 @@ def synth_drop(tmp_path_factory) -> Callable[[SynthOptions], Path]:
     """`synth_drop(options)`: a copy of its own of the drop rendered with `options`. Each set
     of options is rendered once a session (5-60 s here), however many modules ask for it; a
     copy takes a fraction of a second."""
-    from synth.generate import generate
+    from roverpipeline.synth.generate import generate
 
     rendered: dict[SynthOptions, Path] = {}
 
@@ -202,9 +202,9 @@ def site_before_placement(synth_drop, tmp_path_factory) -> tuple[Path, ArtifactS
     """The rendered site of the reconstruction tests (1 site, 3 supersampled 512 px pairs) and
     a store holding the stages before placement, run once a session: (drop, store, made).
     Tests add their own placements to the store; what is there they only read."""
-    from flows.stages import OBJECTS, shared_stages
-    from synth.generate import SynthOptions
-    from tasks import depth
+    from roverpipeline.flows.stages import OBJECTS, shared_stages
+    from roverpipeline.synth.generate import SynthOptions
+    from roverpipeline.tasks import depth
 
     # supersampled, as a camera's optics blur: one ray a pixel aliases the regolith texture
     # differently in every view, and SfM finds too few matches between frames

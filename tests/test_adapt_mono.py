@@ -15,9 +15,9 @@ def test_the_shipped_file_loads_into_a_network_that_computes_the_same():
     torch = pytest.importorskip("torch")
     import onnxruntime
 
+    from roverpipeline.training.adapt_mono import shipped_network
+    from roverpipeline.training.train_mono import MonoConfig
     from rovervision.depth.mono_net import shipped_path
-    from training.adapt_mono import shipped_network
-    from training.train_mono import MonoConfig
 
     net = shipped_network(shipped_path(), MonoConfig()).eval()
     image = np.random.default_rng(0).uniform(0, 1, (1, 1, 384, 384)).astype(np.float32)
@@ -33,7 +33,7 @@ def test_a_real_pair_gives_its_confident_stereo_pixels_as_targets():
     folder = PAIRS / "sol0718_0730679543_043"
     if not folder.is_dir():
         pytest.skip("the real Mars 2020 pairs are in the project's shared folder, absent here")
-    from training.adapt_mono import real_examples
+    from roverpipeline.training.adapt_mono import real_examples
 
     examples = real_examples([folder], 96)
     assert examples.product_ids == (folder.name,)

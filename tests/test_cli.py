@@ -17,7 +17,7 @@ from cli_probe import MODULES_AT_EXIT
 from typer.testing import CliRunner
 
 import rovervision
-from cli.main import app
+from roverpipeline.cli.main import app
 
 runner = CliRunner()
 
@@ -93,12 +93,12 @@ def test_train_detector_needs_a_data_file(tmp_path):
 
 
 def test_train_detector_checks_its_evaluation_folders_before_training(tmp_path, monkeypatch):
-    import flows.train_detector
+    import roverpipeline.flows.train_detector
 
     def flow(**kwargs):
         raise AssertionError("trained although an evaluation folder is missing")
 
-    monkeypatch.setattr(flows.train_detector, "train_detector", flow)
+    monkeypatch.setattr(roverpipeline.flows.train_detector, "train_detector", flow)
     (tmp_path / "data.yaml").write_text("nc: 3\n")
     args = ["train-detector", "--data", str(tmp_path / "data.yaml"), "--out", str(tmp_path)]
     for option in ("--eval-synth", "--eval-coco"):
@@ -108,7 +108,7 @@ def test_train_detector_checks_its_evaluation_folders_before_training(tmp_path, 
 
 
 def test_train_ann_writes_where_it_is_told_and_nowhere_by_default(tmp_path, monkeypatch):
-    import flows.train_ann
+    import roverpipeline.flows.train_ann
 
     seen = {}
 
@@ -116,7 +116,7 @@ def test_train_ann_writes_where_it_is_told_and_nowhere_by_default(tmp_path, monk
         seen.update(store=store, out=out, variants=variants, rig_id=rig_id)
         return {}
 
-    monkeypatch.setattr(flows.train_ann, "train_networks", flow)
+    monkeypatch.setattr(roverpipeline.flows.train_ann, "train_networks", flow)
     result = runner.invoke(app, ["train-ann", "--store", str(tmp_path)])
     assert result.exit_code != 0 and "--out" in result.output and not seen
     args = ["train-ann", "--store", str(tmp_path), "--out", str(tmp_path / "run")]
@@ -152,7 +152,7 @@ def test_convert_coco_reports_what_it_did(tmp_path):
 def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flow(
     tmp_path, monkeypatch
 ):
-    import flows.train_detector
+    import roverpipeline.flows.train_detector
 
     seen = {}
 
@@ -161,7 +161,7 @@ def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flo
         scores = {"map50": 0.5, "map50_95": 0.25, "precision": 0.0, "recall": None}
         return {"weights": "w.pt", "onnx": "w.onnx", "metrics": {}, "scores": {"real": scores}}
 
-    monkeypatch.setattr(flows.train_detector, "train_detector", flow)
+    monkeypatch.setattr(roverpipeline.flows.train_detector, "train_detector", flow)
     (tmp_path / "data.yaml").write_text("nc: 3\n")
     args = ["train-detector", "--data", str(tmp_path / "data.yaml"), "--out", str(tmp_path)]
     result = runner.invoke(app, args)
@@ -185,7 +185,7 @@ def test_train_detector_passes_learning_rate_warm_up_and_augmentation_to_the_flo
 def test_a_command_missing_the_train_extra_says_how_to_install_it(capsys):
     import typer
 
-    from cli.common import require_train_extra
+    from roverpipeline.cli.common import require_train_extra
 
     require_train_extra("train-ann", "json")  # installed: nothing happens
     with pytest.raises(typer.Exit) as ended:
@@ -197,7 +197,7 @@ def test_a_command_missing_the_train_extra_says_how_to_install_it(capsys):
 
 
 def test_nightly_progress_bars_name_what_they_count():
-    from cli.run import progress_label
+    from roverpipeline.cli.run import progress_label
 
     assert progress_label("ingest") == "ingest: labels"
     assert [progress_label(s) for s in ("enhance", "detect")] == ["enhance: pairs", "detect: pairs"]
@@ -206,8 +206,8 @@ def test_nightly_progress_bars_name_what_they_count():
 def test_train_detector_defaults_are_the_training_configs():
     import inspect
 
-    from cli.train import train_detector
-    from training.train_detector import DetectorTrainConfig
+    from roverpipeline.cli.train import train_detector
+    from roverpipeline.training.train_detector import DetectorTrainConfig
 
     conf = DetectorTrainConfig()
     options = inspect.signature(train_detector).parameters
@@ -225,7 +225,7 @@ def _defaults(command) -> dict:
 
 
 def test_run_defaults_are_the_pipeline_configs():
-    from cli.run import nightly, perceive
+    from roverpipeline.cli.run import nightly, perceive
     from rovervision.archive.pairing import DEFAULT_WINDOW_S
     from rovervision.detect import DetectorConfig
 
@@ -236,7 +236,7 @@ def test_run_defaults_are_the_pipeline_configs():
 
 
 def test_demo_pairs_with_the_pipeline_window(tmp_path, monkeypatch):
-    import cli.run
+    import roverpipeline.cli.run
     from rovervision.archive.pairing import DEFAULT_WINDOW_S
 
     (tmp_path / "drop" / "nav").mkdir(parents=True)
@@ -247,7 +247,7 @@ def test_demo_pairs_with_the_pipeline_window(tmp_path, monkeypatch):
         seen["pair_window_s"] = pair_window_s
         raise RuntimeError("stop here")
 
-    monkeypatch.setattr(cli.run, "run_nightly", run_nightly)
+    monkeypatch.setattr(roverpipeline.cli.run, "run_nightly", run_nightly)
     result = runner.invoke(app, ["demo", "--out", str(tmp_path)])
     assert result.exit_code == 1 and "stop here" in result.output
     assert seen == {"pair_window_s": DEFAULT_WINDOW_S}
@@ -256,8 +256,8 @@ def test_demo_pairs_with_the_pipeline_window(tmp_path, monkeypatch):
 def test_synth_defaults_are_the_synth_options():
     from dataclasses import fields
 
-    from cli.data import synth
-    from synth.generate import SynthOptions
+    from roverpipeline.cli.data import synth
+    from roverpipeline.synth.generate import SynthOptions
 
     options, defaults = SynthOptions(), _defaults(synth)
     shared = [f.name for f in fields(SynthOptions) if f.name in defaults]
@@ -268,10 +268,10 @@ def test_synth_defaults_are_the_synth_options():
 
 
 def test_eval_detector_defaults_are_the_detect_stage(tmp_path, monkeypatch):
-    import training.eval_detector
-    from cli.evaluate import eval_detector
+    import roverpipeline.training.eval_detector
+    from roverpipeline.cli.evaluate import eval_detector
+    from roverpipeline.tasks.detect import DetectConfig
     from rovervision.detect import DetectorConfig
-    from tasks.detect import DetectConfig
 
     defaults = _defaults(eval_detector)
     assert defaults["score_threshold"] == DetectorConfig().score_threshold
@@ -282,8 +282,8 @@ def test_eval_detector_defaults_are_the_detect_stage(tmp_path, monkeypatch):
         seen.append(threads)
         raise ValueError("stop here")
 
-    monkeypatch.setattr(training.eval_detector, "coco_images", lambda folder: [])
-    monkeypatch.setattr(training.eval_detector, "evaluate_model", evaluate_model)
+    monkeypatch.setattr(roverpipeline.training.eval_detector, "coco_images", lambda folder: [])
+    monkeypatch.setattr(roverpipeline.training.eval_detector, "evaluate_model", evaluate_model)
     args = ["eval-detector", "--coco", str(tmp_path), "--json", str(tmp_path / "x.json")]
     assert runner.invoke(app, args).exit_code == 2
     assert runner.invoke(app, [*args, "--threads", "5"]).exit_code == 2
@@ -292,14 +292,21 @@ def test_eval_detector_defaults_are_the_detect_stage(tmp_path, monkeypatch):
 
 def test_help_imports_no_heavy_dependency():
     """`rover-vision --help` and each command's help answer at once: Prefect, the flows, Open3D
-    (synth.generate) and torch load only when a command that needs them runs."""
-    heavy = ("prefect", "flows", "open3d", "synth.generate", "torch", "ultralytics")
+    (roverpipeline.synth.generate) and torch load only when a command that needs them runs."""
+    heavy = (
+        "prefect",
+        "roverpipeline.flows",
+        "open3d",
+        "roverpipeline.synth.generate",
+        "torch",
+        "ultralytics",
+    )
     probe = (
         "import sys\n"
-        "import cli.main\n"
+        "import roverpipeline.cli.main\n"
         "for args in (['--help'], ['synth', '--help'], ['train-detector', '--help']):\n"
         "    try:\n"
-        "        cli.main.app(args, prog_name='rover-vision')\n"
+        "        roverpipeline.cli.main.app(args, prog_name='rover-vision')\n"
         "    except SystemExit:\n"
         "        pass\n"
         f"print(sorted(m for m in sys.modules if m.split('.')[0] in {heavy!r} or m in {heavy!r}))"
@@ -343,7 +350,16 @@ def _one_line_error(output: str, path: str) -> str:
 
 # what a wrong argument must not have loaded or started: Prefect (about 1.5 s) and its server,
 # the flows and their stages, the store, Open3D, torch
-HEAVY = ("prefect", "uvicorn", "flows", "tasks", "storage", "pyarrow", "open3d", "torch")
+HEAVY = (
+    "prefect",
+    "uvicorn",
+    "roverpipeline.flows",
+    "roverpipeline.tasks",
+    "roverpipeline.storage",
+    "pyarrow",
+    "open3d",
+    "torch",
+)
 
 
 @pytest.mark.parametrize("command", ["nightly", "depth"])
@@ -372,8 +388,8 @@ def test_a_wrong_drop_or_store_is_one_line_at_once(tmp_path, command, mistake):
     line = _one_line_error(result.stdout + result.stderr, named)
     assert "; " in line  # what is wrong; what to do
     loaded = json.loads(modules.read_text())
-    assert [m for m in loaded if m.split(".")[0] in HEAVY] == []
-    assert "cli.main" in loaded  # the probe ran the command
+    assert [m for m in loaded if any(m == h or m.startswith(f"{h}.") for h in HEAVY)] == []
+    assert "roverpipeline.cli.main" in loaded  # the probe ran the command
     assert not home.exists(), "a Prefect server was started"
     assert not (tmp_path / "store").exists()
 
@@ -425,7 +441,7 @@ def test_every_command_taking_a_drop_or_store_checks_it_first(tmp_path):
 def test_checks_pass_what_is_right_and_name_what_is_not(tmp_path):
     import typer
 
-    from cli import checks
+    from roverpipeline.cli import checks
 
     drop = tmp_path / "drop"
     (drop / "a" / "b").mkdir(parents=True)
@@ -486,7 +502,7 @@ def test_unreadable_drops_and_unwritable_stores_are_named(tmp_path):
 def test_permissions_as_the_checks_see_them(tmp_path, monkeypatch):
     """The same as the test above, where the tests run as root: os.access and os.scandir
     answer as for a user without the rights."""
-    from cli import checks
+    from roverpipeline.cli import checks
 
     drop, locked = tmp_path / "drop", tmp_path / "locked"
     (drop / "nav").mkdir(parents=True)
@@ -527,12 +543,12 @@ def test_permissions_as_the_checks_see_them(tmp_path, monkeypatch):
 # an unexpected error: one line and exit status 1, or its traceback with --debug
 
 INDUCED = (
-    "import sys, storage\n"
+    "import sys, roverpipeline.storage\n"
     "def broken(uri, **options):\n"
     "    raise RuntimeError('induced [failure] in the store')\n"
-    "storage.open_store = broken\n"
+    "roverpipeline.storage.open_store = broken\n"
     "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
-    "from cli.main import main\n"
+    "from roverpipeline.cli.main import main\n"
     "main()\n"
 )
 
@@ -563,12 +579,12 @@ def test_an_unexpected_error_is_one_line_and_its_traceback_follows_debug(tmp_pat
 
 
 def test_a_failed_run_is_one_line_and_debug_shows_its_traceback(tmp_path, monkeypatch):
-    import cli.run
+    import roverpipeline.cli.run
 
     def run_nightly(*args):
         raise KeyError("no such product")
 
-    monkeypatch.setattr(cli.run, "run_nightly", run_nightly)
+    monkeypatch.setattr(roverpipeline.cli.run, "run_nightly", run_nightly)
     drop, _ = _wrong_arguments(tmp_path)["store is a file"]
     args = ["nightly", drop, "--store", str(tmp_path / "store")]
     failed = runner.invoke(app, args)
@@ -583,13 +599,13 @@ def test_a_failed_run_is_one_line_and_debug_shows_its_traceback(tmp_path, monkey
 def test_a_wrong_argument_loads_neither_prefect_nor_pyarrow(tmp_path):
     probe = (
         "import sys\n"
-        "import cli.main\n"
+        "import roverpipeline.cli.main\n"
         "try:\n"
-        f"    cli.main.app(['nightly', {str(tmp_path / 'none')!r}, '--store', 's'])\n"
+        f"    roverpipeline.cli.main.app(['nightly', {str(tmp_path / 'none')!r}, '--store', 's'])\n"
         "except SystemExit as ended:\n"
         "    print(ended.code)\n"
-        "heavy = ('prefect', 'flows', 'tasks', 'pyarrow', 'storage', 'open3d', 'torch')\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy))"
+        f"heavy = {HEAVY!r}\n"
+        "print(sorted(m for m in sys.modules if any(m == h or m.startswith(h + '.') for h in heavy)))"
     )
     result = subprocess.run(
         [sys.executable, "-c", probe],

@@ -15,12 +15,12 @@ import pytest
 from camera_fixtures import ISRO
 from typer.testing import CliRunner
 
-from cli.common import plain
-from cli.main import app
-from schemas import QuarantineEntry, SchemaSpec, register
-from storage import ArtifactStore, ModelRegistry, append_quarantine, open_store
-from synth.generate import SynthOptions
-from synth.objects import CLASSES
+from roverpipeline.cli.common import plain
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import QuarantineEntry, SchemaSpec, register
+from roverpipeline.storage import ArtifactStore, ModelRegistry, append_quarantine, open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.synth.objects import CLASSES
 
 runner = CliRunner()
 ROWS = register(SchemaSpec("cli_json_rows", 1, pa.schema([("value", pa.int64())])))

@@ -34,8 +34,8 @@ import psutil
 import pytest
 from cli_probe import MODULES_AT_EXIT
 
-from cli import prefect_server
-from synth.generate import SynthOptions
+from roverpipeline.cli import prefect_server
+from roverpipeline.synth.generate import SynthOptions
 
 REPO = Path(__file__).resolve().parents[1]
 COMMAND_S = 120  # a command on a fresh Prefect home took up to 25 s here, under load
@@ -75,7 +75,7 @@ def _env(home: Path, **extra: str) -> dict[str, str]:
 
 def _rover_vision(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "cli.main", *args],
+        [sys.executable, "-m", "roverpipeline.cli.main", *args],
         cwd=REPO,
         env=env,
         capture_output=True,
@@ -115,13 +115,13 @@ HOLD = (
     "import sys, threading\n"
     "from pathlib import Path\n"
     "held = Path(sys.argv.pop(1))\n"
-    "from tasks.progress import add_listener\n"
+    "from roverpipeline.tasks.progress import add_listener\n"
     "def hold(stage, done, total):\n"
     "    held.touch()\n"
     "    threading.Event().wait()\n"
     "add_listener(hold)\n"
     "sys.argv = ['rover-vision', *sys.argv[1:]]\n"
-    "from cli.main import main\n"
+    "from roverpipeline.cli.main import main\n"
     "main()\n"
 )
 
@@ -199,7 +199,7 @@ def test_commands_started_at_once_all_run(drop: Path, tmp_path: Path):
             with log.open("w") as sink:
                 processes.append(
                     subprocess.Popen(
-                        [sys.executable, "-m", "cli.main", "nightly", str(drop)]
+                        [sys.executable, "-m", "roverpipeline.cli.main", "nightly", str(drop)]
                         + ["--store", str(tmp_path / f"store-{i}")],
                         cwd=REPO,
                         env=env,
@@ -347,7 +347,7 @@ def test_the_command_leaves_prefects_server_package_to_its_server(
     )
     assert done.returncode == 0, done.stdout + done.stderr
     loaded = set(json.loads(modules.read_text()))
-    assert "flows.nightly" in loaded and "prefect.server.api.server" not in loaded
+    assert "roverpipeline.flows.nightly" in loaded and "prefect.server.api.server" not in loaded
 
 
 @pytest.mark.slow
@@ -361,7 +361,7 @@ def test_a_configured_api_starts_no_server(drop: Path, home: Path, server: str, 
             [
                 sys.executable,
                 "-m",
-                "cli.main",
+                "roverpipeline.cli.main",
                 "nightly",
                 str(drop),
                 "--store",

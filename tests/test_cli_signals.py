@@ -18,7 +18,7 @@ from pathlib import Path
 import psutil
 import pytest
 
-from synth.generate import SynthOptions
+from roverpipeline.synth.generate import SynthOptions
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 
@@ -66,7 +66,7 @@ def test_sigterm_stops_training_worker_and_prefect_server(synth_drop, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
     env["PREFECT_HOME"] = str(tmp_path / "prefect")
     env["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "90"
-    command = [sys.executable, "-m", "cli.main", "train-detector"]
+    command = [sys.executable, "-m", "roverpipeline.cli.main", "train-detector"]
     command += ["--data", str(drop / "yolo" / "data.yaml")]
     command += ["--out", str(tmp_path / "run"), "--epochs", "200", "--imgsz", "64", "--batch", "2"]
     log = tmp_path / "stderr.log"
@@ -81,9 +81,11 @@ def test_sigterm_stops_training_worker_and_prefect_server(synth_drop, tmp_path):
         )
     try:
         # the server: cli.prefect_server, or uvicorn where Prefect starts its own
-        servers = ("cli.prefect_server", "uvicorn")
+        servers = ("roverpipeline.cli.prefect_server", "uvicorn")
         children = _wait_for_children(
-            psutil.Process(process.pid), (("training.yolo_worker",), servers), timeout=180
+            psutil.Process(process.pid),
+            (("roverpipeline.training.yolo_worker",), servers),
+            timeout=180,
         )
         process.send_signal(signal.SIGTERM)
         process.wait(timeout=90)

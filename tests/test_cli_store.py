@@ -6,10 +6,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
-from cli.main import app
-from schemas import MANIFEST, QuarantineEntry, SchemaSpec, register
-from schemas.spec import VERSION_KEY
-from storage import ModelRegistry, append_quarantine, layout, open_store
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import MANIFEST, QuarantineEntry, SchemaSpec, register
+from roverpipeline.schemas.spec import VERSION_KEY
+from roverpipeline.storage import ModelRegistry, append_quarantine, layout, open_store
 
 runner = CliRunner()
 CLI_TEST = register(SchemaSpec("cli_test_rows", 1, pa.schema([("value", pa.int64())])))

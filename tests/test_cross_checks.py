@@ -11,10 +11,7 @@ import numpy as np
 import pytest
 from camera_fixtures import isro_rig
 
-from rovervision.camera import StereoRig
-from rovervision.camera.triangulate import triangulate
-from rovervision.fuse import SiteCloud
-from tasks.cross_check import (
+from roverpipeline.tasks.cross_check import (
     CrossCheckConfig,
     object_checks,
     sfm_cloud_check,
@@ -22,6 +19,9 @@ from tasks.cross_check import (
     stereo_mono_check,
     triangulation_checks,
 )
+from rovervision.camera import StereoRig
+from rovervision.camera.triangulate import triangulate
+from rovervision.fuse import SiteCloud
 
 CONF = CrossCheckConfig()
 SIZE = (1024, 1024)  # the Pragyan NavCam's image (width, height)

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from flows.cluster import check_dask_address
-from schemas import ArtifactRef
-from storage import open_store
-from synth.generate import SynthOptions
+from roverpipeline.flows.cluster import check_dask_address
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
 
 PER_PAIR = ("enhanced", "detections", "matches", "match_rejections", "objects")
 SORT_BY = ("pair_id", "side", "detection", "object", "keypoint")
@@ -27,7 +27,7 @@ def drop(synth_drop) -> Path:
 def parted_run(prefect_api, drop, tmp_path_factory) -> tuple[Path, dict]:
     """A run in parts of 2 on the cluster (about 20 s here), made once: each test works on a
     copy of its store."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     store = tmp_path_factory.mktemp("parted") / "store"
     with prefect_api.active():
@@ -53,7 +53,7 @@ def _rows(store, ref: dict) -> list[dict]:
 def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(
     prefect_server, drop, parted_run, tmp_path
 ):
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     whole = nightly(drop=str(drop), store=str(tmp_path / "whole"))
     parted_store, parted = _copy(parted_run, tmp_path)
@@ -76,8 +76,8 @@ def test_parts_on_a_dask_cluster_make_the_artifacts_of_one_run(
 def test_parts_done_before_a_crash_are_found(prefect_server, drop, parted_run, tmp_path):
     """A run whose parts were committed but never joined (it died) joins them; none is
     computed again, and the joined artifacts are those of a run in one piece."""
-    from flows.nightly import nightly
-    from flows.parts import stages_in_parts
+    from roverpipeline.flows.nightly import nightly
+    from roverpipeline.flows.parts import stages_in_parts
 
     path, first = _copy(parted_run, tmp_path)
     store_uri = str(path)
@@ -121,7 +121,7 @@ def test_a_run_in_parts_that_died_after_enhance_resumes(
 ):
     """Issue 37: enhance found whole handed the parts of detect no `enhanced` (KeyError). Its
     parts are found done and handed on; a resumed run in one piece takes the joined whole."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     path, _ = _copy(parted_run, tmp_path)
     _die_after_enhance(path)
@@ -142,13 +142,15 @@ def test_a_run_in_one_piece_that_died_after_enhance_resumes_in_parts(
 ):
     """A whole enhance that no run in parts made: its parts are made for detect's parts, and
     the whole stays as it was."""
-    from flows.nightly import nightly
-    from tasks import enhance, ingest
+    from roverpipeline.flows.nightly import nightly
+    from roverpipeline.tasks import enhance, ingest
 
     store_uri = str(tmp_path / "store")
     store = open_store(store_uri)
     pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs[
+        "enhanced"
+    ]
     again = nightly(drop=str(drop), store=store_uri, dask="local:2", part_pairs=2)
     _assert_same_artifacts(tmp_path / "store", again, parted_run)
     assert (

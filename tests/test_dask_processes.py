@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-import flows.cluster
-from schemas import ArtifactRef
-from storage import open_store
-from synth.generate import SynthOptions
+import roverpipeline.flows.cluster
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
 
 PER_PAIR = ("enhanced", "detections", "matches", "match_rejections", "objects")
 DASK = str(Path(sys.executable).with_name("dask"))
@@ -34,7 +34,7 @@ def drop(synth_drop) -> Path:
 @pytest.fixture(scope="module")
 def whole(prefect_api, drop, tmp_path_factory) -> tuple[Path, dict]:
     """A clean run of the drop in one piece: what every run in parts must give."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     store = tmp_path_factory.mktemp("whole") / "store"
     with prefect_api.active():
@@ -55,7 +55,7 @@ def _wait_for(found, what: str, processes: list[subprocess.Popen]):
 def cluster(tmp_path):
     """A scheduler and two single-threaded workers without nannies (a killed worker stays
     dead), each started from a folder holding a `storage/` folder, as a worker's spill
-    folder would: `storage` must still import as the package."""
+    folder would: it must not stand in for the pipeline's `storage` package."""
     from distributed import Client
 
     home = tmp_path / "cluster"
@@ -132,7 +132,7 @@ def _rows(store: Path, ref: dict) -> list[dict]:
 def test_a_worker_killed_mid_run_leaves_a_run_that_a_rerun_completes(
     prefect_server, drop, whole, cluster, tmp_path
 ):
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     address, workers = cluster
     store = tmp_path / "store"
@@ -157,9 +157,9 @@ def test_a_cluster_with_every_worker_lost_fails_the_run(
 ):
     """The run's tasks fail once the cluster has had no worker for the limit (here 5 s, so
     the test is short; NO_WORKERS_TIMEOUT_S otherwise); pytest-timeout ends a hang."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
-    monkeypatch.setattr(flows.cluster, "NO_WORKERS_TIMEOUT_S", 5.0)
+    monkeypatch.setattr(roverpipeline.flows.cluster, "NO_WORKERS_TIMEOUT_S", 5.0)
     address, workers = cluster
     store = tmp_path / "store"
     _kill_when_a_part_is_committed(store, workers)

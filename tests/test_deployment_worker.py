@@ -33,10 +33,10 @@ import psutil
 import pytest
 import yaml
 
+from roverpipeline.storage import ModelRegistry, open_store
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.fuse import cloud_from_ply_bytes
 from rovervision.terrain import read_geotiff
-from storage import ModelRegistry, open_store
-from synth.generate import SynthOptions, generate
 
 CHECKOUT = Path(__file__).resolve().parents[1]
 SPEC = yaml.safe_load((CHECKOUT / "deployments.yaml").read_text())
@@ -367,7 +367,7 @@ def test_a_worker_runs_the_retrain_and_detector_ones_at_once(
     pytest.importorskip("torch", reason="training needs the [train] extra")
     pytest.importorskip("ultralytics", reason="training needs the [train] extra")
     pytest.importorskip("onnx")
-    from training.train_detector import DetectorTrainConfig
+    from roverpipeline.training.train_detector import DetectorTrainConfig
 
     _, store = nightly_store
     week, detector_set = synth_drop(WEEK), synth_drop(DETECTOR_SET)

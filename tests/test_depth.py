@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from camera_fixtures import distorted_models, isro_rig
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.camera import StereoRig, linearize_pair, read_model
 from rovervision.camera.linearize import pixel_rays
 from rovervision.camera.triangulate import triangulate_rays
@@ -24,7 +25,6 @@ from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
 from rovervision.depth.stereo import StereoConfig, StereoDepth
 from rovervision.enhance import clahe
-from synth.generate import SynthOptions, generate
 
 
 @pytest.fixture(scope="module")

@@ -22,10 +22,15 @@ pytest.importorskip("onnx")
 
 from depth_anything_models import MAX_DEPTH, save_tiny_model
 
+from roverpipeline.training import export_depth_anything
+from roverpipeline.training.export_depth_anything import (
+    PARITY_TOLERANCE,
+    export,
+    load_model,
+    torch_predict,
+)
 from rovervision.depth.depth_anything import DepthAnything
 from rovervision.depth.mono_net import shipped_path
-from training import export_depth_anything
-from training.export_depth_anything import PARITY_TOLERANCE, export, load_model, torch_predict
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +103,7 @@ def test_a_relative_model_exports_offline_with_its_metadata(relative_dir, tmp_pa
     )
     weights = hashlib.sha256((relative_dir / "model.safetensors").read_bytes()).hexdigest()
     assert meta["weights_sha256"] == weights and meta["frame_size"] == "1024x768"
-    assert "training.export_depth_anything" in meta["made_by"]
+    assert "roverpipeline.training.export_depth_anything" in meta["made_by"]
 
 
 def test_the_command_prints_the_file_its_hash_and_the_parity(metric_dir, tmp_path, capsys):
@@ -222,14 +227,17 @@ def test_another_kind_of_onnx_model_is_refused():
         DepthAnything(path)
     message = one_line_error(excinfo)
     assert str(path) in message and "not a Depth Anything ONNX model" in message
-    assert "training.export_depth_anything" in message
+    assert "roverpipeline.training.export_depth_anything" in message
 
 
 def test_a_weights_folder_is_told_to_be_converted(relative_dir):
     with pytest.raises(ValueError) as excinfo:
         DepthAnything(relative_dir)
     message = one_line_error(excinfo)
-    assert str(relative_dir) in message and "python -m training.export_depth_anything" in message
+    assert (
+        str(relative_dir) in message
+        and "python -m roverpipeline.training.export_depth_anything" in message
+    )
 
 
 def test_rovervision_imports_neither_torch_nor_transformers():

@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.tasks.cross_check import CrossCheckConfig, stereo_coverage_check
 from rovervision.camera import StereoRig, parse_component_list, triangulate
 from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoDepth
 from rovervision.enhance import clahe
-from tasks.cross_check import CrossCheckConfig, stereo_coverage_check
 
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
 TILE = "sol0718_0730679543_043"  # a 2x-binned upper-left quadrant, rocks at every range

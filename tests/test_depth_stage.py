@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.storage import open_store
+from roverpipeline.storage.quarantine import read_quarantine
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import depth, detect, enhance, ingest, match
+from roverpipeline.tasks.readers import read_map
+from roverpipeline.training.eval_depth import truth_range
 from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO
 from rovervision.depth.metrics import depth_scores
-from storage import open_store
-from storage.quarantine import read_quarantine
-from synth.generate import SynthOptions
-from tasks import depth, detect, enhance, ingest, match
-from tasks.readers import read_map
-from training.eval_depth import truth_range
 
 
 @pytest.fixture(scope="module")
@@ -77,11 +77,11 @@ def test_a_monocular_source_is_aligned_and_keyed_by_its_bytes(staged, tmp_path):
     pytest.importorskip("onnx")
     from depth_anything_models import save_tiny_model
 
-    from training.export_depth_anything import export
+    from roverpipeline.training.export_depth_anything import export
 
     store, inputs = staged
     folder = save_tiny_model(tmp_path / "da", metric=False)
-    with pytest.raises(ValueError, match="training.export_depth_anything"):
+    with pytest.raises(ValueError, match="roverpipeline.training.export_depth_anything"):
         depth.DepthConfig(mono="depth-anything", mono_weights=str(folder))  # convert it first
     weights = export(folder, tmp_path / "da.onnx", frame_size=(512, 512), input_size=56).out
     conf = depth.DepthConfig(mono="depth-anything", mono_weights=str(weights))
@@ -131,9 +131,7 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
         assert set(np.unique(read_map(row, "source"))) <= {NONE, MONO}
     completeness = {}
     for name in ("fused", "stereo"):
-        pairs = [
-            (read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]
-        ]
+        pairs = [(read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]]
         predicted = np.concatenate([p.ravel() for p, _ in pairs])
         true = np.concatenate([t.ravel() for _, t in pairs])
         completeness[name] = depth_scores(predicted, true, (1, 10))["completeness"]
@@ -204,9 +202,9 @@ def test_depth_and_eval_depth_commands(prefect_server, drop, tmp_path):
 # a run of the depth stage whose native code dies (SIGSEGV) on one pair, as SGBM once did
 _CRASHING_RUN = """
 import ctypes, json, sys
-from schemas import ArtifactRef
-from storage import open_store
-from tasks import depth
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
+from roverpipeline.tasks import depth
 
 store_uri, inputs, doomed = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
 frame_rows = depth._frame_rows

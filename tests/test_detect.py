@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions
 from rovervision.detect import (
     NMS_IOU,
     STEP_DECODE,
@@ -21,7 +22,6 @@ from rovervision.detect import (
     to_grey8,
 )
 from rovervision.shipped import DETECTOR, MODELS_ENV, models_dir, shipped_model
-from synth.generate import SynthOptions
 
 CLASSES = ("crater", "rock", "artifact")
 

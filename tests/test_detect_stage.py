@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import detect, enhance, ingest
+from roverpipeline.tasks.readers import decode_image
 from rovervision.detect import Detector, DetectorConfig
 from rovervision.onnx_session import file_sha256
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import detect, enhance, ingest
-from tasks.readers import decode_image
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,9 @@ def test_detections_are_the_detectors_on_each_pair(store, enhanced):
         assert {r["side"] for r in stored} <= {image["side"]}
     manifest = store.manifest(ref)
     assert sha in manifest.params and manifest.inputs == (enhanced.key,)
-    again = detect.stage.execute(conf, {"enhanced": enhanced}, store)  # done before: nothing recomputed
+    again = detect.stage.execute(
+        conf, {"enhanced": enhanced}, store
+    )  # done before: nothing recomputed
     assert again.outputs["detections"] == ref and again.reused
 
 
@@ -87,7 +89,9 @@ def test_pairs_side_by_side_write_what_one_pair_at_a_time_writes(drop, tmp_path)
     made = {}
     for threads in (1, 2):
         store = open_store(str(tmp_path / f"threads-{threads}"))
-        pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+        pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs[
+            "pairs"
+        ]
         enhanced = enhance.stage.execute(
             enhance.EnhanceConfig(chunk_pairs=2, threads=threads), {"pairs": pairs}, store
         ).outputs["enhanced"]

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.training.eval_detector import coco_images, evaluate_model, synth_images
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions
-from training.eval_detector import coco_images, evaluate_model, synth_images
 
 CHANGE_VALID = (
     Path(__file__).resolve().parents[2] / "shared/realdata/chandai_lunar_scene_coco/valid"

@@ -11,7 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
-from training.detector_dataset import convert_coco, grey_images_only, read_grey, write_png
+from roverpipeline.training.detector_dataset import (
+    convert_coco,
+    grey_images_only,
+    read_grey,
+    write_png,
+)
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chandai_lunar_scene_coco"
 CATEGORIES = [

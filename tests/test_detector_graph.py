@@ -10,8 +10,8 @@ import pytest
 onnx = pytest.importorskip("onnx", reason="rewriting ONNX graphs needs the [train] extra")
 from onnx import TensorProto, helper, numpy_helper
 
+from roverpipeline.training.detector_graph import fold_grey_input, rewrite_dfl_softmax
 from rovervision.shipped import DETECTOR, DETECTOR_FLIGHT, shipped_model
-from training.detector_graph import fold_grey_input, rewrite_dfl_softmax
 
 ANCHORS = 300
 

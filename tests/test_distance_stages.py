@@ -8,13 +8,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from roverpipeline.schemas import DETECTIONS, PAIRS
+from roverpipeline.storage import IMAGE_PARTITIONS, open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest, match, triangulate
 from rovervision.distance_net import DistanceNetwork
 from rovervision.match import REASONS
 from rovervision.shipped import shipped_model
-from schemas import DETECTIONS, PAIRS
-from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions
-from tasks import enhance, ingest, match, triangulate
 
 
 def _match(conf, store, pairs, enhanced, detections):

@@ -7,12 +7,12 @@ import shutil
 
 import pytest
 
+from roverpipeline.schemas import DROP_FILES
+from roverpipeline.storage import open_store
+from roverpipeline.storage.drops import open_drop
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import ingest
 from rovervision.archive import accounting
-from schemas import DROP_FILES
-from storage import open_store
-from storage.drops import open_drop
-from synth.generate import SynthOptions
-from tasks import ingest
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +122,7 @@ def test_accounting_counts_each_file_once():
 def test_a_drop_with_nothing_usable_warns_and_exits_3(prefect_server, tmp_path):
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from roverpipeline.cli.main import app
 
     drop = tmp_path / "drop"
     drop.mkdir()

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 
+from roverpipeline.schemas import DROP_FILES
+from roverpipeline.storage import open_store, read_quarantine
+from roverpipeline.storage.drops import open_drop
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import ingest
 from rovervision.archive import m2020, pds3, pds4_ch3, sidecar
-from schemas import DROP_FILES
-from storage import open_store, read_quarantine
-from storage.drops import open_drop
-from synth.generate import SynthOptions
-from tasks import ingest
 
 PRODUCTS, PAIRS = 6, 3  # what the synthetic drop below holds
 
@@ -328,7 +328,7 @@ def test_a_file_name_that_is_not_utf8_is_ignored_and_the_run_goes_on(
 ):
     """Issue 37: the drop's digest could not encode the name, so the nightly run failed
     before writing a byte, the file not named."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     with open(_bytes_path(_data(drop), b"notes-\xff.txt"), "wb") as notes:
         notes.write(b"rover notes")

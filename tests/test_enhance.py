@@ -6,12 +6,12 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.schemas import MANIFEST, get_spec
+from roverpipeline.storage import layout, open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest
+from roverpipeline.tasks.readers import IMAGE_COLUMNS, decode_image, left_images, pairs_of
 from rovervision.enhance import clahe
-from schemas import MANIFEST, get_spec
-from storage import layout, open_store
-from synth.generate import SynthOptions
-from tasks import enhance, ingest
-from tasks.readers import IMAGE_COLUMNS, decode_image, left_images, pairs_of
 
 
 def test_clahe_spreads_a_dim_low_contrast_image():

@@ -9,10 +9,10 @@ import cv2
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.training.eval_detector import coco_images, synth_images
 from rovervision.detect import NMS_IOU
-from synth.generate import SynthOptions, generate
-from training.eval_detector import coco_images, synth_images
 
 KEYS = {"map50", "map50_95", "precision", "recall"}
 

@@ -8,8 +8,8 @@ import pytest
 from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
-from cli.main import app
-from synth.generate import SynthOptions, generate
+from roverpipeline.cli.main import app
+from roverpipeline.synth.generate import SynthOptions, generate
 
 KEYS = {
     "paper_vs_cahv_median_cm",
@@ -43,7 +43,9 @@ def test_figures_and_plots_of_a_held_out_drop(tmp_path, monkeypatch):
     figures = json.loads(out.read_text())
     assert KEYS <= set(figures) and figures["held_out_pairs"] == 3
     assert figures["n_points"] > 200 and len(figures["paper_vs_cahv_iqr_cm"]) == 2
-    assert figures["paper_vs_cahv_median_cm"] <= 2.26 and figures["physics_vs_cahv_median_cm"] <= 0.5
+    assert (
+        figures["paper_vs_cahv_median_cm"] <= 2.26 and figures["physics_vs_cahv_median_cm"] <= 0.5
+    )
     assert figures["cahv_vs_truth_median_pct"] <= 1.0
     _check_bands(figures, result.output)
     for plot in ("true_vs_predicted.png", "error_by_distance.png"):
@@ -76,7 +78,8 @@ def test_scoring_networks_needs_no_torch():
 
     code = (
         "import sys; sys.modules['torch'] = None\n"
-        "import training.eval_distances, training.distance_plots, training.ann_data\n"
+        "import roverpipeline.training.eval_distances, roverpipeline.training.distance_plots\n"
+        "import roverpipeline.training.ann_data\n"
         "print('ok')\n"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)

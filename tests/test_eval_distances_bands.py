@@ -14,10 +14,10 @@ import pytest
 from camera_fixtures import ISRO
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.training.eval_distances import BAND_FIGURES, range_bands
 from rovervision.camera import CAHV, StereoRig, read_model
 from rovervision.distance_metrics import BAND_M, distance_errors, in_band, stereo_limit_m
-from training.eval_distances import BAND_FIGURES, range_bands
 
 NAN = math.nan
 # f = 1000 px, B = 0.2 m: one pixel of disparity at Z is Z^2 / 200 m.

@@ -11,16 +11,16 @@ import pytest
 from prefect.testing.utilities import prefect_test_harness
 from typer.testing import CliRunner
 
-from cli.main import app
-from flows.stages import OBJECTS, shared_stages
+from roverpipeline.cli.main import app
+from roverpipeline.flows.stages import OBJECTS, shared_stages
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks import training_set
+from roverpipeline.training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
+from roverpipeline.training.eval_detector import json_safe
+from roverpipeline.training.eval_distances import NoHeldOutPairs, evaluate
 from rovervision.shipped import shipped_model
 from rovervision.training_set import split_of
-from storage import open_store
-from synth.generate import SynthOptions, generate
-from tasks import training_set
-from training.distance_plots import plot_error_by_distance, plot_true_vs_predicted
-from training.eval_detector import json_safe
-from training.eval_distances import NoHeldOutPairs, evaluate
 
 SEED_OF_A_TRAINING_PAIR = 3  # its one pair falls in the train split
 
@@ -86,7 +86,13 @@ def test_nan_becomes_null_in_lists_and_dicts_alike():
 
 def _arrays(n: int, fill: float) -> dict:
     points = np.full((n, 3), fill)
-    return {"cahv": points, "truth": points, "origin": np.zeros(3), "paper": points, "physics": points}
+    return {
+        "cahv": points,
+        "truth": points,
+        "origin": np.zeros(3),
+        "paper": points,
+        "physics": points,
+    }
 
 
 @pytest.mark.parametrize("arrays", [_arrays(0, 1.0), _arrays(40, math.nan)], ids=["empty", "nan"])

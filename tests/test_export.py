@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
-from schemas import ArtifactRef
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import export
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import export
 
 SITE = SynthOptions(sites=1, frames=2, seed=9, size=(256, 256))
 NAMES = {"cloud.ply", "mesh.ply", "cloud-top.png", "cloud-rover.png", "dem.png", "dem-sigma.png"}
@@ -30,7 +30,7 @@ def _files(out: Path) -> dict[str, bytes]:
 def flow_run(prefect_api, synth_drop, tmp_path_factory):
     """A small drop reconstructed (truth poses) by the flow, exporting into a folder; returns
     the flow's parameters and result."""
-    from flows.reconstruct import reconstruct
+    from roverpipeline.flows.reconstruct import reconstruct
 
     root = synth_drop(SITE)
     where = tmp_path_factory.mktemp("export")
@@ -76,7 +76,7 @@ def test_the_flow_exports_the_bytes_the_command_writes(prefect_server, flow_run,
 
 @pytest.mark.slow
 def test_a_second_export_rewrites_nothing_and_restores_what_was_changed(prefect_server, flow_run):
-    from flows.reconstruct import reconstruct
+    from roverpipeline.flows.reconstruct import reconstruct
 
     parameters, first = flow_run
     out = Path(parameters["out"])

@@ -9,6 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.spatial import cKDTree
 
+from roverpipeline.synth.generate import SynthOptions
 from rovervision.camera import read_model
 from rovervision.depth import MONO, STEREO, RangeMap
 from rovervision.fuse import (
@@ -29,7 +30,6 @@ from rovervision.fuse import (
 )
 from rovervision.fuse.cloud import voxel_merge
 from rovervision.place import FramePose
-from synth.generate import SynthOptions
 
 MAX_RANGE_M = 6.0
 STRIDE = 2

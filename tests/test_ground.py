@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.camera import StereoRig, read_model
 from rovervision.enhance import clahe
 from rovervision.ground import GroundConfig, check_ground, fit_ground
-from synth.generate import SynthOptions, generate
 
 
 def test_the_plane_of_most_points_is_found_among_rocks():

@@ -12,13 +12,13 @@ import numpy as np
 import pyarrow.compute as pc
 import pytest
 
+from roverpipeline.storage import open_store, read_quarantine
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks.ingest import IngestConfig
+from roverpipeline.tasks.ingest import stage as ingest_stage
 from rovervision.archive.pds4_ch3 import parse_xml
 from rovervision.archive.records import ProductError
 from rovervision.camera import parse_model, read_model
-from storage import open_store, read_quarantine
-from synth.generate import SynthOptions, generate
-from tasks.ingest import IngestConfig
-from tasks.ingest import stage as ingest_stage
 
 CONF = IngestConfig()
 

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 from archive_helpers import REALDATA_COPIES, SHARED_REALDATA, noise, png_bytes
 
-from schemas import PAIRS, PRODUCTS, SchemaSpec
-from storage import IMAGE_PARTITIONS, open_store, read_quarantine
-from synth.generate import SynthOptions, generate
-from tasks.ingest import STAGE_VERSION, IngestConfig
-from tasks.ingest import stage as ingest_stage
+from roverpipeline.schemas import PAIRS, PRODUCTS, SchemaSpec
+from roverpipeline.storage import IMAGE_PARTITIONS, open_store, read_quarantine
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks.ingest import STAGE_VERSION, IngestConfig
+from roverpipeline.tasks.ingest import stage as ingest_stage
 
 NAME = "_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
 TILES = SHARED_REALDATA / "m2020_navcam_pairs"

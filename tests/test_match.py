@@ -10,6 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions
 from rovervision.camera import StereoRig, read_model
 from rovervision.detect import Detection
 from rovervision.distances import CahvLeastSquares, object_distances
@@ -28,7 +29,6 @@ from rovervision.match import (
     geometric_inliers,
     match_objects,
 )
-from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from roverpipeline.schemas import DETECTIONS
+from roverpipeline.storage import IMAGE_PARTITIONS, open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest, match, triangulate
 from rovervision.camera import CAHV, StereoRig
 from rovervision.detect import Detection
 from rovervision.match import MatchConfig, box_keypoints, match_objects
-from schemas import DETECTIONS
-from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions
-from tasks import enhance, ingest, match, triangulate
 
 DISPARITY_PX = 40
 
@@ -111,7 +111,9 @@ def test_the_match_table_holds_each_pixel_pair_once_and_objects_count_them(synth
     drop = synth_drop(SynthOptions(sites=1, frames=1, seed=4))
     store = open_store(str(tmp_path / "store"))
     pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs[
+        "enhanced"
+    ]
     truth = pq.read_table(drop / "truth" / "objects.parquet").to_pylist()
     detections = _truth_detections(store, pairs, enhanced, truth)
     inputs = {"pairs": pairs, "enhanced": enhanced, "detections": detections}

@@ -71,11 +71,11 @@ def test_paper_network_measures_a_scene_it_never_saw(tmp_path):
     import cv2
     import numpy as np
 
+    from roverpipeline.synth.generate import SynthOptions, generate
     from rovervision.distance_metrics import distance_errors
     from rovervision.distance_net import DistanceNetwork
     from rovervision.enhance import clahe
     from rovervision.training_set import label_pair
-    from synth.generate import SynthOptions, generate
 
     rig = _pragyan()
     generate(tmp_path, SynthOptions(sites=1, frames=1, seed=4242))

@@ -22,7 +22,7 @@ def shipped():
 @pytest.fixture(scope="module")
 def drop(tmp_path_factory):
     """One rendered pair of a seed no training drop used."""
-    from synth.generate import SynthOptions, generate
+    from roverpipeline.synth.generate import SynthOptions, generate
 
     root = tmp_path_factory.mktemp("mono-drop")
     generate(root, SynthOptions(sites=1, frames=1, seed=4243, size=(256, 256)))
@@ -79,7 +79,7 @@ def test_errors_name_the_file(tmp_path):
 
 
 def test_targets_are_inverse_axial_depth_of_each_cameras_model(drop):
-    from training.mono_data import (
+    from roverpipeline.training.mono_data import (
         drop_examples,
         drop_models,
         inverse_axial_depth,
@@ -119,9 +119,9 @@ def test_a_few_training_steps_export_a_model_the_core_runs(drop, tmp_path):
     pytest.importorskip("torch")
     import torch
 
-    from training.mono_data import drop_examples
-    from training.onnx_export import export_onnx
-    from training.train_mono import MonoConfig, MonoDepthNet, train
+    from roverpipeline.training.mono_data import drop_examples
+    from roverpipeline.training.onnx_export import export_onnx
+    from roverpipeline.training.train_mono import MonoConfig, MonoDepthNet, train
 
     examples = drop_examples(drop, 64)
     conf = MonoConfig(input_size=64, widths=(4, 8, 16), batch=2, epochs=5, threads=1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 
-from tasks.networks import cached_model_file
+from roverpipeline.tasks.networks import cached_model_file
 
 
 def test_a_model_is_written_once_and_rewritten_if_damaged(tmp_path):

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
-from schemas import ArtifactRef
-from storage import open_store, read_quarantine
-from synth.generate import SynthOptions
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store, read_quarantine
+from roverpipeline.synth.generate import SynthOptions
 
 
 def _ref(data: dict) -> ArtifactRef:
@@ -27,7 +27,7 @@ def small_drop(synth_drop) -> Path:
 def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_drop, tmp_path):
     from prefect.artifacts import Artifact
 
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     store = tmp_path / "store"
     earlier = Artifact.get("nightly-outcomes")  # the session's server: other modules' runs
@@ -63,8 +63,8 @@ def test_nightly_flow_ingests_a_drop_and_reruns_cleanly(prefect_server, small_dr
 def test_a_run_resumed_after_ingest_says_what_it_wrote(prefect_server, small_drop, tmp_path):
     """A crash after ingest committed: the next run writes enhance to triangulate, and must
     not call itself a run that wrote nothing."""
-    from flows.nightly import nightly
-    from tasks import ingest
+    from roverpipeline.flows.nightly import nightly
+    from roverpipeline.tasks import ingest
 
     store = tmp_path / "store"
     ingest.stage.execute(ingest.IngestConfig(), {"drop": str(small_drop)}, open_store(str(store)))
@@ -96,9 +96,9 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
 
 
 def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path, monkeypatch):
-    import synth.generate
+    import roverpipeline.synth.generate
 
-    asked, generate = [], synth.generate.generate
+    asked, generate = [], roverpipeline.synth.generate.generate
 
     def smaller(root, options):
         """The demo's drop at 256 x 256: at its full size, rendering and running it take
@@ -106,7 +106,7 @@ def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path, 
         asked.append(options)
         return generate(root, dataclasses.replace(options, size=(256, 256)))
 
-    monkeypatch.setattr(synth.generate, "generate", smaller)
+    monkeypatch.setattr(roverpipeline.synth.generate, "generate", smaller)
     result = CliRunner().invoke(app, ["demo", "--out", str(tmp_path / "demo")], terminal_width=140)
     assert result.exit_code == 0, result.output
     assert "pairs" in result.output and "detections:" in result.output
@@ -121,7 +121,7 @@ def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path, 
 def test_a_drop_copied_again_commits_no_empty_artifacts(prefect_server, small_drop, tmp_path):
     """The same products copied again (new file times, so a new listing): ingest accounts
     for every file as known and pairs nothing new, and no stage after it runs."""
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     store = tmp_path / "store"
     first = nightly(drop=str(small_drop), store=str(store))
@@ -150,7 +150,7 @@ def test_a_report_that_fails_never_fails_the_committed_run(prefect_server, small
     assert result.exit_code == 0, result.output
     assert "warning: the report was not written" in result.output
     assert "objects.parquet" in result.output and "committed" in result.output
-    from flows.nightly import nightly
+    from roverpipeline.flows.nightly import nightly
 
     again = nightly(drop=str(drop), store=str(store))  # every stage found, nothing lost
     assert (

@@ -12,13 +12,13 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.synth.generate import SynthOptions
 from rovervision.camera import StereoRig, read_model
 from rovervision.detect import STEP_INFERENCE, Detector
 from rovervision.match import STEP_SIFT
 from rovervision.perceive import STEP_CLAHE, perceive_pair
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from camera_fixtures import SIZE, pinhole, stereo_cahv
 
+from roverpipeline.tasks import place
+from roverpipeline.tasks.readers import read_poses, site_frames
+from roverpipeline.training.eval_site import load_truth
 from rovervision.camera.rig import StereoRig
 from rovervision.place.adjust import AdjustConfig, Tracks, acquisitions, bundle_adjust
 from rovervision.place.compare import compare_poses
 from rovervision.place.poses import site_from_rover
 from rovervision.place.sfm import SiteFrame, rig_cameras
-from tasks import place
-from tasks.readers import read_poses, site_frames
-from training.eval_site import load_truth
 
 
 def _rover_from_site(yaw_deg: float, position) -> np.ndarray:

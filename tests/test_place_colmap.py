@@ -7,6 +7,7 @@ import pycolmap
 import pytest
 from camera_fixtures import pinhole
 
+from roverpipeline.synth.rigs import make_rig
 from rovervision.camera.rig import StereoRig
 from rovervision.camera.triangulate import triangulate
 from rovervision.place.colmap import (
@@ -15,7 +16,6 @@ from rovervision.place.colmap import (
     sift_features,
     triangulate_known,
 )
-from synth.rigs import make_rig
 
 
 def scene_points(count: int = 200, seed: int = 0) -> np.ndarray:

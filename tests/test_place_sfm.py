@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions, generate
 from rovervision.camera.io import read_model
 from rovervision.camera.rig import StereoRig
 from rovervision.place.compare import compare_poses
@@ -22,7 +23,6 @@ from rovervision.place.sfm import (
     place_site,
     placement_checks,
 )
-from synth.generate import SynthOptions, generate
 
 # Supersampled: one ray a pixel aliases the regolith texture differently in every view,
 # which leaves SIFT too few matches between frames (real optics band-limit the image).

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from camera_fixtures import stereo_cahv
 
+from roverpipeline.tasks.place import chosen_sites
 from rovervision.place import FramePose, PairTime, attitude_deg, group_sites, site_from_rover
 from rovervision.place.poses import level_rotation
-from tasks.place import chosen_sites
 
 T0 = datetime(2023, 8, 24, 3, 15, tzinfo=timezone.utc)
 

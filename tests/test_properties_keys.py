@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from schemas.keys import KEY_LENGTH, artifact_key, canonical_json
+from roverpipeline.schemas.keys import KEY_LENGTH, artifact_key, canonical_json
 
 PROPERTY = settings(max_examples=80, deadline=500, derandomize=True)
 LEAVES = (

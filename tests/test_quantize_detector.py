@@ -12,12 +12,16 @@ import pytest
 onnx = pytest.importorskip("onnx", reason="quantizing needs the [train] extra")
 from onnx import numpy_helper
 
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.training.quantize_detector import (
+    calibration_files,
+    head_float_nodes,
+    quantize_detector,
+)
 from rovervision.detect import Detector
 from rovervision.enhance import clahe
 from rovervision.onnx_session import file_sha256
 from rovervision.shipped import DETECTOR, shipped_model
-from synth.generate import SynthOptions
-from training.quantize_detector import calibration_files, head_float_nodes, quantize_detector
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,8 @@ from datetime import datetime, timezone
 import pyarrow as pa
 import pytest
 
-from schemas import QUARANTINE, QuarantineEntry, SchemaSpec, SchemaVersionError
-from storage import ArtifactStore, append_quarantine, read_quarantine
+from roverpipeline.schemas import QUARANTINE, QuarantineEntry, SchemaSpec, SchemaVersionError
+from roverpipeline.storage import ArtifactStore, append_quarantine, read_quarantine
 
 TIME = datetime(2026, 3, 1, 2, 3, 4, 567891, tzinfo=timezone.utc)
 BAD_LABEL = QuarantineEntry(

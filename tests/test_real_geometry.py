@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from roverpipeline.storage import open_store
+from roverpipeline.tasks import detect, enhance, ingest, match, triangulate
+from roverpipeline.tasks.readers import decode_image
 from rovervision.camera import StereoRig, parse_model
 from rovervision.ground import check_ground
-from storage import open_store
-from tasks import detect, enhance, ingest, match, triangulate
-from tasks.readers import decode_image
 
 NAME = "_1280_0780577966_409ECM_N0600186NCAM00301_01_295J"
 COPIES = Path(__file__).resolve().parent / "data" / "realdata"
@@ -75,7 +75,7 @@ def test_the_ground_lies_under_the_rover_and_the_objects_on_it(staged):
 def test_check_geometry_tells_the_same_from_the_store(staged):
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from roverpipeline.cli.main import app
 
     store, _ = staged
     said = CliRunner().invoke(app, ["check-geometry", "--store", store.uri], terminal_width=250)

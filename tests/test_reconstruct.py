@@ -15,14 +15,14 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.storage import open_store
+from roverpipeline.storage.quarantine import read_quarantine
+from roverpipeline.tasks import cross_check, fuse, place, terrain
+from roverpipeline.tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
+from roverpipeline.training.eval_site import evaluate_site
 from rovervision.fuse import MeshConfig
 from rovervision.place.colmap import known_cameras
-from storage import open_store
-from storage.quarantine import read_quarantine
-from tasks import cross_check, fuse, place, terrain
-from tasks.readers import read_poses, read_site_clouds, read_terrain, site_frames
-from training.eval_site import evaluate_site
 
 
 @pytest.fixture(scope="module")
@@ -287,10 +287,10 @@ def test_reconstruct_and_eval_site_commands(prefect_server, drop, tmp_path):
 # place and fuse, the fuse stage's Open3D meshing dying (SIGSEGV) on every site
 _CRASHING_FUSE = """
 import ctypes, json, sys
-from schemas import ArtifactRef
-from storage import open_store
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
 from rovervision.fuse import MeshConfig
-from tasks import fuse, place
+from roverpipeline.tasks import fuse, place
 
 store = open_store(sys.argv[1])
 made = {n: ArtifactRef.from_dict(r) if isinstance(r, dict) else r

@@ -10,8 +10,8 @@ import pyarrow as pa
 import pytest
 
 import rovervision
-from schemas import MODEL_REGISTRY, ModelInfo, RegisteredModel
-from storage import ArtifactStore, IntegrityError, ModelRegistry
+from roverpipeline.schemas import MODEL_REGISTRY, ModelInfo, RegisteredModel
+from roverpipeline.storage import ArtifactStore, IntegrityError, ModelRegistry
 
 ONNX = b"\x08\x07\x12\x07pytorch" + bytes(range(256))
 SHA = hashlib.sha256(ONNX).hexdigest()

@@ -7,9 +7,9 @@ from __future__ import annotations
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
-from storage import ModelRegistry, open_store
-from synth.generate import SynthOptions, generate
+from roverpipeline.cli.main import app
+from roverpipeline.storage import ModelRegistry, open_store
+from roverpipeline.synth.generate import SynthOptions, generate
 
 pytest.importorskip("torch", reason="training needs the [train] extra")
 pytest.importorskip("onnx")
@@ -18,7 +18,7 @@ pytest.importorskip("onnx")
 @pytest.mark.slow
 @pytest.mark.long
 def test_retrain_builds_trains_and_promotes_once(prefect_server, tmp_path):
-    from flows.retrain import retrain_distances
+    from roverpipeline.flows.retrain import retrain_distances
 
     generate(tmp_path / "drop", SynthOptions(sites=3, frames=4, seed=57, size=(256, 256)))
     run = {

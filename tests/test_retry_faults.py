@@ -25,10 +25,10 @@ from botocore.config import Config
 from botocore.exceptions import BotoCoreError, ClientError
 from prefect import flow
 
-from schemas import SchemaSpec, register
-from storage import open_store
-from storage.drops import open_drop
-from tasks._stage import Stage, StageResult, failed_on_io
+from roverpipeline.schemas import SchemaSpec, register
+from roverpipeline.storage import open_store
+from roverpipeline.storage.drops import open_drop
+from roverpipeline.tasks._stage import Stage, StageResult, failed_on_io
 
 ROWS = register(SchemaSpec("retry_test_rows", 1, pa.schema([("value", pa.int64())])))
 

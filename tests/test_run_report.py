@@ -13,14 +13,14 @@ import cv2
 import numpy as np
 import pytest
 
-from reports import html, write_nightly_report
-from reports.contact_sheet import pair_tile
-from reports.publish import report_path, save_report
-from reports.sections import MAX_OBJECT_ROWS
-from reports.truth import true_distances
-from storage import open_store
-from storage.gc import TEMPORARY, find_garbage, remove_garbage
-from storage.layout import temporary_name
+from roverpipeline.reports import html, write_nightly_report
+from roverpipeline.reports.contact_sheet import pair_tile
+from roverpipeline.reports.publish import report_path, save_report
+from roverpipeline.reports.sections import MAX_OBJECT_ROWS
+from roverpipeline.reports.truth import true_distances
+from roverpipeline.storage import open_store
+from roverpipeline.storage.gc import TEMPORARY, find_garbage, remove_garbage
+from roverpipeline.storage.layout import temporary_name
 
 # --- the page builder -------------------------------------------------------------------
 
@@ -196,9 +196,9 @@ def runs(prefect_api, synth_drop, tmp_path_factory):
     poses) under a real Prefect server; both reports written and published."""
     from prefect.artifacts import Artifact
 
-    from flows.nightly import nightly
-    from flows.reconstruct import reconstruct
-    from synth.generate import SynthOptions
+    from roverpipeline.flows.nightly import nightly
+    from roverpipeline.flows.reconstruct import reconstruct
+    from roverpipeline.synth.generate import SynthOptions
 
     root = synth_drop(SynthOptions(sites=1, frames=3, seed=9, size=(256, 256)))
     last_right = max((root / "nav" / "data" / "calibrated").glob("*/*_ncr_*.png"))
@@ -332,8 +332,8 @@ def test_the_nightly_report_needs_nothing_of_the_site_extra(runs):
     result, _ = runs["nightly"]
     probe = (
         "import json, sys\n"
-        "from reports.nightly import nightly_page\n"
-        "from storage import open_store\n"
+        "from roverpipeline.reports.nightly import nightly_page\n"
+        "from roverpipeline.storage import open_store\n"
         "page = nightly_page(open_store(sys.argv[1]), json.loads(sys.argv[2]), drop='d')\n"
         "assert 'Contact sheet' in page\n"
         "print(sorted(m for m in ('pycolmap', 'open3d', 'rasterio', 'scipy') if m in sys.modules))"

@@ -20,9 +20,9 @@ from typing import Any
 
 import pytest
 
-from storage import ArtifactStore, open_store
-from storage.drops import open_drop
-from synth.generate import SynthOptions
+from roverpipeline.storage import ArtifactStore, open_store
+from roverpipeline.storage.drops import open_drop
+from roverpipeline.synth.generate import SynthOptions
 
 # tests/test_export.py's site (1 site, 2 pairs): rendered once a session for both
 SITE = SynthOptions(sites=1, frames=2, seed=9, size=(256, 256))
@@ -50,8 +50,8 @@ def _objects(s3, uri: str) -> dict[str, bytes]:
 def _run(drop: str, store: str, out: str, truth: str) -> tuple[dict, dict]:
     """The nightly flow on `drop` into `store`, then the reconstruction of its site (truth
     poses) writing the site's files under `out`."""
-    from flows.nightly import nightly
-    from flows.reconstruct import reconstruct
+    from roverpipeline.flows.nightly import nightly
+    from roverpipeline.flows.reconstruct import reconstruct
 
     night = nightly(drop=drop, store=store)
     sites = reconstruct(drop=drop, store=store, out=out, poses="truth", truth=truth)

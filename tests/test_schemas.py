@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from schemas import (
+from roverpipeline.schemas import (
     MANIFEST,
     MODEL_REGISTRY,
     PRODUCTS,
@@ -34,7 +34,7 @@ from schemas import (
     get_spec,
     register,
 )
-from schemas.spec import check_file_schema
+from roverpipeline.schemas.spec import check_file_schema
 
 PARAMS = {"clip": 2.0, "tiles": [8, 8], "model": {"name": "yolo11n", "size": 480}}
 INPUTS = ["a" * 32, "b" * 32]
@@ -52,7 +52,7 @@ def test_key_is_sha256_of_the_canonical_json_truncated_to_32_hex() -> None:
 
 def test_key_is_the_same_in_another_process_with_another_hash_seed() -> None:
     code = (
-        "import sys, json; from schemas import artifact_key; "
+        "import sys, json; from roverpipeline.schemas import artifact_key; "
         "print(artifact_key('enhance', 1, json.loads(sys.argv[1]), json.loads(sys.argv[2])))"
     )
     result = subprocess.run(
@@ -275,7 +275,7 @@ def _parquet(table: pa.Table, spec: SchemaSpec) -> pa.BufferReader:
 
 
 def test_a_spec_that_only_added_columns_reads_its_older_files() -> None:
-    from storage.parquet_io import decode
+    from roverpipeline.storage.parquet_io import decode
 
     register(GROWN)
     assert GROWN.readable_versions() == (3, 2, 1)

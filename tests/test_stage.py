@@ -13,13 +13,22 @@ from pathlib import Path
 
 import pytest
 
-import tasks
+import roverpipeline.tasks
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.tasks import (
+    depth,
+    detect,
+    enhance,
+    export,
+    ingest,
+    match,
+    training_set,
+    triangulate,
+)
+from roverpipeline.tasks._stage import Stage, StageResult, config_from_dict, failed_on_io
 from rovervision.detect import DetectorConfig
 from rovervision.match import MatchConfig
 from rovervision.training_set import LabelConfig
-from schemas import ArtifactRef
-from tasks import depth, detect, enhance, export, ingest, match, training_set, triangulate
-from tasks._stage import Stage, StageResult, config_from_dict, failed_on_io
 
 STAGES = (ingest, enhance, detect, match, triangulate, training_set, depth, export)
 
@@ -96,8 +105,7 @@ def test_the_core_imports_no_pipeline_storage_or_ground_tooling():
         "import sys, pkgutil, importlib, rovervision\n"
         "for m in pkgutil.walk_packages(rovervision.__path__, 'rovervision.'):\n"
         "    importlib.import_module(m.name)\n"
-        "banned = ('prefect', 'pyarrow', 'storage', 'schemas', 'tasks', 'flows', 'synth',\n"
-        "          'training', 'open3d', 'torch', 'transformers')\n"
+        "banned = ('prefect', 'pyarrow', 'roverpipeline', 'open3d', 'torch', 'transformers')\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & set(banned)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
@@ -118,15 +126,22 @@ def _imported_modules(path: Path) -> set[str]:
 
 def test_no_stage_module_imports_another():
     """Stages read each other's artifacts through tasks/readers.py, never each other."""
-    folder = Path(tasks.__file__).parent
+    folder = Path(roverpipeline.tasks.__file__).parent
     stages = {
-        f"tasks.{path.stem}"
+        f"roverpipeline.tasks.{path.stem}"
         for path in folder.glob("*.py")
         if re.search(r"^stage = Stage\(", path.read_text(), re.MULTILINE)
     }
-    assert {"tasks.depth", "tasks.fuse", "tasks.place", "tasks.terrain"} <= stages
+    assert {
+        "roverpipeline.tasks.depth",
+        "roverpipeline.tasks.fuse",
+        "roverpipeline.tasks.place",
+        "roverpipeline.tasks.terrain",
+    } <= stages
     crossing = {
-        module: sorted((_imported_modules(folder / f"{module[6:]}.py") & stages) - {module})
+        module: sorted(
+            (_imported_modules(folder / f"{module.rsplit('.', 1)[1]}.py") & stages) - {module}
+        )
         for module in stages
     }
     assert {module: found for module, found in crossing.items() if found} == {}

@@ -16,8 +16,15 @@ import pyarrow.parquet as pq
 import pytest
 
 import rovervision
-from schemas import MANIFEST, ArtifactRef, SchemaError, SchemaSpec, SchemaVersionError, register
-from storage import (
+from roverpipeline.schemas import (
+    MANIFEST,
+    ArtifactRef,
+    SchemaError,
+    SchemaSpec,
+    SchemaVersionError,
+    register,
+)
+from roverpipeline.storage import (
     IMAGE_PARTITIONS,
     ArtifactNotFoundError,
     ArtifactStore,

@@ -18,9 +18,9 @@ import pyarrow.fs as pafs
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
-from schemas import ArtifactRef, QuarantineEntry, SchemaSpec, register
-from storage import (
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import ArtifactRef, QuarantineEntry, SchemaSpec, register
+from roverpipeline.storage import (
     IMAGE_PARTITIONS,
     ArtifactStore,
     IntegrityError,
@@ -32,7 +32,7 @@ from storage import (
     open_store,
     read_quarantine,
 )
-from storage.gc import STALE_CLAIM, Garbage, find_garbage, remove_garbage
+from roverpipeline.storage.gc import STALE_CLAIM, Garbage, find_garbage, remove_garbage
 
 ROWS = register(
     SchemaSpec(

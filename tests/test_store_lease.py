@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from storage import lease, open_store
+from roverpipeline.storage import lease, open_store
 
 
 def _hold_and_log(uri: str, options: dict, log: str, barrier) -> None:

@@ -10,12 +10,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from schemas import MANIFEST, ArtifactRef, SchemaSpec, register
-from schemas.spec import VERSION_KEY
-from storage import ArtifactStore, ArtifactWriter, IntegrityError, layout, open_store
-from storage.verify import MISSING, find_problems, repair
-from synth.generate import SynthOptions
-from tasks import enhance, ingest
+from roverpipeline.schemas import MANIFEST, ArtifactRef, SchemaSpec, register
+from roverpipeline.schemas.spec import VERSION_KEY
+from roverpipeline.storage import ArtifactStore, ArtifactWriter, IntegrityError, layout, open_store
+from roverpipeline.storage.verify import MISSING, find_problems, repair
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest
 
 ROWS = register(SchemaSpec("verify_test_rows", 1, pa.schema([("value", pa.int64())])))
 
@@ -150,13 +150,17 @@ def test_repair_checks_again_and_keeps_an_artifact_whole_by_then(tmp_path):
 def ingested(synth_drop, tmp_path):
     drop = synth_drop(SynthOptions(sites=1, frames=3, seed=2, size=(128, 128)))
     store = open_store(str(tmp_path / "store"))
-    return store, ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
+    return store, ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs[
+        "pairs"
+    ]
 
 
 def test_a_stage_run_after_repair_makes_its_artifact_again(ingested):
     store, pairs = ingested
     confs = [enhance.EnhanceConfig(chunk_pairs=1), enhance.EnhanceConfig(clip_limit=3.0)]
-    refs = [enhance.stage.execute(conf, {"pairs": pairs}, store).outputs["enhanced"] for conf in confs]
+    refs = [
+        enhance.stage.execute(conf, {"pairs": pairs}, store).outputs["enhanced"] for conf in confs
+    ]
     first = store.manifest(refs[0]).files[0].path
     second = store.manifest(refs[1]).files[-1].path
     _delete(store, first)

@@ -14,10 +14,10 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.synth.generate import SynthOptions, build_site, generate
+from roverpipeline.synth.objects import CLASSES
 from rovervision.camera import CAHVORE, StereoRig, read_model, triangulate
-from synth.generate import SynthOptions, build_site, generate
-from synth.objects import CLASSES
 
 PRODUCT = re.compile(r"^ch3_nav_(ncl|ncr)_(\d{8})T\d{10}_d_img_(d32|gnh|kru|nno|bl1)_\d{3}$")
 OPTIONS = SynthOptions(
@@ -214,9 +214,9 @@ def test_objects_table_matches_the_maps(drop):
 def test_the_detection_labels_follow_from_the_truth_tables(drop):
     """Each label file is the policy applied to the objects table, the frame's own plain and
     the image the camera took."""
-    from synth.render import ViewTruth
-    from synth.truth import VisibleObject, bowl_contrast, plain_shadow_share
-    from synth.yolo import YoloExample, keep_for_training, label_lines
+    from roverpipeline.synth.render import ViewTruth
+    from roverpipeline.synth.truth import VisibleObject, bowl_contrast, plain_shadow_share
+    from roverpipeline.synth.yolo import YoloExample, keep_for_training, label_lines
 
     objects = sorted(
         pq.read_table(drop / "truth" / "objects.parquet").to_pylist(),
@@ -360,8 +360,8 @@ def test_cli_synth(tmp_path):
 
 
 def test_labels_ask_for_what_a_detector_can_see():
-    from synth.truth import VisibleObject
-    from synth.yolo import keep_for_training
+    from roverpipeline.synth.truth import VisibleObject
+    from roverpipeline.synth.yolo import keep_for_training
 
     def seen(
         width: int, height: int, occlusion: float = 0.0, shadowed: float = 0.3
@@ -395,9 +395,9 @@ def test_labels_ask_for_what_a_detector_can_see():
 
 
 def test_a_craters_shadow_counts_beyond_the_plains():
-    from synth.render import ViewTruth
-    from synth.truth import plain_shadow_share
-    from synth.yolo import crater_shadow_excess
+    from roverpipeline.synth.render import ViewTruth
+    from roverpipeline.synth.truth import plain_shadow_share
+    from roverpipeline.synth.yolo import crater_shadow_excess
 
     assert crater_shadow_excess(0.3, 0.0) == pytest.approx(0.3)
     assert crater_shadow_excess(0.2, 0.2) == pytest.approx(0.0)
@@ -419,8 +419,8 @@ def test_a_craters_shadow_counts_beyond_the_plains():
 
 
 def test_a_bowl_is_seen_by_its_difference_from_the_plain_around_it():
-    from synth.render import ViewTruth
-    from synth.truth import bowl_contrast
+    from roverpipeline.synth.render import ViewTruth
+    from roverpipeline.synth.truth import bowl_contrast
 
     rng = np.random.default_rng(4)
     size = (120, 160)
@@ -468,10 +468,10 @@ def test_a_bowl_is_seen_by_its_difference_from_the_plain_around_it():
 
 
 def test_the_shadow_map_is_where_the_picture_is_in_shadow():
-    from synth.generate import site_cameras
-    from synth.render import cast, pixel_angle, pixel_grid, render_view, shade
-    from synth.rigs import make_rig
-    from synth.truth import plain_shadow_share
+    from roverpipeline.synth.generate import site_cameras
+    from roverpipeline.synth.render import cast, pixel_angle, pixel_grid, render_view, shade
+    from roverpipeline.synth.rigs import make_rig
+    from roverpipeline.synth.truth import plain_shadow_share
 
     site = build_site(OPTIONS, 0)
     camera = site_cameras(make_rig(OPTIONS.rig, OPTIONS.size), site.stops[0])["left"]

@@ -17,7 +17,7 @@ import pds4_tools
 import pytest
 from defusedxml import ElementTree as SafeET
 
-from synth.archive import (
+from roverpipeline.synth.archive import (
     LOCAL_NAMESPACE,
     Observation,
     product_id,

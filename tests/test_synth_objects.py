@@ -5,9 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import synth.terrain as terrain_module
-from synth.objects import ARTIFACT, ROCK, place_objects, sample_rock_sizes, share_at_least
-from synth.terrain import make_terrain
+import roverpipeline.synth.terrain as terrain_module
+from roverpipeline.synth.objects import (
+    ARTIFACT,
+    ROCK,
+    place_objects,
+    sample_rock_sizes,
+    share_at_least,
+)
+from roverpipeline.synth.terrain import make_terrain
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-import synth.terrain as terrain_module
-from synth.objects import ObjectMeshes
-from synth.render import build_scene, cast, pixel_angle, render_view
-from synth.rigs import make_rig
-from synth.terrain import Pyramid, _axis, _fractal_noise, grid_heights, make_terrain
+import roverpipeline.synth.terrain as terrain_module
+from roverpipeline.synth.objects import ObjectMeshes
+from roverpipeline.synth.render import build_scene, cast, pixel_angle, render_view
+from roverpipeline.synth.rigs import make_rig
+from roverpipeline.synth.terrain import Pyramid, _axis, _fractal_noise, grid_heights, make_terrain
 
 SUN = np.array([np.cos(np.radians(20.0)), 0.3, np.sin(np.radians(20.0))])
 SUN /= np.linalg.norm(SUN)

@@ -7,12 +7,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from roverpipeline.schemas import TERRAIN
+from roverpipeline.storage import open_store
+from roverpipeline.tasks.readers import ADDED_LAYERS, read_terrain
+from roverpipeline.tasks.terrain import TerrainConfig, _layer_rows, site_terrain
 from rovervision.fuse import SiteCloud
 from rovervision.terrain import DemConfig
-from schemas import TERRAIN
-from storage import open_store
-from tasks.readers import ADDED_LAYERS, read_terrain
-from tasks.terrain import TerrainConfig, _layer_rows, site_terrain
 
 SITE = "B12-20230823T031500"
 

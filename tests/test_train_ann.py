@@ -6,17 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions, generate
+from roverpipeline.tasks import enhance, ingest, training_set
 from rovervision.distance_net import DistanceNetwork
 from rovervision.onnx_session import file_sha256
-from storage import open_store
-from synth.generate import SynthOptions, generate
-from tasks import enhance, ingest, training_set
 
 torch = pytest.importorskip("torch", reason="training needs the [train] extra")
 pytest.importorskip("onnx")
 
-from training.ann_data import Split, load_training_data
-from training.train_ann import AnnConfig, train_ann
+from roverpipeline.training.ann_data import Split, load_training_data
+from roverpipeline.training.train_ann import AnnConfig, train_ann
 
 
 class _Handle:
@@ -89,9 +89,9 @@ def test_unknown_variants_and_non_networks_are_refused(tmp_path, data):
 def test_flow_registers_promotes_once_and_writes_cards(prefect_server, data, tmp_path):
     import pyarrow as pa
 
-    from flows.train_ann import train_networks
-    from schemas import TRAINING_SET
-    from storage import IMAGE_PARTITIONS, ModelRegistry
+    from roverpipeline.flows.train_ann import train_networks
+    from roverpipeline.schemas import TRAINING_SET
+    from roverpipeline.storage import IMAGE_PARTITIONS, ModelRegistry
 
     loaded, _, _ = data
     store = _Handle.store

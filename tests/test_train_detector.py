@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.training.train_detector import DetectorTrainConfig
 from rovervision.detect import Detector, DetectorConfig
-from synth.generate import SynthOptions
-from training.train_detector import DetectorTrainConfig
 
 pytest.importorskip("ultralytics", reason="training needs the [train] extra")
 onnx = pytest.importorskip("onnx")
@@ -25,7 +25,7 @@ onnx = pytest.importorskip("onnx")
 def test_tiny_training_flow_offline(prefect_server, synth_drop, tmp_path):
     from dataclasses import asdict
 
-    from flows.train_detector import train_detector
+    from roverpipeline.flows.train_detector import train_detector
 
     drop = synth_drop(
         SynthOptions(
@@ -81,7 +81,7 @@ def test_tiny_training_flow_offline(prefect_server, synth_drop, tmp_path):
 
 @pytest.mark.slow
 def test_a_failed_training_says_why_and_keeps_its_log(tmp_path):
-    from training.train_detector import train
+    from roverpipeline.training.train_detector import train
 
     data = tmp_path / "data.yaml"
     data.write_text(

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.synth.generate import SynthOptions
 from rovervision.camera import StereoRig, read_model
 from rovervision.enhance import clahe
 from rovervision.training_set import EDGE_JUMP, label_pair, off_edges, split_of, true_points
-from synth.generate import SynthOptions
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ import cv2
 from test_ingest import declare_file, left_labels
 from test_training_sets import LABEL, nightly_ingest, pair_ids
 
-from storage import open_store, read_quarantine
-from synth.generate import SynthOptions
-from tasks import enhance, ingest
-from tasks.training_set import build_sets
+from roverpipeline.storage import open_store, read_quarantine
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest
+from roverpipeline.tasks.training_set import build_sets
 
 
 def test_a_scene_whose_new_image_is_lost_keeps_its_earlier_pair(synth_drop, tmp_path):
@@ -32,7 +32,9 @@ def test_a_scene_whose_new_image_is_lost_keeps_its_earlier_pair(synth_drop, tmp_
     data = cv2.imencode(".png", image)[1].tobytes()
     png.write_bytes(data)
     declare_file(label, data)
-    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(again)}, store).outputs["pairs"]
+    pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(again)}, store).outputs[
+        "pairs"
+    ]
     (new_pair,) = pair_ids(store, pairs)
     png.write_bytes(data[: len(data) // 2])  # the file goes bad after ingest checked it
     enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store)

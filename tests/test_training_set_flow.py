@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from roverpipeline.cli.main import app
+from roverpipeline.schemas import ArtifactRef
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest, training_set
 from rovervision.training_set import EDGE_JUMP
-from schemas import ArtifactRef
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import enhance, ingest, training_set
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +22,9 @@ def drop(synth_drop):
 def test_stage_labels_every_pair_once_with_its_truth(drop, tmp_path):
     store = open_store(str(tmp_path / "store"))
     pairs = ingest.stage.execute(ingest.IngestConfig(), {"drop": str(drop)}, store).outputs["pairs"]
-    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs["enhanced"]
+    enhanced = enhance.stage.execute(enhance.EnhanceConfig(), {"pairs": pairs}, store).outputs[
+        "enhanced"
+    ]
     conf = training_set.TrainingSetConfig()
 
     def label(truth):

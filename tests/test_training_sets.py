@@ -11,14 +11,14 @@ import pytest
 from test_ingest import declare_file, left_labels
 from typer.testing import CliRunner
 
-import tasks.training_set as training_sets
-from cli.main import app
+import roverpipeline.tasks.training_set as training_sets
+from roverpipeline.cli.main import app
+from roverpipeline.storage import open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import enhance, ingest
+from roverpipeline.tasks.readers import LABELS
+from roverpipeline.tasks.training_set import Filters, NoPairs, build_sets, sets_by_rig
 from rovervision.training_set import LabelConfig, split_of
-from storage import open_store
-from synth.generate import SynthOptions
-from tasks import enhance, ingest
-from tasks.readers import LABELS
-from tasks.training_set import Filters, NoPairs, build_sets, sets_by_rig
 
 LABEL = LabelConfig()
 
@@ -150,8 +150,8 @@ def test_a_redelivered_product_stays_in_its_split(drops, tmp_path):
 
 
 def test_two_rigs_give_two_sets_and_filters_choose_pairs(drops, tmp_path, monkeypatch):
-    from flows.train_ann import train_networks
-    from training.ann_data import load_training_data
+    from roverpipeline.flows.train_ann import train_networks
+    from roverpipeline.training.ann_data import load_training_data
 
     store = open_store(str(tmp_path / "store"))
     isro = store.read_table(nightly_ingest(store, drops["a"])).to_pylist()
@@ -197,7 +197,7 @@ def test_two_rigs_give_two_sets_and_filters_choose_pairs(drops, tmp_path, monkey
         trained.append((key, variant, out, rig_id))
         return {"rig_id": rig_id}
 
-    monkeypatch.setattr("flows.train_ann.train_ann_variant", train)
+    monkeypatch.setattr("roverpipeline.flows.train_ann.train_ann_variant", train)
     newest = {rig: m.key for rig, m in sets_by_rig(store).items()}
     every = train_networks.fn(store.uri, str(tmp_path / "nets"), variants=("physics",))
     assert set(every) == {f"physics@{rig[:12]}" for rig in newest}

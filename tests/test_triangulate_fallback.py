@@ -7,12 +7,12 @@ from __future__ import annotations
 import pyarrow as pa
 import pytest
 
+from roverpipeline.schemas import DETECTIONS, MATCHES, PAIRS
+from roverpipeline.storage import IMAGE_PARTITIONS, open_store
+from roverpipeline.synth.generate import SynthOptions
+from roverpipeline.tasks import detect, enhance, ingest, match, triangulate
 from rovervision.distance_net import DistanceNetwork
 from rovervision.shipped import shipped_model
-from schemas import DETECTIONS, MATCHES, PAIRS
-from storage import IMAGE_PARTITIONS, open_store
-from synth.generate import SynthOptions
-from tasks import detect, enhance, ingest, match, triangulate
 
 UNSERVED_RIG = "0" * 64  # a rig id no network is registered or shipped for
 IDLE_RIG = "1" * 64
@@ -73,15 +73,17 @@ def test_network_falls_back_to_cahv_where_no_network_serves_the_rig(three_rigs):
     result = triangulate.stage.execute(by_network, inputs, store)
     objects = store.read_table(result.outputs["objects"]).to_pylist()
     by_cahv = store.read_table(
-        triangulate.stage.execute(triangulate.TriangulateConfig(method="cahv"), inputs, store).outputs[
-            "objects"
-        ]
+        triangulate.stage.execute(
+            triangulate.TriangulateConfig(method="cahv"), inputs, store
+        ).outputs["objects"]
     ).to_pylist()
     physics = DistanceNetwork(shipped_model("distance-physics.onnx"))
     on_network = [o for o in objects if o["pair_id"] == served]
     fallen_back = [o for o in objects if o["pair_id"] == unserved]
     assert on_network and len(fallen_back) == len(on_network)
-    assert {(o["method"], o["model_sha256"]) for o in on_network} == {("network", physics.model_sha256)}
+    assert {(o["method"], o["model_sha256"]) for o in on_network} == {
+        ("network", physics.model_sha256)
+    }
     assert {(o["method"], o["model_sha256"], o["rig_id"]) for o in fallen_back} == {
         ("cahv", None, UNSERVED_RIG)
     }

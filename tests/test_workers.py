@@ -1,4 +1,4 @@
-"""tasks.workers: the ordered map the per-pair stages run their pairs through."""
+"""roverpipeline.tasks.workers: the ordered map the per-pair stages run their pairs through."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from tasks.workers import ordered_map
+from roverpipeline.tasks.workers import ordered_map
 
 
 @pytest.mark.parametrize("workers", [1, 2, 3])

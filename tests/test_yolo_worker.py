@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from training import yolo_worker
+from roverpipeline.training import yolo_worker
 
 
 def test_remote_hosts_are_refused_and_recorded():

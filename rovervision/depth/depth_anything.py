@@ -1,5 +1,5 @@
 """Depth Anything V2 (a DINOv2 ViT with a DPT head), relative or metric, served by onnxruntime on
-the CPU from the ONNX file that `python -m training.export_depth_anything` makes of a weights
+the CPU from the ONNX file that `python -m roverpipeline.training.export_depth_anything` makes of a weights
 folder (torch and transformers are needed there only, once).
 
 The file holds the network at one input size, chosen at export for a frame size, and the
@@ -22,7 +22,7 @@ import numpy as np
 from rovervision.onnx_session import file_sha256, open_model
 
 MODEL_KIND = "depth-anything"  # the metadata's rover_vision.model
-EXPORT_COMMAND = "python -m training.export_depth_anything"
+EXPORT_COMMAND = "python -m roverpipeline.training.export_depth_anything"
 
 
 def onnx_file(path: Path | str) -> Path:
