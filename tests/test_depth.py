@@ -227,3 +227,24 @@ def test_scores():
     relative = 2.0 / truth + 1.0
     best = scale_shift_invariant(relative, truth, (1.0, 10.0))
     np.testing.assert_allclose(best[0, :3], truth[0, :3], rtol=1e-5)
+
+
+def test_the_probe_finds_the_scenes_nearest_range_and_the_searches_stop_there(frames):
+    """The quarter-size probe's nearest range lies at or inside the true nearest one (a false
+    match errs near, which only widens a search), so no pixel that was matched is lost; and
+    the half-size search it sets is narrower than the one to 0.7 m."""
+    rig, pairs = frames
+    stereo = StereoDepth(rig)
+    unprobed = StereoDepth(rig, StereoConfig(probe_scale=None))
+    for left, right, truth in pairs:
+        nearest = stereo.probe.nearest_m(left, right)
+        true_nearest = float(np.nanmin(np.where(truth > 0, truth, np.nan)))
+        assert nearest <= true_nearest
+        assert nearest > 0.6 * true_nearest  # measured 0.95 on both frames
+        searched = stereo.whole.matcher(nearest).getNumDisparities()
+        assert searched < unprobed.whole.matcher().getNumDisparities()
+        found, full = stereo.range_map(left, right), unprobed.range_map(left, right)
+        both = found.valid & full.valid
+        assert abs(found.valid.mean() - full.valid.mean()) < 0.002
+        same = np.abs(found.range_m[both] - full.range_m[both]) <= 1e-3 * full.range_m[both]
+        assert same.mean() > 0.995

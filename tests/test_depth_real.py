@@ -13,7 +13,7 @@ import pytest
 
 from roverpipeline.tasks.cross_check import CrossCheckConfig, stereo_coverage_check
 from rovervision.camera import StereoRig, parse_component_list, triangulate
-from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoDepth
+from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoConfig, StereoDepth
 from rovervision.enhance import clahe
 
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
@@ -72,7 +72,7 @@ def test_the_pair_that_crashed_sgbm_gets_its_map():
     around the tile's corner axis asked it for some 120,000 disparities."""
     pair = _load(OTHER)
     depth = StereoDepth(StereoRig(pair["left"][1], pair["right"][1]))
-    assert depth.whole.matcher.getNumDisparities() <= depth.whole.pair.left.model.image_size[0]
+    assert depth.whole.matcher().getNumDisparities() <= depth.whole.pair.left.model.image_size[0]
     found = depth.range_map(pair["left"][0], pair["right"][0])
     assert found.valid.mean() > 0.5  # measured 0.61
 
@@ -107,3 +107,19 @@ def test_a_right_image_of_another_frame_fails_the_coverage_check(tile):
     (passed,) = stereo_coverage_check(conf, "site", "pair", found.range_m)
     assert not failed["passed"] and failed["check"] == "stereo_unmeasured"
     assert passed["passed"]
+
+
+def test_a_tile_looking_out_is_searched_only_as_near_as_its_scene(tile):
+    """Sol 718's nearest ground is about 3 m out: the probe stops the half-size search there,
+    a fraction of the one to 0.7 m, and the map is the one the full search gives."""
+    pair, rig, depth, found = tile
+    left, right = pair["left"][0], pair["right"][0]
+    nearest = depth.probe.nearest_m(left, right)
+    assert 2.0 < nearest < 4.0  # measured 3.1 m
+    searched = depth.whole.matcher(nearest).getNumDisparities()
+    assert searched <= 0.4 * depth.whole.matcher().getNumDisparities()  # measured 128 of 448
+    full = StereoDepth(rig, StereoConfig(probe_scale=None)).range_map(left, right)
+    assert abs(found.valid.mean() - full.valid.mean()) < 0.002
+    both = found.valid & full.valid
+    same = np.abs(found.range_m[both] - full.range_m[both]) <= 1e-3 * full.range_m[both]
+    assert same.mean() > 0.995

@@ -7,15 +7,17 @@ SGBM's cost grows with width x height x disparities, and the near field needs a 
 (about 280 px at 0.7 m on Pragyan's 0.24 m baseline at 1024 px) that the far field, a few
 tens of pixels, does not. So the pair is matched twice: at half size over the whole range,
 and at full size over the far range only, whose finer pixels the far field's small
-disparities need; a row of the frame takes the full-size ranges where the half-size ones show
-it holds nothing nearer. SGBM's own left-right check (disp12MaxDiff), uniqueness test and
-speckle filter drop unsure matches; matches beside a disparity jump go too. Each disparity
-is then refined by least squares over a window (`subpixel.refine`), which removes SGBM's
-pull towards whole pixels and gives the disparity's own error: the band is that error, never
-below `sigma_px`. Each disparity map, affine in the image for a plane, is interpolated onto
-the original left pixels, and each pixel's point is where the two aligned rays meet (in
-closed form: the aligned views differ only in their centres), so its range is along its own
-ray.
+disparities need; a row of the frame takes the full-size ranges where the
+half-size ones show it holds nothing nearer. Both searches stop at the scene's own nearest
+range, which a quarter-size matching over the whole range finds first: a frame whose nearest
+ground is 5 m away (a NavCam tile looking out) is not searched to 0.7 m. SGBM's own
+left-right check (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches;
+matches beside a disparity jump go too. Each disparity is then refined by least squares over
+a window (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the
+disparity's own error: the band is that error, never below `sigma_px`. Each disparity map,
+affine in the image for a plane, is interpolated onto the original left pixels, and each
+pixel's point is where the two aligned rays meet (in closed form: the aligned views differ
+only in their centres), so its range is along its own ray.
 """
 
 from __future__ import annotations
@@ -47,6 +49,10 @@ class StereoConfig:
     scale: float = 0.5  # the whole range is matched at this share of the frame's size
     min_range_m: float = 0.7  # the nearest range searched: sets that search's width
     fine_min_range_m: float | None = 6.0  # the far range matched at full size (None: not)
+    # the scene's nearest range is first found by a matching at this share of the frame's
+    # size over the whole range (None: not, each search goes to its own nearest range)...
+    probe_scale: float | None = 0.25
+    probe_margin: float = 0.8  # ...and the searches go to this share of it
     block_px: int = 5  # SGBM block at the matching resolution
     uniqueness: int = 10  # percent by which the best cost must beat the second
     lr_max_diff_px: int = 1  # left-right consistency, px at the matching resolution
@@ -71,7 +77,7 @@ class _Matching:
         self.stereo = weakref.proxy(stereo)
         self.conf, self.rig = stereo.conf, stereo.rig
         self.shrink = scale
-        self.min_range_m = min_range_m
+        self.min_range_m = min_range_m  # the nearest range searched, the scene's nearer aside
 
     @cached_property
     def pair(self) -> EpipolarPair:
@@ -85,16 +91,23 @@ class _Matching:
     @cached_property
     def back(self) -> np.ndarray:
         """For each original left pixel, where it lies in the aligned left image."""
-        origins, directions = self.stereo.rays
-        at = self.pair.left.model.project(origins + 10.0 * directions)
+        model = self.pair.left.model
+        tangents = self.stereo.aligned_tangents
+        at = np.stack(
+            [model.hs * tangents[:, 0] + model.hc, model.vs * tangents[:, 1] + model.vc], axis=1
+        )
         width, height = self.stereo.size
         return np.nan_to_num(at, nan=-1.0).reshape(height, width, 2).astype(np.float32)
 
-    @cached_property
-    def matcher(self) -> cv2.StereoSGBM:
-        # no disparity is wider than the aligned view; SGBM's buffers grow with the search
+    def matcher(self, scene_nearest_m: float | None = None) -> cv2.StereoSGBM:
+        """SGBM searching to this matching's nearest range, or to the scene's (a probe's)
+        where that is farther: SGBM's time and buffers grow with the search."""
+        nearest = self.min_range_m
+        if scene_nearest_m is not None:
+            nearest = max(nearest, self.conf.probe_margin * scene_nearest_m)
+        # no disparity is wider than the aligned view
         width = self.pair.left.model.image_size[0]
-        widest = min(self.focal_px * self.rig.baseline / self.min_range_m, width)
+        widest = min(self.focal_px * self.rig.baseline / nearest, width)
         block = self.conf.block_px
         return cv2.StereoSGBM.create(
             minDisparity=0,
@@ -122,10 +135,12 @@ class _Matching:
             masks.append(cv2.erode(inside.astype(np.uint8), kernel) > 0)
         return masks[0], masks[1]
 
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Disparity and its standard error (matching px, float32) on the aligned left image;
-        NaN where unmatched."""
-        matcher = self.matcher
+    def _matched(
+        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None
+    ) -> tuple[list[np.ndarray], np.ndarray]:
+        """The aligned images and SGBM's disparity on the left one (matching px, NaN where
+        unmatched or not seen by both cameras)."""
+        matcher = self.matcher(scene_nearest_m)
         images = []
         for image, camera in ((left, self.pair.left), (right, self.pair.right)):
             image = _grey8(image)
@@ -138,9 +153,23 @@ class _Matching:
         wide = [cv2.copyMakeBorder(im, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for im in images]
         raw = matcher.compute(wide[0], wide[1])[:, pad:].astype(np.float32) / _FIXED_POINT
         raw[raw <= 0] = np.nan
-        kept = _drop_edges(
-            self._seen_by_both(raw), self.conf.edge_px, self.conf.edge_ratio, self.conf.edge_min_px
-        )
+        return images, self._seen_by_both(raw)
+
+    def nearest_m(self, left: np.ndarray, right: np.ndarray) -> float | None:
+        """The nearest range matched anywhere in the pair (None: nothing matched); a false
+        match errs near, which only widens the searches that use it."""
+        _, raw = self._matched(left, right, None)
+        if not np.isfinite(raw).any():
+            return None
+        return self.focal_px * self.rig.baseline / float(np.nanmax(raw))
+
+    def disparity(
+        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Disparity and its standard error (matching px, float32) on the aligned left image;
+        NaN where unmatched."""
+        images, raw = self._matched(left, right, scene_nearest_m)
+        kept = _drop_edges(raw, self.conf.edge_px, self.conf.edge_ratio, self.conf.edge_min_px)
         return refine(images[0], images[1], kept, self.conf.subpixel)
 
     def _seen_by_both(self, disparity: np.ndarray) -> np.ndarray:
@@ -155,9 +184,11 @@ class _Matching:
         ok &= np.take_along_axis(right, column, axis=1)
         return np.where(ok, disparity, np.float32(np.nan)).astype(np.float32)
 
-    def ranges(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def ranges(
+        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Range along each original left pixel's ray (NaN: none), and its error band."""
-        disparity, sigma = self.disparity(left, right)
+        disparity, sigma = self.disparity(left, right, scene_nearest_m)
         near = _interpolate(disparity, self.back, self.conf.max_gap_ratio, self.conf.max_gap_px)
         sigma = cv2.remap(sigma, self.back, None, cv2.INTER_NEAREST, borderValue=np.nan)
         flat = near.ravel()
@@ -184,9 +215,16 @@ class StereoDepth:
         if rig.left.image_size is None:
             raise ValueError("stereo depth needs the left model's image size")
         self.size = rig.left.image_size
-        self.whole = _Matching(self, self.conf.scale, self.conf.min_range_m)
-        fine = self.conf.fine_min_range_m
-        self.far = None if fine is None or self.conf.scale >= 1 else _Matching(self, 1.0, fine)
+        conf = self.conf
+        self.whole = _Matching(self, conf.scale, conf.min_range_m)
+        fine = conf.fine_min_range_m
+        self.far = None if fine is None or conf.scale >= 1 else _Matching(self, 1.0, fine)
+        probe = conf.probe_scale
+        self.probe = (
+            None
+            if probe is None or probe >= conf.scale
+            else _Matching(self, probe, conf.min_range_m)
+        )
 
     @cached_property
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -195,16 +233,37 @@ class StereoDepth:
         anew for every pair."""
         return pixel_rays(self.rig.left)
 
+    @cached_property
+    def aligned_tangents(self) -> np.ndarray:
+        """Each original left pixel's ray 10 m out as tangents (x / z, y / z) in the aligned
+        views' frame, NaN behind it: the aligned left models of every size share that frame
+        and the left centre, so a pixel's place in each is its focal lengths times these plus
+        its principal point, and the rays are projected once, not once a matching."""
+        model = self.whole.pair.left.model
+        origins, directions = self.rays
+        relative = origins + 10.0 * directions - model.center
+        # one dot product a row each: an (N, 3) x (3, 2) product is split across BLAS threads
+        x, y, z = (
+            np.einsum("ij,j->i", relative, axis)
+            for axis in (model.h_prime, model.v_prime, model.unit_axis)
+        )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tangents = np.stack([x / z, y / z], axis=1)
+        tangents[~(z > 0)] = np.nan
+        return tangents
+
     def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
         """The left image's range map from the pair (enhanced or raw grey images)."""
-        ranges, band = self.whole.ranges(left, right)
+        nearest = None if self.probe is None else self.probe.nearest_m(left, right)
+        ranges, band = self.whole.ranges(left, right, nearest)
         if self.far is not None:
-            far, far_band = self.far.ranges(left, right)
+            far, far_band = self.far.ranges(left, right, nearest)
             # a row takes the far matching where the whole one holds nothing nearer in it
+            split = self.far.min_range_m
             with np.errstate(invalid="ignore"):
-                nearest = np.nanmin(np.where(np.isfinite(ranges), ranges, np.inf), axis=1)
-                rows = (nearest >= self.far.min_range_m)[:, None]
-                take = rows & np.isfinite(far) & (far >= self.far.min_range_m)
+                row_nearest = np.nanmin(np.where(np.isfinite(ranges), ranges, np.inf), axis=1)
+                rows = (row_nearest >= split)[:, None]
+                take = rows & np.isfinite(far) & (far >= split)
             ranges, band = np.where(take, far, ranges), np.where(take, far_band, band)
         ranges[sky_mask(left)] = np.nan
         return RangeMap.from_layers(ranges, band, STEREO)
