@@ -95,6 +95,8 @@ def test_cli_nightly_exit_codes_and_summary(prefect_server, small_drop, tmp_path
     assert missing.exit_code == 2 and "nowhere: no such folder" in missing.output
 
 
+@pytest.mark.slow
+@pytest.mark.long
 def test_demo_renders_a_drop_and_shows_its_detections(prefect_server, tmp_path, monkeypatch):
     import roverpipeline.synth.generate
 

@@ -222,6 +222,7 @@ def test_wrong_options_are_refused_before_anything_starts(drop, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_reconstruct_and_eval_site_commands(prefect_server, drop, tmp_path):
     store, out, scores = tmp_path / "store", tmp_path / "out", tmp_path / "site.json"
     truth = ["--poses", "truth", "--truth", str(drop / "truth")]

@@ -100,6 +100,8 @@ def test_calibration_holds_the_real_rig(drop):
     assert StereoRig(left, right).baseline == pytest.approx(0.24206, abs=5e-6)
 
 
+@pytest.mark.slow
+@pytest.mark.long
 def test_same_seed_same_bytes(tmp_path):
     options = SynthOptions(sites=1, frames=1, seed=4, size=(192, 160))
     generate(tmp_path / "a", options)
@@ -347,6 +349,8 @@ def test_cahvore_rig_renders_exact_truth(tmp_path):
     assert np.nanmax(np.linalg.norm(xyz - points, axis=1)) < 1e-6
 
 
+@pytest.mark.slow
+@pytest.mark.long
 def test_cli_synth(tmp_path):
     out = tmp_path / "cli"
     result = CliRunner().invoke(

@@ -80,6 +80,7 @@ def test_tiny_training_flow_offline(prefect_server, synth_drop, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_failed_training_says_why_and_keeps_its_log(tmp_path):
     from roverpipeline.training.train_detector import train
 
