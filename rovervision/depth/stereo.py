@@ -7,17 +7,17 @@ SGBM's cost grows with width x height x disparities, and the near field needs a 
 (about 280 px at 0.7 m on Pragyan's 0.24 m baseline at 1024 px) that the far field, a few
 tens of pixels, does not. So the pair is matched twice: at half size over the whole range,
 and at full size over the far range only, whose finer pixels the far field's small
-disparities need; a row of the frame takes the full-size ranges where the
-half-size ones show it holds nothing nearer. Both searches stop at the scene's own nearest
-range, which a quarter-size matching over the whole range finds first: a frame whose nearest
-ground is 5 m away (a NavCam tile looking out) is not searched to 0.7 m. SGBM's own
-left-right check (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches;
-matches beside a disparity jump go too. Each disparity is then refined by least squares over
-a window (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the
-disparity's own error: the band is that error, never below `sigma_px`. Each disparity map,
-affine in the image for a plane, is interpolated onto the original left pixels, and each
-pixel's point is where the two aligned rays meet (in closed form: the aligned views differ
-only in their centres), so its range is along its own ray.
+disparities need; a row of the frame takes the full-size ranges where the half-size ones show
+it holds nothing nearer. Both searches stop at the scene's own nearest range, which a
+quarter-size matching over the whole range finds first: a frame whose nearest ground is 5 m
+away (a NavCam tile looking out) is not searched to 0.7 m. SGBM's own left-right check
+(disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; matches beside a
+disparity jump go too. Each disparity is then refined by least squares over a window
+(`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the disparity's
+own error: the band is that error, never below `sigma_px`. Each disparity map, affine in the
+image for a plane, is interpolated onto the original left pixels, and each pixel's point is
+where the two aligned rays meet (in closed form: the aligned views differ only in their
+centres), so its range is along its own ray.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class _Matching:
         self.stereo = weakref.proxy(stereo)
         self.conf, self.rig = stereo.conf, stereo.rig
         self.shrink = scale
-        self.min_range_m = min_range_m  # the nearest range searched, the scene's nearer aside
+        self.min_range_m = min_range_m
 
     @cached_property
     def pair(self) -> EpipolarPair:
