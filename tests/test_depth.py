@@ -204,6 +204,23 @@ def test_fusion_corrects_the_monocular_map_by_the_stereo_around_it():
     assert np.median(fused.error_m[filled] / fused.range_m[filled]) < 0.01  # the fit's: 10 %
 
 
+def test_fusion_corrects_near_and_far_each_by_its_own_share():
+    """Rocks at 2 m (mono 10 % long) and the ground at 8 m behind them (mono 10 % short) in
+    stripes finer than any window; stereo on every other block of columns. One factor a
+    window would leave both about 10 % off; the line from mono to stereo corrects each."""
+    shape = (96, 256)
+    near = (np.arange(shape[0]) // 3) % 2 == 0
+    truth = np.where(near[:, None], 2.0, 8.0) * np.ones(shape)
+    mono_range = truth * np.where(near[:, None], 1.1, 0.9)
+    mono = RangeMap.from_layers(mono_range, 0.1 * mono_range, MONO)
+    columns = (np.arange(shape[1]) // 16) % 2 == 0
+    stereo = RangeMap.from_layers(np.where(columns, truth, np.nan), 0.004 * truth, STEREO)
+    fused = fuse(stereo, mono, RangeFusionConfig(scales_px=(8.0, 32.0), shrink=2))
+    filled = fused.source == MONO
+    error = np.abs(fused.range_m[filled] - truth[filled]) / truth[filled]
+    assert error.max() < 0.002  # from 10 % (measured: 0.09 %; the slope's pull costs that)
+
+
 def test_far_from_any_stereo_the_correction_fades_and_the_fit_band_stays():
     shape = (64, 1024)
     mono = _tilted(shape, 4.0, np.full(shape[1], 1.1))

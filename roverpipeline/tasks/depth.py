@@ -125,12 +125,29 @@ def _result(depth: ArtifactRef, *, reused: bool, crashed: int = 0) -> StageResul
     return StageResult({"depth": depth}, counts, reused)
 
 
-def _keypoint_anchors(rows: list[dict], rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (N, 2) of the left image and CAHV ranges (N,) of a pair's matched keypoints."""
-    if not rows:
+_KEYPOINT_COLUMNS = ("x_left", "y_left", "x_right", "y_right")
+_NO_MATCHES = np.empty((0, 4))
+
+
+def _matched_pixels(store: ArtifactStore, matches: ArtifactRef) -> dict[str, np.ndarray]:
+    """pair_id -> its matched keypoints' (x_left, y_left, x_right, y_right) rows (N, 4): the
+    columns the anchors need, as arrays (a drop's rows as dicts would grow with its pairs)."""
+    table = store.read_table(matches, columns=["pair_id", *_KEYPOINT_COLUMNS])
+    if not table.num_rows:
+        return {}
+    pixels = np.column_stack([table[name].to_numpy() for name in _KEYPOINT_COLUMNS]).astype(float)
+    ids = table["pair_id"].to_numpy(zero_copy_only=False)
+    order = np.argsort(ids, kind="stable")
+    names, starts = np.unique(ids[order], return_index=True)
+    return dict(zip(names.tolist(), np.split(pixels[order], starts[1:]), strict=True))
+
+
+def _keypoint_anchors(pixels: np.ndarray, rig: StereoRig) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) of the left image and CAHV ranges (N,) of a pair's matched keypoints
+    (`pixels`: (N, 4) left x, y and right x, y)."""
+    if not len(pixels):
         return np.empty((0, 2)), np.empty(0)
-    left = np.array([[r["x_left"], r["y_left"]] for r in rows], float)
-    right = np.array([[r["x_right"], r["y_right"]] for r in rows], float)
+    left, right = pixels[:, :2], pixels[:, 2:]
     points, _ = triangulate(rig.left, rig.right, left, right)
     ranges = np.linalg.norm(points - rig.left.center, axis=1)
     keep = np.isfinite(ranges)
@@ -216,9 +233,7 @@ def run(
     params = conf.key_params(_mono_sha256(conf))
     model = _mono_model(conf)
     rigs = pair_rigs(store, pairs)
-    by_pair: dict[str, list[dict]] = {}
-    for row in store.read_table(matches).to_pylist():
-        by_pair.setdefault(row["pair_id"], []).append(row)
+    matched = _matched_pixels(store, matches)
     # the last rig's grids only: pairs of one rig come together, and a drop of real frames,
     # each with its own models, would otherwise hold every frame's grids to the end
     stereo: StereoDepth | None = None
@@ -240,7 +255,7 @@ def run(
             if len(pair) == 2 and rig is not None and not flight.crashed(pair_id):
                 if stereo is None or stereo.rig != rig:
                     stereo = StereoDepth(rig, conf.stereo)
-                keypoints = _keypoint_anchors(by_pair.get(pair_id, []), rig)
+                keypoints = _keypoint_anchors(matched.get(pair_id, _NO_MATCHES), rig)
                 with flight.on(pair_id):
                     made = _frame_rows(conf, pair, rig, stereo, model, keypoints)
                 rows += made
