@@ -163,6 +163,23 @@ def test_a_fit_without_support_is_flagged_not_used(frames):
     assert not fit_inverse_depth(relative.ravel()[few[0]], few[1], AlignConfig()).ok
 
 
+def test_a_fit_is_kept_by_its_band_over_every_anchor_not_by_its_inliers_share():
+    """A map 6 % off (one sigma) around a true line explains under 40 % of its anchors at the
+    inliers' 3 %: it is kept, its band the whole spread. A map that holds for a third of its
+    anchors and is 30 % off on the rest is flagged by that spread."""
+    rng = np.random.default_rng(3)
+    relative = rng.uniform(0.1, 1.0, 5000)
+    truth = 0.8 * relative + 0.05
+    fit = fit_inverse_depth(relative, truth * (1 + rng.normal(0, 0.06, 5000)), AlignConfig())
+    assert fit.ok, fit.reason
+    assert fit.n_inliers / fit.n_points < 0.4  # measured 0.38
+    assert fit.spread == pytest.approx(0.06, rel=0.1)  # the inliers' own: 0.02
+    assert fit.scale == pytest.approx(0.8, rel=0.02)
+    off = np.where(rng.uniform(size=5000) < 0.35, 1.0, rng.choice([0.7, 1.3], 5000))
+    fit = fit_inverse_depth(relative, truth * off, AlignConfig())
+    assert not fit.ok and "spread" in fit.reason
+
+
 def test_fusion_keeps_sure_stereo_and_fills_the_rest_from_mono():
     shape = (4, 4)
     stereo_range = np.full(shape, np.nan, np.float32)

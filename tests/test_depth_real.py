@@ -123,3 +123,27 @@ def test_a_tile_looking_out_is_searched_only_as_near_as_its_scene(tile):
     both = found.valid & full.valid
     same = np.abs(found.range_m[both] - full.range_m[both]) <= 1e-3 * full.range_m[both]
     assert same.mean() > 0.995
+
+
+def test_the_monocular_network_aligns_on_a_real_frame_within_its_band():
+    """Sol 1176, the shared pair whose monocular map is farthest from its stereo: the fit
+    explains under a third of the sure stereo pixels at the inliers' 3 %, yet the map it makes
+    is within 10 % of them, and the fit's band says how far."""
+    from rovervision.depth import MONO
+    from rovervision.depth.align import align, anchors_from_ranges
+    from rovervision.depth.fuse import sure_stereo
+    from rovervision.depth.metrics import depth_scores
+    from rovervision.depth.mono_net import MonoNet
+
+    pair = _load("sol1176_0771330642_883")
+    rig = StereoRig(pair["left"][1], pair["right"][1])
+    left = pair["left"][0]
+    stereo = StereoDepth(rig).range_map(left, pair["right"][0])
+    sure = sure_stereo(stereo, 0.02)
+    anchors = anchors_from_ranges(rig.left, stereo.range_m, sure)
+    mono, fit = align(MonoNet().predict(left), rig.left, anchors, MONO, left)
+    assert fit.ok, fit.reason
+    assert fit.n_inliers / fit.n_points < 0.5  # measured 0.29
+    error = depth_scores(mono.range_m, np.where(sure, stereo.range_m, np.nan), (1.0, 20.0))
+    assert error["abs_rel"] < 0.1  # measured 0.091
+    assert 0.8 * error["abs_rel"] < fit.spread < 1.5 * error["abs_rel"]  # measured 0.096

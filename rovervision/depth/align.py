@@ -30,7 +30,11 @@ class AlignConfig:
     inlier_residual: float = 0.03  # relative residual in inverse depth of an inlier
     min_points: int = 50  # fewer anchors: no fit
     max_median_residual: float = 0.05  # a fit whose inliers miss by more is flagged
-    min_inlier_share: float = 0.5  # a fit that explains less of its anchors is flagged
+    # a fit that explains less of its anchors is flagged: a map with no consensus (noise, the
+    # wrong frame) explains a few; a real frame's map, off by more than the inliers' 3 % on
+    # much of the ground, still explains a third of them
+    min_inlier_share: float = 0.25
+    max_spread: float = 0.1  # a fit whose anchors miss by more (robust sigma) is flagged
     max_extrapolation: float = 1.5  # no range beyond this many times the farthest inlier's
     seed: int = 0
 
@@ -44,7 +48,7 @@ class Alignment:
     n_points: int
     n_inliers: int
     median_residual: float  # relative, in inverse depth, over the inliers
-    spread: float  # robust sigma of the relative residuals over the inliers
+    spread: float  # robust sigma of the relative residuals over all the anchors
     ok: bool
     reason: str | None  # why it is flagged (None when ok)
     farthest_inverse: float = float("nan")  # the smallest inverse depth among the inliers
@@ -92,7 +96,9 @@ def fit_inverse_depth(
         residual = np.abs(scale * x + shift - y) / y
         inliers = residual <= conf.inlier_residual
     median = float(np.median(residual[inliers])) if inliers.any() else float("nan")
-    spread = float(1.4826 * np.median(residual[inliers])) if inliers.any() else float("nan")
+    # over every anchor, not only the inliers: the map's band, which on a real frame whose
+    # inliers are half its anchors is twice the inliers' own
+    spread = float(1.4826 * np.median(residual))
     share = inliers.mean()
     reason = None
     if scale <= 0:
@@ -101,6 +107,8 @@ def fit_inverse_depth(
         reason = f"the fit explains {share:.0%} of {n} anchors"
     elif not median <= conf.max_median_residual:
         reason = f"median residual {median:.3f}"
+    elif not spread <= conf.max_spread:
+        reason = f"the anchors' spread {spread:.3f}"
     farthest = float(y[inliers].min()) if inliers.any() else float("nan")
     return Alignment(
         float(scale),
