@@ -1,8 +1,8 @@
 """The depth stage's memory against the number of pairs it is given.
 
-    python benchmarks/depth_memory.py [--frames 4 16 32] [--no-mono] [--work DIR]
+    python benchmarks/depth_memory.py [--frames 4 16 32] [--size 1024] [--no-mono] [--work DIR]
 
-For each count, one site of that many rendered 1024x1024 pairs (`--seed` 5) goes through the
+For each count, one site of that many rendered pairs (1024x1024, `--seed` 5) goes through the
 stages before depth, then the depth stage runs (with the shipped monocular network unless
 `--no-mono`) in a fresh process of its own, so that no other stage's memory or warm caches
 reach it. A thread samples the process's resident memory every 20 ms while the stage runs: the
@@ -53,12 +53,12 @@ def _stage_outputs(name: str, inputs: dict, store_uri: str) -> dict:
     return stage.execute(conf, inputs, open_store(store_uri)).outputs
 
 
-def prepare(work: Path, frames: int, seed: int) -> tuple[dict, str]:
+def prepare(work: Path, frames: int, seed: int, size: int) -> tuple[dict, str]:
     """The drop of `frames` pairs and a store holding every stage's output before depth."""
-    drop = work / f"drop-{frames}"
+    drop = work / f"drop-{frames}-{size}"
     if not (drop / "truth" / "options.json").is_file():
-        generate(drop, SynthOptions(sites=1, frames=frames, seed=seed, size=(1024, 1024)))
-    store_uri = str(work / f"store-{frames}")
+        generate(drop, SynthOptions(sites=1, frames=frames, seed=seed, size=(size, size)))
+    store_uri = str(work / f"store-{frames}-{size}")
     made: dict = {"drop": str(drop)}
     for stage, _ in reconstruct_stages():
         if stage.name == depth.STAGE:
@@ -104,6 +104,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, nargs="+", default=[4, 16, 32])
     parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--size", type=int, default=1024, help="the frames' width and height")
     parser.add_argument("--no-mono", action="store_true", help="stereo alone")
     parser.add_argument("--work", type=Path, help="keep the drops and stores here (reused)")
     args = parser.parse_args()
@@ -116,7 +117,7 @@ def main() -> None:
         work = args.work or Path(scratch)
         work.mkdir(parents=True, exist_ok=True)
         for frames in args.frames:
-            inputs, store_uri = prepare(work, frames, args.seed)
+            inputs, store_uri = prepare(work, frames, args.seed, args.size)
             # a copy of the store each run, so that a kept store's depth artifact is made again
             run_store = Path(f"{store_uri}-depth")
             shutil.rmtree(run_store, ignore_errors=True)

@@ -98,3 +98,26 @@ def test_real_pairs_benchmark_on_one_real_pair(tmp_path):
     assert row["camera_height_model_m"] == pytest.approx(1.9, abs=0.02)
     assert 0.0 < row["stereo_valid"] <= 1.0 and row["dense_sparse_n"] > 0
     assert sum(row[f"dem_{v}"] for v in ("safe", "hazard", "unknown")) == pytest.approx(1.0)
+
+
+@pytest.mark.long
+def test_depth_memory_benchmark_measures_each_drop(tmp_path):
+    """benchmarks/depth_memory.py end to end on two small drops: a row for each, its memory
+    sampled over both halves of the stage's run."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "depth_memory.py"
+    args = ["--frames", "1", "2", "--size", "256", "--no-mono", "--work", str(tmp_path)]
+    done = subprocess.run(
+        [sys.executable, str(script), *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = [line.split("│")[1:-1] for line in done.stdout.splitlines() if line.count("│") == 7]
+    assert [row[0].strip() for row in rows] == ["1", "2"]
+    for row in rows:
+        halves = [float(cell.strip().lstrip("+")) for cell in row[2:5]]
+        first, second, peak = halves  # a half can add nothing: a 256 px pair is a few MB
+        assert peak > 0 and min(first, second) >= 0 and peak >= max(first, second) - 1
+    assert not list(tmp_path.glob("*-depth"))  # each run's copy of the store is gone
