@@ -92,6 +92,19 @@ def test_mono_against_stereo_fails_off_by_a_scale():
     assert not _passed(stereo_mono_check(CONF, "s", "p", stereo, stereo * 1.3))
 
 
+def test_mono_against_stereo_holds_a_map_to_its_own_band():
+    """A real frame's map, 7 % off, whose alignment says 9 %, passes; off by 30 % with that
+    band, or 7 % off with a band of 2 %, it fails."""
+    stereo = np.random.default_rng(9).uniform(2.0, 8.0, (64, 64)).astype(np.float32)
+    off = np.where(np.random.default_rng(10).uniform(size=stereo.shape) < 0.5, 1.07, 0.93)
+    wide, narrow = np.full(stereo.shape, 0.09), np.full(stereo.shape, 0.02)
+    [row] = stereo_mono_check(CONF, "s", "p", stereo, stereo * off, wide)
+    assert row["passed"] and row["tolerance"] == pytest.approx(0.09) and "band" in row["detail"]
+    assert not _passed(stereo_mono_check(CONF, "s", "p", stereo, stereo * 1.3, wide))
+    [row] = stereo_mono_check(CONF, "s", "p", stereo, stereo * off, narrow)
+    assert not row["passed"] and row["tolerance"] == CONF.stereo_mono_relative
+
+
 def test_stereo_coverage_fails_on_a_map_as_good_as_empty():
     stereo = np.full((100, 100), np.nan, np.float32)
     stereo[:50] = 5.0

@@ -23,7 +23,7 @@ from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
 from rovervision.place.colmap import ColmapCamera, known_cameras, triangulate_known
 
 STAGE = "cross_check"
-STAGE_VERSION = 2  # 2: the stereo coverage check
+STAGE_VERSION = 3  # 2: the stereo coverage check; 3: mono within its own band
 INPUTS = (
     "pairs",
     "matches",
@@ -171,8 +171,11 @@ def stereo_coverage_check(conf, site, pair_id, stereo) -> list[dict]:
     ]
 
 
-def stereo_mono_check(conf, site, pair_id, stereo, mono) -> list[dict]:
-    """Median relative difference of the aligned monocular map from stereo where both hold."""
+def stereo_mono_check(conf, site, pair_id, stereo, mono, mono_band=None) -> list[dict]:
+    """Median relative difference of the aligned monocular map from stereo where both hold,
+    within the tolerance or the map's own band (`mono_band`: its error as a share of its
+    range, per pixel) where that is wider: an alignment keeps a real frame's map that is 7 %
+    off and says so; a map off by more than it says fails."""
     if stereo is None or mono is None:
         return []
     both = np.isfinite(stereo) & np.isfinite(mono)
@@ -181,16 +184,13 @@ def stereo_mono_check(conf, site, pair_id, stereo, mono) -> list[dict]:
             check_row(site, pair_id, "stereo_vs_mono", None, conf.stereo_mono_relative, "ratio")
         ]
     gap = np.abs(mono[both] - stereo[both]) / stereo[both]
-    detail = f"{int(both.sum())} pixels"
+    tolerance, detail = conf.stereo_mono_relative, f"{int(both.sum())} pixels"
+    band = np.nanmedian(mono_band[both]) if mono_band is not None else np.nan
+    if band > tolerance:
+        tolerance, detail = float(band), f"{detail}, within the map's band"
     return [
         check_row(
-            site,
-            pair_id,
-            "stereo_vs_mono",
-            float(np.median(gap)),
-            conf.stereo_mono_relative,
-            "ratio",
-            detail,
+            site, pair_id, "stereo_vs_mono", float(np.median(gap)), tolerance, "ratio", detail
         )
     ]
 
@@ -209,13 +209,19 @@ def sfm_cloud_check(conf, site, points: np.ndarray, cloud) -> list[dict]:
 
 
 def _depth_layers(store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]) -> dict:
-    """pair_id -> {map name: range (H, W)} of the pairs asked; the bands and sources, which
-    no check reads, are left in the files."""
+    """pair_id -> {map name: range (H, W)} of the pairs asked, and a monocular map's band as a
+    share of its range under "<name>_band"; the other bands and the sources, which no check
+    reads, are left in the files."""
     layers: dict[str, dict[str, np.ndarray]] = {}
-    for table in store.iter_tables(depth, columns=["pair_id", "map", "width", "height", "range_m"]):
+    columns = ["pair_id", "map", "width", "height", "range_m", "error_m"]
+    for table in store.iter_tables(depth, columns=columns):
         for row in table.to_pylist():
             if row["pair_id"] in pair_ids:
-                layers.setdefault(row["pair_id"], {})[row["map"]] = read_map(row)
+                maps = layers.setdefault(row["pair_id"], {})
+                maps[row["map"]] = read_map(row)
+                if row["map"] in MONO_MAPS:
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        maps[f"{row['map']}_band"] = read_map(row, "error_m") / maps[row["map"]]
     return layers
 
 
@@ -266,8 +272,9 @@ def run(
                 conf, site, pair_id, objects.get(pair_id, []), found, maps.get("fused")
             )
             rows += stereo_coverage_check(conf, site, pair_id, maps.get("stereo"))
-            mono = next((maps[name] for name in MONO_MAPS if name in maps), None)
-            rows += stereo_mono_check(conf, site, pair_id, maps.get("stereo"), mono)
+            name = next((name for name in MONO_MAPS if name in maps), None)
+            mono, band = (maps[name], maps[f"{name}_band"]) if name else (None, None)
+            rows += stereo_mono_check(conf, site, pair_id, maps.get("stereo"), mono, band)
         points = np.array(sparse.get(site, []), float).reshape(-1, 3)
         rows += sfm_cloud_check(conf, site, points, clouds.get(site))
         if progress:
