@@ -56,6 +56,8 @@ def test_triangulation_fails_on_a_right_image_of_another_frame(rig, seen):
     other = pixels.copy()
     other[:, 3] += np.random.default_rng(8).uniform(-40, 40, len(other))  # rays that never meet
     assert not _passed(triangulation_checks(CONF, "s", "p", rig, {0: other}))
+    [median, _] = triangulation_checks(CONF, "s", "p", rig, {0: other})
+    assert median["unit"] == "px" and median["value"] > 1.0  # measured 4.6 px
 
 
 def _fused_map(rig, points, pixels) -> np.ndarray:

@@ -147,3 +147,22 @@ def test_the_monocular_network_aligns_on_a_real_frame_within_its_band():
     error = depth_scores(mono.range_m, np.where(sure, stereo.range_m, np.nan), (1.0, 20.0))
     assert error["abs_rel"] < 0.1  # measured 0.091
     assert 0.8 * error["abs_rel"] < fit.spread < 1.5 * error["abs_rel"]  # measured 0.096
+
+
+def test_pycolmap_and_cahv_triangulate_a_real_tiles_keypoints_alike(tile):
+    """The tile's CAHVORE models, which pycolmap's cameras approximate, part the two
+    triangulations by hundredths of a pixel of disparity, near and far alike: the check
+    passes, where a tolerance in share of range failed the far keypoints."""
+    from roverpipeline.tasks.cross_check import CrossCheckConfig, triangulation_checks
+
+    pair, rig, _, _ = tile
+    sift = cv2.SIFT_create(nfeatures=2000)
+    (kl, dl), (kr, dr) = (sift.detectAndCompute(pair[s][0], None) for s in ("left", "right"))
+    matches = cv2.BFMatcher(crossCheck=True).match(dl, dr)
+    pixels = np.array([[*kl[m.queryIdx].pt, *kr[m.trainIdx].pt] for m in matches])
+    points, miss = triangulate(rig.left, rig.right, pixels[:, :2], pixels[:, 2:])
+    ranges = np.linalg.norm(points - rig.left.center, axis=1)
+    pixels = pixels[(miss < 0.01) & (ranges > 2.0) & (ranges < 60.0)]
+    median, p95 = triangulation_checks(CrossCheckConfig(), "s", "p", rig, {0: pixels})
+    assert median["passed"] and p95["passed"], (median, p95)
+    assert median["value"] < 0.004 and p95["value"] < 0.04  # measured 0.0013, 0.015 px

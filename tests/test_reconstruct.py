@@ -96,7 +96,7 @@ def test_the_cross_check_makes_each_rigs_cameras_once_and_checks_alike(staged, m
         return known_cameras(rig)
 
     monkeypatch.setattr(cross_check, "known_cameras", counted)
-    conf = cross_check.CrossCheckConfig(triangulation_p95=0.0021)  # another key: it runs
+    conf = cross_check.CrossCheckConfig(triangulation_p95_px=0.51)  # another key: it runs
     rerun = cross_check.stage.execute(conf, {n: made[n] for n in cross_check.INPUTS}, store)
     assert not rerun.reused and linearized and len(linearized) == len(set(linearized))
     columns = ["pair_id", "check", "value", "passed"]

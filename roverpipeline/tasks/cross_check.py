@@ -23,7 +23,7 @@ from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
 from rovervision.place.colmap import ColmapCamera, known_cameras, triangulate_known
 
 STAGE = "cross_check"
-STAGE_VERSION = 3  # 2: the stereo coverage check; 3: mono within its own band
+STAGE_VERSION = 3  # 2: the stereo coverage check; 3: mono within its own band, px gaps
 INPUTS = (
     "pairs",
     "matches",
@@ -41,11 +41,12 @@ MONO_MAPS = ("mono", "depth-anything")
 class CrossCheckConfig:
     """The tolerances each check passes within (all in the key)."""
 
-    # pycolmap's linear triangulation against CAHV least squares, as a share of the range: the
-    # two estimators part at second order in the pixel noise, most where rays are near
-    # parallel, so an absolute tolerance would fail far points that are as good as near ones
-    triangulation_median: float = 0.0002
-    triangulation_p95: float = 0.002
+    # pycolmap's linear triangulation against CAHV least squares, as the disparity (px) the
+    # two points' ranges differ by: a share of range would fail a far point for a gap a near
+    # one passes, and a real NavCam tile's CAHVORE models, which pycolmap's cameras only
+    # approximate, part the two by a few hundredths of a pixel
+    triangulation_median_px: float = 0.05
+    triangulation_p95_px: float = 0.5
     object_range_relative: float = 0.02  # objects' stage-5 range against the fused map
     stereo_mono_relative: float = 0.05  # median |mono - stereo| / stereo
     sfm_cloud_median_m: float = 0.02  # SfM points to the nearest fused point
@@ -89,14 +90,17 @@ def _keypoints(store: ArtifactStore, matches: ArtifactRef) -> dict[str, dict[int
 
 
 def triangulation_checks(conf, site, pair_id, rig, keypoints, cameras=None) -> list[dict]:
-    """pycolmap against CAHV on the pair's matched keypoints (distance over range);
-    `cameras`, the rig's `known_cameras` where the caller has them."""
+    """pycolmap against CAHV on the pair's matched keypoints: the distance between the two
+    points as disparity, f B |gap| / range^2 (px); `cameras`, the rig's `known_cameras`
+    where the caller has them."""
     if not keypoints:
         return []
     points = np.concatenate(list(keypoints.values()))
     ours, _ = triangulate(rig.left, rig.right, points[:, :2], points[:, 2:])
     theirs = triangulate_known(rig, points[:, :2], points[:, 2:], cameras)
-    gap = np.linalg.norm(ours - theirs, axis=1) / np.linalg.norm(ours - rig.left.center, axis=1)
+    focal_baseline = rig.left.hs * np.linalg.norm(rig.right.center - rig.left.center)
+    ranges = np.linalg.norm(ours - rig.left.center, axis=1)
+    gap = focal_baseline * np.linalg.norm(ours - theirs, axis=1) / ranges**2
     gap = gap[np.isfinite(gap)]
     detail = f"{len(gap)} keypoints"
     median = float(np.median(gap)) if len(gap) else None
@@ -107,12 +111,12 @@ def triangulation_checks(conf, site, pair_id, rig, keypoints, cameras=None) -> l
             pair_id,
             "colmap_vs_cahv_median",
             median,
-            conf.triangulation_median,
-            "ratio",
+            conf.triangulation_median_px,
+            "px",
             detail,
         ),
         check_row(
-            site, pair_id, "colmap_vs_cahv_p95", p95, conf.triangulation_p95, "ratio", detail
+            site, pair_id, "colmap_vs_cahv_p95", p95, conf.triangulation_p95_px, "px", detail
         ),
     ]
 
