@@ -78,8 +78,12 @@ class _Lease:
     def _entries(self, part: str) -> list[_Entry]:
         """The live files under `part`; stale ones are removed as they are found."""
         selector = pafs.FileSelector(f"{self.folder}/{part}", allow_not_found=True)
+        try:
+            found = self.fs.get_file_info(selector)
+        except FileNotFoundError:  # the folder came or went while it was listed: none yet
+            found = []
         entries = []
-        for info in self.fs.get_file_info(selector):
+        for info in found:
             if info.type != pafs.FileType.File:
                 continue
             fields = info.base_name.split(_SEP)
