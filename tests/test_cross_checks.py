@@ -99,7 +99,7 @@ def test_mono_against_stereo_holds_a_map_to_its_own_band():
     band, or 7 % off with a band of 2 %, it fails."""
     stereo = np.random.default_rng(9).uniform(2.0, 8.0, (64, 64)).astype(np.float32)
     off = np.where(np.random.default_rng(10).uniform(size=stereo.shape) < 0.5, 1.07, 0.93)
-    wide, narrow = np.full(stereo.shape, 0.09), np.full(stereo.shape, 0.02)
+    wide, narrow = 0.09, 0.02
     [row] = stereo_mono_check(CONF, "s", "p", stereo, stereo * off, wide)
     assert row["passed"] and row["tolerance"] == pytest.approx(0.09) and "band" in row["detail"]
     assert not _passed(stereo_mono_check(CONF, "s", "p", stereo, stereo * 1.3, wide))

@@ -175,11 +175,13 @@ def stereo_coverage_check(conf, site, pair_id, stereo) -> list[dict]:
     ]
 
 
-def stereo_mono_check(conf, site, pair_id, stereo, mono, mono_band=None) -> list[dict]:
+def stereo_mono_check(
+    conf, site, pair_id, stereo, mono, mono_band: float | None = None
+) -> list[dict]:
     """Median relative difference of the aligned monocular map from stereo where both hold,
     within the tolerance or the map's own band (`mono_band`: its error as a share of its
-    range, per pixel) where that is wider: an alignment keeps a real frame's map that is 7 %
-    off and says so; a map off by more than it says fails."""
+    range) where that is wider: an alignment keeps a real frame's map that is 7 % off and
+    says so; a map off by more than it says fails."""
     if stereo is None or mono is None:
         return []
     both = np.isfinite(stereo) & np.isfinite(mono)
@@ -189,9 +191,8 @@ def stereo_mono_check(conf, site, pair_id, stereo, mono, mono_band=None) -> list
         ]
     gap = np.abs(mono[both] - stereo[both]) / stereo[both]
     tolerance, detail = conf.stereo_mono_relative, f"{int(both.sum())} pixels"
-    band = np.nanmedian(mono_band[both]) if mono_band is not None else np.nan
-    if band > tolerance:
-        tolerance, detail = float(band), f"{detail}, within the map's band"
+    if mono_band is not None and mono_band > tolerance:
+        tolerance, detail = float(mono_band), f"{detail}, within the map's band"
     return [
         check_row(
             site, pair_id, "stereo_vs_mono", float(np.median(gap)), tolerance, "ratio", detail
@@ -212,21 +213,25 @@ def sfm_cloud_check(conf, site, points: np.ndarray, cloud) -> list[dict]:
     return [check_row(site, None, "sfm_vs_cloud", value, conf.sfm_cloud_median_m, "m", detail)]
 
 
-def _depth_layers(store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]) -> dict:
-    """pair_id -> {map name: range (H, W)} of the pairs asked, and a monocular map's band as a
-    share of its range under "<name>_band"; the other bands and the sources, which no check
-    reads, are left in the files."""
+def _depth_layers(
+    store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]
+) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, float]]:
+    """pair_id -> {map name: range (H, W)} of the pairs asked, and pair_id -> its monocular
+    map's band as a share of its range (the alignment's one figure, so its median); the
+    other bands and the sources, which no check reads, are left in the files."""
     layers: dict[str, dict[str, np.ndarray]] = {}
+    mono_bands: dict[str, float] = {}
     columns = ["pair_id", "map", "width", "height", "range_m", "error_m"]
     for table in store.iter_tables(depth, columns=columns):
         for row in table.to_pylist():
             if row["pair_id"] in pair_ids:
-                maps = layers.setdefault(row["pair_id"], {})
-                maps[row["map"]] = read_map(row)
-                if row["map"] in MONO_MAPS:
-                    with np.errstate(invalid="ignore", divide="ignore"):
-                        maps[f"{row['map']}_band"] = read_map(row, "error_m") / maps[row["map"]]
-    return layers
+                ranges = read_map(row)
+                layers.setdefault(row["pair_id"], {})[row["map"]] = ranges
+                valid = np.isfinite(ranges)
+                if row["map"] in MONO_MAPS and valid.any():
+                    share = read_map(row, "error_m")[valid] / ranges[valid]
+                    mono_bands[row["pair_id"]] = float(np.median(share))
+    return layers, mono_bands
 
 
 def _result(checks: ArtifactRef, store: ArtifactStore, *, reused: bool) -> StageResult:
@@ -265,7 +270,7 @@ def run(
         sites.setdefault(row["site_id"], []).append(pair_id)
     cameras: dict[str, tuple[ColmapCamera, ColmapCamera]] = {}  # made once a rig
     for done, (site, order) in enumerate(sorted(sites.items()), start=1):
-        layers = _depth_layers(store, inputs["depth"], set(order))
+        layers, mono_bands = _depth_layers(store, inputs["depth"], set(order))
         for pair_id in order:
             rig, maps = rigs.get(pair_id), layers.get(pair_id, {})
             found = keypoints.get(pair_id, {})
@@ -276,8 +281,8 @@ def run(
                 conf, site, pair_id, objects.get(pair_id, []), found, maps.get("fused")
             )
             rows += stereo_coverage_check(conf, site, pair_id, maps.get("stereo"))
-            name = next((name for name in MONO_MAPS if name in maps), None)
-            mono, band = (maps[name], maps[f"{name}_band"]) if name else (None, None)
+            mono = next((maps[name] for name in MONO_MAPS if name in maps), None)
+            band = mono_bands.get(pair_id)
             rows += stereo_mono_check(conf, site, pair_id, maps.get("stereo"), mono, band)
         points = np.array(sparse.get(site, []), float).reshape(-1, 3)
         rows += sfm_cloud_check(conf, site, points, clouds.get(site))
