@@ -14,7 +14,14 @@ from roverpipeline.tasks import place
 from roverpipeline.tasks.readers import read_poses, site_frames
 from roverpipeline.training.eval_site import load_truth
 from rovervision.camera.rig import StereoRig
-from rovervision.place.adjust import AdjustConfig, Tracks, acquisitions, bundle_adjust
+from rovervision.place.adjust import (
+    AdjustConfig,
+    Tracks,
+    _cams_from_site,
+    _verified_matches,
+    acquisitions,
+    bundle_adjust,
+)
 from rovervision.place.compare import compare_poses
 from rovervision.place.poses import site_from_rover
 from rovervision.place.sfm import SiteFrame, rig_cameras
@@ -135,6 +142,60 @@ def test_the_robust_loss_keeps_outlying_observations_from_moving_the_pose(views)
     shift, angle = _pose_error(refined[1], TRUTH[1])
     assert shift < 1e-3 and angle < 0.01, (shift, angle)
     assert 0.1 < np.median(errors) < 0.4
+
+
+def test_the_solver_stops_where_further_iterations_move_no_pose(views):
+    """The adjustment's stop (a share of the cost an iteration must take off) against
+    COLMAP's own (run until the gradient vanishes): the poses agree within a few
+    micrometres (1.4 um measured), a small share of what the pixels' noise leaves."""
+    rigs, cameras = views
+    frames = [rigs[0], rigs[2]], [cameras[0], cameras[2]]
+    tracks = _observed(*frames, [[0], [1]], TRUTH, _scene(), [0, 1, 2, 3])
+    noise = np.random.default_rng(4).normal(0, 0.3, tracks.xy.shape)
+    noisy = dataclasses.replace(tracks, xy=tracks.xy + noise)
+    stopped, _ = bundle_adjust(frames[1], [[0], [1]], START, noisy)
+    converged, _ = bundle_adjust(
+        frames[1], [[0], [1]], START, noisy, AdjustConfig(function_tolerance=0.0)
+    )
+    shift, angle = _pose_error(stopped[1], converged[1])
+    off_truth = _pose_error(converged[1], TRUTH[1])[0]
+    assert shift < 3e-6 and angle < 2e-5 and shift < 0.1 * off_truth, (shift, angle, off_truth)
+
+
+def test_matches_are_kept_by_the_epipolar_lines_of_the_placed_poses(views):
+    """Two frames of one rig: of the matches a matcher offers (each point with itself, and as
+    many with another point), those within 2 px of the epipolar line of the placed poses
+    stay, within each pair (the rig's geometry) and across the frames (the placement's)."""
+    rigs, cameras = views
+    rigs, cameras = [rigs[0], rigs[2]], [cameras[0], cameras[2]]
+    points = _scene(400, seed=5)
+    rng = np.random.default_rng(6)
+    xy, features, offered = [], [], {}
+    for k in range(4):
+        frame, side = divmod(k, 2)
+        pose = TRUTH[frame]
+        model = (rigs[frame].left, rigs[frame].right)[side]
+        px = model.project(points @ pose[:3, :3].T + pose[:3, 3])
+        camera = (cameras[frame].left, cameras[frame].right)[side]
+        xy.append(camera.colmap_pixels(px))
+        features.append((px, np.full((len(points), 1), float(k))))  # descriptors name the image
+    seen = np.flatnonzero(np.all(np.isfinite(np.concatenate(xy, axis=1)), axis=1))
+    assert len(seen) > 100
+    wrong = np.column_stack([seen, rng.permutation(seen)])
+    wrong = wrong[wrong[:, 0] != wrong[:, 1]]
+    offered = np.concatenate([np.column_stack([seen, seen]), wrong])
+
+    def matcher(first, second):
+        return offered
+
+    pairs = [(features[0], features[1]), (features[2], features[3])]
+    cams = _cams_from_site(cameras, [[0], [1]], TRUTH)
+    found = _verified_matches(cameras, pairs, xy, [[0], [1]], cams, AdjustConfig(), matcher)
+    assert [(a, b) for a, b, _ in found] == [(0, 1), (2, 3), (0, 2), (1, 3)]
+    for _, _, kept in found:
+        kept = {tuple(p) for p in kept}
+        assert {(i, i) for i in seen} <= kept
+        assert len(kept - {(i, i) for i in seen}) < 0.1 * len(wrong), len(kept)
 
 
 def test_frames_of_one_acquisition_form_one_group():

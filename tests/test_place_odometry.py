@@ -1,5 +1,5 @@
-"""Odometry's feature matching: the mutual best matches of OpenCV's brute-force matcher,
-found from one distance matrix, and each pair of images matched once."""
+"""Odometry's features and matching: SIFT on images side by side as one at a time, the
+mutual best matches of OpenCV's brute-force matcher, and each pair of images matched once."""
 
 from __future__ import annotations
 
@@ -7,7 +7,13 @@ import cv2
 import numpy as np
 
 from rovervision.place import odometry
-from rovervision.place.odometry import RATIO, MatchMemo, image_features, mutual_matches
+from rovervision.place.odometry import (
+    RATIO,
+    MatchMemo,
+    image_features,
+    images_features,
+    mutual_matches,
+)
 
 
 def _opencv_mutual_matches(first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -72,3 +78,13 @@ def test_the_memo_matches_each_ordered_pair_once(monkeypatch):
     assert calls == [(id(first), id(second)), (id(second), id(first))] and again is once
     np.testing.assert_array_equal(once, mutual_matches(first, second))
     np.testing.assert_array_equal(back, mutual_matches(second, first))
+
+
+def test_images_side_by_side_give_each_image_its_own_features():
+    images = [*_views(), _grey(_texture(8))]
+    alone = [image_features(image, 600) for image in images]
+    for together in (images_features(images, 600, threads=2), images_features(images, 600)):
+        assert len(together) == len(alone)
+        for (px, descriptors), (px_alone, descriptors_alone) in zip(together, alone):
+            np.testing.assert_array_equal(px, px_alone)
+            np.testing.assert_array_equal(descriptors, descriptors_alone)

@@ -35,17 +35,26 @@ from rovervision.place.odometry import (
     Matcher,
     MatchMemo,
     OdometryConfig,
-    image_features,
+    images_features,
     mutual_matches,
     place_by_odometry,
 )
-from rovervision.place.sfm import PlaceCheck, PlaceConfig, Placement, SiteFrame, place_site
+from rovervision.place.sfm import (
+    PlaceCheck,
+    PlaceConfig,
+    Placement,
+    SiteFrame,
+    place_site,
+    rig_cameras,
+)
 from rovervision.place.sites import DEFAULT_MAX_GAP_S
 
 STAGE = "place"
 # 2: frames of one acquisition (the tiles of one frame) share its pose; 3: odometry's and
-# SfM's poses refined by one bundle adjustment of the site (the `adjust` config)
-STAGE_VERSION = 3
+# SfM's poses refined by one bundle adjustment of the site (the `adjust` config); 4: the
+# adjustment's matches across frames kept by the placed poses' epipolar lines, not by a
+# RANSAC of their own, and its solver stopped where an iteration takes little off the cost
+STAGE_VERSION = 4
 INPUTS = ("pairs", "products", "enhanced", "depth", "truth")
 POSE_SOURCES = ("odometry", "sfm", "truth")
 
@@ -199,10 +208,12 @@ def _odometry(conf, store, inputs, order, rigs, attitude, times) -> Placement:
     chain = [frames[pid] for pid in order if pid in frames and pid in maps]
     ranges = [(maps[f.pair_id].range_m, maps[f.pair_id].error_m) for f in chain]
     limits = conf.odometry.place
-    lefts = [image_features(f.left, limits.max_features) for f in chain]
+    lefts = images_features([f.left for f in chain], limits.max_features, limits.threads)
     match = MatchMemo()  # the adjustment matches consecutive lefts again
-    placement = place_by_odometry(chain, ranges, conf.odometry, lefts, match)
-    placement = _adjusted(conf.adjust, limits, chain, placement, lefts, match)
+    views = rig_cameras(chain)  # odometry's left cameras are the adjustment's
+    left_cameras = [v.left for v in views]
+    placement = place_by_odometry(chain, ranges, conf.odometry, lefts, match, left_cameras)
+    placement = _adjusted(conf.adjust, limits, chain, placement, lefts, match, views)
     if len(chain) < len(order) and placement.ok:  # a frame with no images or map: not placed
         reason = f"{len(order) - len(chain)} of {len(order)} frames have no images or range map"
         placement = dataclasses.replace(placement, ok=False, reason=reason)
@@ -216,13 +227,14 @@ def _adjusted(
     placement,
     lefts=None,
     match: Matcher = mutual_matches,
+    views=None,
 ):
     """The placement refined over the whole site, where asked and where it was placed
     (a flagged site is not fused: refining it would change nothing downstream)."""
     if not (conf.enabled and placement.ok):
         return placement
-    features = frame_features(frames, limits.max_features, lefts)
-    return adjust_placement(frames, placement, features, conf, limits, match)
+    features = frame_features(frames, limits.max_features, lefts, limits.threads)
+    return adjust_placement(frames, placement, features, conf, limits, match, views)
 
 
 def _pose_rows(site: str, order: list[str], pairs: dict, placement: Placement, method: str):

@@ -22,7 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from rovervision.place.colmap import ColmapCamera
-from rovervision.place.odometry import Matcher, image_features, mutual_matches, one_acquisition
+from rovervision.place.odometry import Matcher, images_features, mutual_matches, one_acquisition
 from rovervision.place.poses import FramePose
 from rovervision.place.sfm import (
     PlaceCheck,
@@ -45,17 +45,19 @@ class AdjustConfig:
 
     enabled: bool = True
     reach: int = 2  # each acquisition's images are matched with those of the next `reach`
-    # verification: RANSAC's inlier threshold between frames, the rig's own epipolar
-    # geometry's within a pair
+    # verification: a match's distance from the epipolar line of the placed poses
     max_epipolar_px: float = 2.0
     # observations this far from their point's projection with the placed poses are dropped
     # (lenient: the placed poses are what is being corrected)
     max_reprojection_px: float = 4.0
     loss_scale_px: float = 1.0  # Cauchy loss: residuals beyond it weigh less and less
+    # The solver stops when an iteration lowers the cost by less than this share of it.
+    # COLMAP's 0 runs on until the gradient vanishes, through iterations that each move
+    # the poses by micrometres.
+    function_tolerance: float = 1e-5
     min_points: int = 50  # fewer points tied across acquisitions: the adjustment fails
     max_median_px: float = 0.5  # the check: median reprojection error after adjustment
     threads: int = 2
-    seed: int = 0  # of RANSAC, so that runs repeat
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,12 +71,16 @@ class Tracks:
 
 
 def frame_features(
-    frames: Sequence[SiteFrame], max_features: int, lefts: Sequence[Features] | None = None
+    frames: Sequence[SiteFrame],
+    max_features: int,
+    lefts: Sequence[Features] | None = None,
+    threads: int = 1,
 ) -> list[tuple[Features, Features]]:
-    """Each frame's (left, right) `image_features`; the left ones from `lefts` where the
-    caller has them (odometry's, of the same images and count)."""
-    lefts = lefts or [image_features(f.left, max_features) for f in frames]
-    return [(left, image_features(f.right, max_features)) for f, left in zip(frames, lefts)]
+    """Each frame's (left, right) `image_features`, `threads` images at a time; the left
+    ones from `lefts` where the caller has them (odometry's, of the same images and count)."""
+    lefts = lefts or images_features([f.left for f in frames], max_features, threads)
+    rights = images_features([f.right for f in frames], max_features, threads)
+    return list(zip(lefts, rights))
 
 
 def acquisitions(frames: Sequence[SiteFrame]) -> list[list[int]]:
@@ -99,27 +105,14 @@ def _camera(views: RigCameras, side: int) -> ColmapCamera:
     return getattr(views, _SIDES[side])
 
 
-def _within_pair(views: RigCameras, left_xy, right_xy, pairs) -> np.ndarray:
-    """Each match's distance (px) from the epipolar line the rig's models put it on."""
-    right_from_left = views.right.cam_from_rig * views.left.cam_from_rig.inverse()
-    essential = pycolmap.essential_matrix_from_pose(right_from_left)
-    left = views.left.camera.cam_from_img(left_xy[pairs[:, 0]])
-    right = views.right.camera.cam_from_img(right_xy[pairs[:, 1]])
-    squared = np.asarray(pycolmap.compute_squared_sampson_error(left, right, essential))
-    return np.sqrt(squared) * views.left.camera.mean_focal_length()
-
-
-def _across_frames(a: ColmapCamera, a_xy, b: ColmapCamera, b_xy, pairs, conf: AdjustConfig):
-    """The matches of two frames' images that fit one essential matrix (LO-RANSAC)."""
-    if len(pairs) < 8:
-        return pairs[:0]
-    options = pycolmap.RANSACOptions(max_error=conf.max_epipolar_px, random_seed=conf.seed)
-    found = pycolmap.estimate_essential_matrix(
-        a_xy[pairs[:, 0]], b_xy[pairs[:, 1]], a.camera, b.camera, options
-    )
-    if not found:
-        return pairs[:0]
-    return pairs[np.asarray(found["inlier_mask"], bool)]
+def _epipolar_px(a: ColmapCamera, a_xy, b: ColmapCamera, b_xy, b_from_a, pairs) -> np.ndarray:
+    """Each match's distance (px, Sampson's) from the epipolar line that the pose of camera
+    b from camera a (4x4) puts it on."""
+    essential = pycolmap.essential_matrix_from_pose(pycolmap.Rigid3d(b_from_a[:3]))
+    rays_a = a.camera.cam_from_img(a_xy[pairs[:, 0]])
+    rays_b = b.camera.cam_from_img(b_xy[pairs[:, 1]])
+    squared = np.asarray(pycolmap.compute_squared_sampson_error(rays_a, rays_b, essential))
+    return np.sqrt(squared) * a.camera.mean_focal_length()
 
 
 def _matched(match: Matcher, descriptors_a, descriptors_b, a_xy, b_xy) -> np.ndarray:
@@ -129,28 +122,32 @@ def _matched(match: Matcher, descriptors_a, descriptors_b, a_xy, b_xy) -> np.nda
     return pairs[keep]
 
 
-def _verified_matches(views, features, xy, groups, conf: AdjustConfig, match: Matcher):
-    """(image a, image b, (M, 2) keypoint indices) of every verified image pair: each pair's
-    own two images, and the left (right) images of each frame with the left (right) images
-    of the frames of the next `reach` acquisitions."""
-    out = []
-    for index, (left, right) in enumerate(features):
-        a, b = 2 * index, 2 * index + 1
-        pairs = _matched(match, left[1], right[1], xy[a], xy[b])
-        epipolar = _within_pair(views[index], xy[a], xy[b], pairs)
-        out.append((a, b, pairs[epipolar <= conf.max_epipolar_px]))
+def _image_pairs(n_frames: int, groups, reach: int) -> list[tuple[int, int]]:
+    """(image a, image b) of every pair matched: each pair's own two images, and the left
+    (right) images of each frame with the left (right) images of the frames of the next
+    `reach` acquisitions."""
+    out = [(2 * index, 2 * index + 1) for index in range(n_frames)]
     for g, group in enumerate(groups):
-        later = [j for other in groups[g + 1 : g + 1 + conf.reach] for j in other]
-        for i in group:
-            for j in later:
-                for side in (0, 1):
-                    a, b = 2 * i + side, 2 * j + side
-                    descriptors = features[i][side][1], features[j][side][1]
-                    pairs = _matched(match, *descriptors, xy[a], xy[b])
-                    cameras = _camera(views[i], side), _camera(views[j], side)
-                    out.append(
-                        (a, b, _across_frames(cameras[0], xy[a], cameras[1], xy[b], pairs, conf))
-                    )
+        later = [j for other in groups[g + 1 : g + 1 + reach] for j in other]
+        out += [(2 * i + side, 2 * j + side) for i in group for j in later for side in (0, 1)]
+    return out
+
+
+def _verified_matches(views, features, xy, groups, cams, conf: AdjustConfig, match: Matcher):
+    """(image a, image b, (M, 2) keypoint indices) of every image pair `_image_pairs` names,
+    each match within `max_epipolar_px` of the epipolar line of the placed poses (`cams`,
+    each image's cam_from_site): within a pair that is the rig's own geometry, across
+    frames the placement's. The adjustment corrects the placed poses by much less than a
+    pixel's worth of epipolar distance, and the poses cannot be fooled as a RANSAC of the
+    essential matrix is on two frames that share few matches (it picks a model of its own)."""
+    out = []
+    for a, b in _image_pairs(len(features), groups, conf.reach):
+        (i, side_a), (j, side_b) = divmod(a, 2), divmod(b, 2)
+        pairs = _matched(match, features[i][side_a][1], features[j][side_b][1], xy[a], xy[b])
+        camera_a, camera_b = _camera(views[i], side_a), _camera(views[j], side_b)
+        b_from_a = cams[b] @ np.linalg.inv(cams[a])
+        epipolar = _epipolar_px(camera_a, xy[a], camera_b, xy[b], b_from_a, pairs)
+        out.append((a, b, pairs[epipolar <= conf.max_epipolar_px]))
     return out
 
 
@@ -218,10 +215,10 @@ def _tracks(views, features, groups, rover_from_site, conf: AdjustConfig, match:
     for g, group in enumerate(groups):
         for i in group:
             group_of_image[[2 * i, 2 * i + 1]] = g
-    matches = _verified_matches(views, features, xy, groups, conf, match)
+    cams = _cams_from_site(views, groups, rover_from_site)
+    matches = _verified_matches(views, features, xy, groups, cams, conf, match)
     track, image, keypoint = _components(matches, np.array([len(p) for p in xy]), group_of_image)
     observed = np.concatenate(xy)[keypoint]
-    cams = _cams_from_site(views, groups, rover_from_site)
     params = _params(views)
     rays = np.column_stack(
         [(observed - params[image][:, 2:]) / params[image][:, :2], np.ones(len(image))]
@@ -337,6 +334,7 @@ def bundle_adjust(
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = conf.loss_scale_px
     options.ceres.solver_options.num_threads = conf.threads
+    options.ceres.solver_options.function_tolerance = conf.function_tolerance
     summary = pycolmap.create_default_bundle_adjuster(options, config, reconstruction).solve()
     if not summary.is_solution_usable():
         return None
@@ -364,21 +362,24 @@ def adjust_placement(
     conf: AdjustConfig = AdjustConfig(),
     place: PlaceConfig | None = None,
     match: Matcher = mutual_matches,
+    views: Sequence[RigCameras] | None = None,
 ) -> Placement:
     """`placement` of `frames` (traverse order; `features` each frame's, as `frame_features`
     gives them) refined by one bundle adjustment of its placed frames, with an
     `adjust_reprojection` check (the median error after; NaN and failed where the frames
     share too few points or the solver fails, the poses then kept) and the attitude check
     (`place`'s tolerance, PlaceConfig's by default) taken again; `match` matches the
-    features (odometry's `MatchMemo`, where it matched them before). A placement of one
-    acquisition comes back as it was."""
+    features (odometry's `MatchMemo`, where it matched them before); `views`, each frame's
+    `rig_cameras` where the caller made them. A placement of one acquisition comes back as
+    it was."""
     start = time.perf_counter()
     placed = [i for i, f in enumerate(frames) if f.pair_id in placement.poses]
+    views = [views[i] for i in placed] if views is not None else None
     frames, features = [frames[i] for i in placed], [features[i] for i in placed]
     groups = acquisitions(frames)
     if len(groups) < 2:
         return placement
-    views = rig_cameras(frames)
+    views = views or rig_cameras(frames)
     initial = [_rover_from_site(placement.poses[frames[g[0]].pair_id]) for g in groups]
     tracks = _tracks(views, features, groups, initial, conf, match)
     found = None

@@ -15,13 +15,14 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 import pycolmap
 
-from rovervision.place.colmap import OPENCV_SIFT_OFFSET_PX, colmap_camera
+from rovervision.place.colmap import OPENCV_SIFT_OFFSET_PX, ColmapCamera, colmap_camera
 from rovervision.place.poses import FramePose, level_rotation
 from rovervision.place.sfm import (
     PlaceConfig,
@@ -53,15 +54,23 @@ def image_features(image: np.ndarray, max_features: int):
     return np.array([k.pt for k in found], float) - OPENCV_SIFT_OFFSET_PX, descriptors
 
 
+def images_features(images: Sequence[np.ndarray], max_features: int, threads: int = 1) -> list:
+    """`image_features` of each image, `threads` images at a time: OpenCV's SIFT parallelizes
+    only parts of its pyramid, and images side by side keep both cores busy (the features
+    are the same either way)."""
+    if threads <= 1 or len(images) < 2:
+        return [image_features(image, max_features) for image in images]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(lambda image: image_features(image, max_features), images))
+
+
 def _squared_distances(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """(len(first), len(second)) squared L2 distances from one float32 matrix product.
 
     SIFT descriptors are integers of norm about 512, so every sum here is an integer below
-    2^24 and exact in float32: the distances are OpenCV BFMatcher's to the bit, and one
-    matrix serves the matches both ways, where BFMatcher computes them again to match back."""
+    2^24 and exact in float32: the distances are OpenCV BFMatcher's to the bit."""
     a, b = np.asarray(first, np.float32), np.asarray(second, np.float32)
-    squared = a @ b.T
-    squared *= -2.0
+    squared = a @ (-2.0 * b).T
     squared += np.einsum("ij,ij->i", a, a)[:, None]
     squared += np.einsum("ij,ij->i", b, b)[None, :]
     return np.maximum(squared, 0.0, out=squared)
@@ -85,14 +94,16 @@ def _ratio_passed(squared: np.ndarray) -> np.ndarray:
 def mutual_matches(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     """(M, 2) indices of mutual best matches that pass the ratio test: the matches of
     OpenCV's brute-force matcher (k=2, then back from the second's matched descriptors),
-    both ways from one distance matrix, as the adjustment matches each image several times."""
+    where the way back takes only the matched descriptors' distances."""
     if len(first) < 2 or len(second) < 2:
         return np.zeros((0, 2), int)
     squared = _squared_distances(first, second)
     pairs = _ratio_passed(squared)
     backward = np.full(len(second), -1)
     candidates = np.unique(pairs[:, 1])
-    backward[candidates] = np.argmin(squared[:, candidates], axis=0)
+    # back from the matched columns only, as rows of their own (exact, so the same nearest
+    # rows): numpy's argmin down the columns of the full matrix costs more than the product
+    backward[candidates] = np.argmin(_squared_distances(second[candidates], first), axis=1)
     return pairs[backward[pairs[:, 1]] == pairs[:, 0]]
 
 
@@ -158,12 +169,14 @@ def place_by_odometry(
     conf: OdometryConfig = OdometryConfig(),
     left_features: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
     match: Matcher = mutual_matches,
+    left_cameras: Sequence[ColmapCamera] | None = None,
 ) -> Placement:
     """Poses of `frames` (in traverse order) chained from the first, whose frame is the
     site's (level by its inclinometer, yaw 0); `range_maps` are each frame's fused (range,
     band) maps of its left image; `left_features`, each left image's `image_features` where
     the caller has them (the adjustment uses them again), and `match` its matcher (a
-    `MatchMemo` shared with the adjustment finds each pair of them once). The chain stops
+    `MatchMemo` shared with the adjustment finds each pair of them once), and
+    `left_cameras` each left model's `colmap_camera` where the caller made them. The chain stops
     at the first frame it cannot place: the registered check then fails with the share
     placed."""
     seconds = {"features": 0.0, "odometry": 0.0}
@@ -179,6 +192,8 @@ def place_by_odometry(
     poses = {first.pair_id: FramePose(first.pair_id, site_from_rover[:3, :3], np.zeros(3))}
     tie_points = {}
     cameras: dict = {}  # linearizing a model takes up to half a second: once per rig
+    if left_cameras is not None:
+        cameras = {f.rig: camera for f, camera in zip(frames, left_cameras)}
 
     def camera_of(frame: SiteFrame):
         if frame.rig not in cameras:
