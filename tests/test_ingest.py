@@ -376,3 +376,28 @@ def test_other_missions_labels_in_one_drop(drop, tmp_path):
     quarantine = read_quarantine(store).to_pylist()
     mismatch = [q for q in quarantine if q["code"] == "model_size_mismatch"]
     assert len(mismatch) == 1 and "NLF_0670" in mismatch[0]["item"]
+
+
+def test_labels_read_side_by_side_give_what_one_at_a_time_gives(drop, tmp_path):
+    """Labels are read and checked on threads and their outcomes taken in path order: the
+    products, pairs, quarantine and file accounts of a drop with faults are those of one
+    thread, and the threads are no part of the key."""
+    broken = labels(drop)
+    png = broken[0].with_suffix(".png")
+    png.write_bytes(png.read_bytes()[: png.stat().st_size // 2])
+    broken[2].with_suffix(".png").write_bytes(b"")
+    broken[3].write_text("<not-a-label")
+    found = []
+    for threads in (1, 2):
+        store = open_store(str(tmp_path / f"store-{threads}"))
+        result = run(IngestConfig(threads=threads), str(drop), store)
+        tables = {name: store.read_table(ref) for name, ref in result.outputs.items()}
+        refused = read_quarantine(store).select(["item", "code", "message"]).to_pylist()
+        found.append((result.outputs, result.counts, tables, refused))
+    (outputs, counts, tables, refused), (outputs_2, counts_2, tables_2, refused_2) = found
+    assert outputs == outputs_2 and counts == counts_2
+    codes = sorted(r["code"] for r in refused)
+    assert codes == ["bad_image", "empty_file", "malformed_label", "orphan"], codes
+    assert refused == refused_2
+    for name, table in tables.items():
+        assert table.equals(tables_2[name]), name

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
+from functools import partial
 
 import pyarrow as pa
 
@@ -29,6 +30,7 @@ from roverpipeline.schemas import (
 from roverpipeline.storage import IMAGE_PARTITIONS, ArtifactStore, lease
 from roverpipeline.storage.drops import Drop, is_utf8, open_drop, shown
 from roverpipeline.tasks._stage import Inputs, Progress, Stage, StageResult
+from roverpipeline.tasks.workers import ordered_map
 from rovervision.archive import accounting, pds4_ch3
 from rovervision.archive.accounting import stem
 from rovervision.archive.pairing import DEFAULT_WINDOW_S, make_pairs
@@ -51,9 +53,11 @@ CHUNK_PRODUCTS = 64
 
 @dataclass(frozen=True)
 class IngestConfig:
-    """Ingest parameters (part of the artifact key)."""
+    """Ingest parameters (the artifact key), and the threads reading and checking labels
+    side by side (not in the key: they change how fast, not what)."""
 
     pair_window_s: float = DEFAULT_WINDOW_S
+    threads: int = 2
 
 
 class _RecordingFiles:
@@ -76,7 +80,9 @@ class _RecordingFiles:
 
 
 def _params(conf: IngestConfig, drop: Drop) -> dict:
-    return {**asdict(conf), "drop": drop.digest}
+    params = asdict(conf)
+    del params["threads"]
+    return {**params, "drop": drop.digest}
 
 
 def key(conf: IngestConfig, inputs: Inputs, store: ArtifactStore) -> str:
@@ -212,39 +218,55 @@ class _Outcomes:
         self.refused.update(dict.fromkeys((path, *files), error.code))
 
 
+def _read_label(
+    drop: Drop,
+    models: dict[str, CameraModel],
+    problems: dict[str, ProductError],
+    label_path: str,
+) -> tuple[ProductRecord, tuple[str, str], frozenset[str]] | NotAProduct | ProductError:
+    """One label read and checked (its image decoded), its files hashed: (record, shas,
+    files read), or why it is no product or is refused. Several run side by side: decoding
+    an image lets go of the GIL, and nothing here writes what another reads."""
+    files = _RecordingFiles(drop)
+    try:
+        record = read_product(label_path, files, models, problems)
+    except (NotAProduct, ProductError) as outcome:
+        return outcome
+    read = frozenset({record.image_path, record.label_path, *files.read_bytes})
+    shas = tuple(
+        hashlib.sha256(files.read(p)).hexdigest() for p in (record.image_path, record.label_path)
+    )
+    return record, shas, read
+
+
 def _read_labels(
     drop: Drop,
     models: dict[str, CameraModel],
     problems: dict[str, ProductError],
     outcomes: _Outcomes,
     progress: Progress | None,
+    threads: int = 1,
 ) -> list[_Reading]:
-    """Every label of the drop read and checked, in path order; what is refused or no
-    product goes to `outcomes`."""
+    """Every label of the drop read and checked, `threads` at a time, in path order; what
+    is refused or no product goes to `outcomes`."""
     labels = label_paths(drop.listing)
     readings = []
-    for index, label_path in enumerate(labels):
+    found = ordered_map(partial(_read_label, drop, models, problems), labels, threads)
+    for index, (label_path, outcome) in enumerate(zip(labels, found)):
         if progress:
             progress(index + 1, len(labels))
-        files = _RecordingFiles(drop)
-        try:
-            record = read_product(label_path, files, models, problems)
-        except NotAProduct as other:
-            outcomes.ignored[label_path] = other.reason
+        if isinstance(outcome, NotAProduct):
+            outcomes.ignored[label_path] = outcome.reason
             continue
-        except ProductError as error:
+        if isinstance(outcome, ProductError):
             outcomes.claimed.add(stem(label_path))
-            outcomes.refuse(label_path, error)
+            outcomes.refuse(label_path, outcome)
             continue
+        record, shas, read = outcome
         outcomes.claimed.update((stem(label_path), record.image_path))
-        read = frozenset({record.image_path, record.label_path, *files.read_bytes})
         if not (is_utf8(record.image_path) and is_utf8(record.label_path)):
             outcomes.refuse(label_path, _undecodable(record), read)
             continue
-        shas = tuple(
-            hashlib.sha256(files.read(p)).hexdigest()
-            for p in (record.image_path, record.label_path)
-        )
         readings.append(_Reading(record, shas, read))
     return readings
 
@@ -334,7 +356,8 @@ def run(
 
     models, problems = pds4_ch3.read_rig(drop, list(drop.listing))
     outcomes = _Outcomes(drop)
-    readings = _one_per_product(_read_labels(drop, models, problems, outcomes, progress), outcomes)
+    read = _read_labels(drop, models, problems, outcomes, progress, conf.threads)
+    readings = _one_per_product(read, outcomes)
     # which products are new depends on what the store holds: one ingest at a time reads the
     # history and commits, or two drops holding the same products would both record them
     with lease.hold(store, STAGE):
