@@ -137,9 +137,9 @@ def _verified_matches(views, features, xy, groups, cams, conf: AdjustConfig, mat
     """(image a, image b, (M, 2) keypoint indices) of every image pair `_image_pairs` names,
     each match within `max_epipolar_px` of the epipolar line of the placed poses (`cams`,
     each image's cam_from_site): within a pair that is the rig's own geometry, across
-    frames the placement's. The adjustment corrects the placed poses by much less than a
-    pixel's worth of epipolar distance, and the poses cannot be fooled as a RANSAC of the
-    essential matrix is on two frames that share few matches (it picks a model of its own)."""
+    frames the placement's. The adjustment corrects the placed poses by far less than a
+    pixel of epipolar distance, while a RANSAC of the essential matrix on two frames that
+    share few matches can settle on a model of its own."""
     out = []
     for a, b in _image_pairs(len(features), groups, conf.reach):
         (i, side_a), (j, side_b) = divmod(a, 2), divmod(b, 2)
