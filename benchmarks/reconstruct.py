@@ -6,11 +6,13 @@ on one site, with the figures it reaches against the truth.
 `--drop` is a synthetic drop with its truth; else one site of `--frames` pairs is rendered
 (`--seed` 4100) into a temporary folder. The stages run as the flow runs them (each its
 `run` on a local store), without Prefect, so the table is the work and the store's I/O only.
+A goal line gives issue 38's ratio: the stages after depth against depth.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import tempfile
 import time
@@ -78,6 +80,13 @@ def main() -> None:
         table.add_row(name, f"{seconds:.1f}", f"{seconds / total:.0%}", shown)
     table.add_row("total", f"{total:.1f}", "100%", "")
     console.print(table)
+    seconds = {name: spent for name, spent, _ in timings}
+    after = sum(seconds.get(name, 0.0) for name in ("place", "fuse", "terrain", "cross_check"))
+    if seconds.get("depth"):
+        console.print(
+            f"goal: (place + fuse + terrain + cross-check) / depth = "
+            f"{after / seconds['depth']:.2f} (at most 1); load average {os.getloadavg()[0]:.1f}"
+        )
     if not figures:
         console.print("against the truth: no site was fused (the place stage flagged it)")
         return

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -47,6 +49,31 @@ def test_nightly_benchmark_times_every_stage_on_a_small_drop():
     assert rows[5:-1] in ([], ["report"])  # the flow's run report, where it writes one
     assert "pairs/min, " in done.stdout and "for 2 pairs" in done.stdout
     assert done.stdout.count("overhead (flow - onboard) / onboard = ") == 2
+
+
+@pytest.mark.slow
+@pytest.mark.long
+def test_reconstruct_benchmark_times_every_stage_and_scores_the_site():
+    """benchmarks/reconstruct.py on three small rendered pairs: a row for every stage of the
+    reconstruct flow, the goal's ratio, and the site against its truth (camera centres
+    0.34 mm off on this drop)."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "reconstruct.py"
+    done = subprocess.run(
+        [sys.executable, str(script), "--frames", "3", "--size", "384"],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=600,
+        env={**os.environ, "COLUMNS": "200"},
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = {line.split("│")[1].strip(): line for line in done.stdout.splitlines() if "│" in line}
+    stages = ["ingest", "enhance", "detect", "match", "triangulate", "depth", "place", "fuse"]
+    assert set(stages + ["terrain", "cross_check", "total"]) <= set(rows), sorted(rows)
+    ratio = re.search(r"cross-check\) / depth = ([0-9.]+) \(at most 1\)", done.stdout)
+    assert ratio and float(ratio.group(1)) > 0
+    centre = float(rows["pose_center_error_mm"].split("│")[2])
+    assert centre < 1.0, centre
 
 
 def _script_module(name: str):
