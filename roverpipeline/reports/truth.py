@@ -148,6 +148,9 @@ def _axes(size: tuple[float, float]):
 
     figure = Figure(figsize=size, dpi=100)
     FigureCanvasAgg(figure)
+    # fixed margins that hold the axis labels: matplotlib's tight layout measured every text
+    # again, a third of each figure's time
+    figure.subplots_adjust(left=0.13, right=0.97, bottom=0.1, top=0.93)
     return figure, figure.add_subplot()
 
 
@@ -167,7 +170,6 @@ def measured_vs_true_png(found: list[TrueDistance]) -> bytes:
     axes.set_ylabel("measured distance (m)")
     axes.set_title("objects: measured against true distance")
     axes.legend()
-    figure.tight_layout()
     return _png(figure)
 
 
@@ -189,7 +191,6 @@ def error_by_distance_png(found: list[TrueDistance]) -> bytes:
     axes.set_title("objects: relative distance error")
     axes.set_ylim(bottom=0)
     axes.legend()
-    figure.tight_layout()
     return _png(figure)
 
 
