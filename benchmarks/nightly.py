@@ -3,9 +3,12 @@ with each stage's share of time in I/O, image coding and Prefect, beside the onb
 own time for the same pairs in the same run.
 
     python benchmarks/nightly.py [--drop DIR] [--sites 5] [--frames 10] [--size 1024] [--seed 50]
+        [--without-truth]
 
 `--drop` is an existing drop; else `--sites` x `--frames` pairs are rendered into a temporary
-folder. The flow runs under Prefect's temporary local server (started, with a fresh
+folder. With `--without-truth` the flow runs on a copy of the drop's nav/ alone, as an archive
+delivers it: the run report then has no truth to score the distances against (on a synthetic
+drop it has, and that section is most of the report's time). The flow runs under Prefect's temporary local server (started, with a fresh
 PREFECT_HOME, before the clock starts) into a fresh local store. A stage's seconds are the
 wall time of its task in the flow, its CPU seconds the process's (all its threads) in that
 time. Of the wall time:
@@ -36,6 +39,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import shutil
 import tempfile
 import threading
 import time
@@ -351,6 +355,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=10, help="pairs a site")
     parser.add_argument("--size", type=int, default=1024, help="image side, pixels")
     parser.add_argument("--seed", type=int, default=50)
+    parser.add_argument(
+        "--without-truth",
+        action="store_true",
+        help="run on a copy of the drop's nav/ alone, as an archive delivers it: the report "
+        "then has no truth to score the distances against",
+    )
     args = parser.parse_args()
     console = Console(width=max(Console().width, 120))
     with tempfile.TemporaryDirectory(prefix="rv-nightly-bench-") as scratch:
@@ -370,6 +380,13 @@ def main() -> None:
             )
             with console.status(f"rendering {args.sites * args.frames} pairs"):
                 generate(drop, options)
+        if args.without_truth:
+            copy = Path(scratch) / "archive-drop"
+            shutil.copytree(drop / "nav" if (drop / "nav").is_dir() else drop, copy / "nav")
+            drop = copy
+        from roverpipeline.reports.truth import truth_beside
+
+        truth = truth_beside(str(drop))  # the report scores the distances against it
         console.print("starting Prefect's temporary server")
         with prefect_server() as server:
             result, flow_seconds, flow_cpu, clock = run_flow(drop, Path(scratch) / "store", console)
@@ -387,9 +404,10 @@ def main() -> None:
     stages = nightly_stages()
     pairs = result["counts"].get("pairs", 0)
     same = chains["flow's detector"]["seconds"]
+    scored = "with its truth beside it" if truth else "without truth, as an archive delivers it"
     table = Table(
         title=f"nightly flow, {pairs} pairs of {args.size}x{args.size} ({platform.machine()}, "
-        f"{os.cpu_count()} cores); Prefect's server started in {server:.1f} s",
+        f"{os.cpu_count()} cores), the drop {scored}; Prefect's server started in {server:.1f} s",
         box=box.MARKDOWN,
     )
     columns = (

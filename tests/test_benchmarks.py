@@ -29,12 +29,18 @@ def test_benchmark_script_starts(script):
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_nightly_benchmark_times_every_stage_on_a_small_drop():
+@pytest.mark.parametrize(
+    ("flags", "drop"),
+    [([], "with its truth beside it"), (["--without-truth"], "without truth")],
+    ids=["synthetic-drop", "archive-drop"],
+)
+def test_nightly_benchmark_times_every_stage_on_a_small_drop(flags, drop):
     """benchmarks/nightly.py end to end on two small pairs: the flow under Prefect's
-    temporary server, every stage in its table, the onboard chain beside it."""
+    temporary server, every stage in its table, the onboard chain beside it; on the rendered
+    drop with its truth, or on its nav/ alone as an archive delivers it."""
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "nightly.py"
     done = subprocess.run(
-        [sys.executable, str(script), "--sites", "1", "--frames", "2", "--size", "128"],
+        [sys.executable, str(script), "--sites", "1", "--frames", "2", "--size", "128", *flags],
         capture_output=True,
         text=True,
         check=False,
@@ -49,6 +55,7 @@ def test_nightly_benchmark_times_every_stage_on_a_small_drop():
     assert rows[5:-1] in ([], ["report"])  # the flow's run report, where it writes one
     assert "pairs/min, " in done.stdout and "for 2 pairs" in done.stdout
     assert done.stdout.count("overhead (flow - onboard) / onboard = ") == 2
+    assert f"the drop {drop}" in " ".join(done.stdout.split())
 
 
 @pytest.mark.slow
