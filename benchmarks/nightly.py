@@ -8,10 +8,10 @@ own time for the same pairs in the same run.
 `--drop` is an existing drop; else `--sites` x `--frames` pairs are rendered into a temporary
 folder. With `--without-truth` the flow runs on a copy of the drop's nav/ alone, as an archive
 delivers it: the run report then has no truth to score the distances against (on a synthetic
-drop it has, and that section is most of the report's time). The flow runs under Prefect's temporary local server (started, with a fresh
-PREFECT_HOME, before the clock starts) into a fresh local store. A stage's seconds are the
-wall time of its task in the flow, its CPU seconds the process's (all its threads) in that
-time. Of the wall time:
+drop it has, and that section is most of the report's time). The flow runs under Prefect's
+temporary local server (started, with a fresh PREFECT_HOME, before the clock starts) into a
+fresh local store. A stage's seconds are the wall time of its task in the flow, its CPU
+seconds the process's (all its threads) in that time. Of the wall time:
 
 - I/O: its own thread in the store's reads and writes (Parquet encoding and decoding and the
   sha256 checks included) and reading the drop's files;

@@ -30,7 +30,12 @@ from roverpipeline.tasks.in_flight import InFlight
 from roverpipeline.tasks.readers import decode_image, fused_maps, pair_rigs, pairs_of, truth_digest
 from rovervision.onnx_session import file_sha256
 from rovervision.place import FramePose, PairTime, attitude_deg, group_sites, site_from_rover
-from rovervision.place.adjust import AdjustConfig, adjust_placement, frame_features
+from rovervision.place.adjust import (
+    AdjustConfig,
+    acquisitions,
+    adjust_placement,
+    frame_features,
+)
 from rovervision.place.odometry import (
     Matcher,
     MatchMemo,
@@ -210,8 +215,9 @@ def _odometry(conf, store, inputs, order, rigs, attitude, times) -> Placement:
     limits = conf.odometry.place
     lefts = images_features([f.left for f in chain], limits.max_features, limits.threads)
     match = MatchMemo()  # the adjustment matches consecutive lefts again
-    views = rig_cameras(chain)  # odometry's left cameras are the adjustment's
-    left_cameras = [v.left for v in views]
+    # odometry's left cameras are the adjustment's; a site of one acquisition needs none
+    views = rig_cameras(chain) if len(acquisitions(chain)) > 1 else None
+    left_cameras = [v.left for v in views] if views else None
     placement = place_by_odometry(chain, ranges, conf.odometry, lefts, match, left_cameras)
     placement = _adjusted(conf.adjust, limits, chain, placement, lefts, match, views)
     if len(chain) < len(order) and placement.ok:  # a frame with no images or map: not placed

@@ -176,9 +176,9 @@ def place_by_odometry(
     band) maps of its left image; `left_features`, each left image's `image_features` where
     the caller has them (the adjustment uses them again), and `match` its matcher (a
     `MatchMemo` shared with the adjustment finds each pair of them once), and
-    `left_cameras` each left model's `colmap_camera` where the caller made them. The chain stops
-    at the first frame it cannot place: the registered check then fails with the share
-    placed."""
+    `left_cameras` each left model's `colmap_camera` where the caller made them. The chain
+    stops at the first frame it cannot place: the registered check then fails with the
+    share placed."""
     seconds = {"features": 0.0, "odometry": 0.0}
     if not frames:
         return Placement({}, np.empty((0, 3)), np.empty(0), (), False, "no frame to place", seconds)
@@ -191,9 +191,8 @@ def place_by_odometry(
     site_from_rover[:3, :3] = level_rotation(first.pitch_deg or 0.0, first.roll_deg or 0.0)
     poses = {first.pair_id: FramePose(first.pair_id, site_from_rover[:3, :3], np.zeros(3))}
     tie_points = {}
-    cameras: dict = {}  # linearizing a model takes up to half a second: once per rig
-    if left_cameras is not None:
-        cameras = {f.rig: camera for f, camera in zip(frames, left_cameras)}
+    # linearizing a model takes up to half a second: once per rig
+    cameras = dict(zip((f.rig for f in frames), left_cameras or ()))
 
     def camera_of(frame: SiteFrame):
         if frame.rig not in cameras:
