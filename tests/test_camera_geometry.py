@@ -15,12 +15,14 @@ from camera_fixtures import (
 )
 
 from rovervision.camera import (
+    CAHV,
     CameraModelError,
     linearize_model,
     linearize_pair,
     triangulate,
     triangulate_rays,
 )
+from rovervision.camera.linearize import _homography_map, _project_pixels
 
 
 def known_points(n=5000, seed=3):
@@ -249,3 +251,33 @@ def test_linearized_single_camera_keeps_the_centre_and_covers_the_image():
     sampled = linear.source_map[grid[:, 1].astype(int), grid[:, 0].astype(int)]
     assert sampled[:, 0].min() >= -0.5 and sampled[:, 0].max() <= width - 0.5
     assert sampled[:, 1].min() >= -0.5 and sampled[:, 1].max() <= height - 0.5
+
+
+def test_a_linear_model_resamples_by_the_homography_of_its_own_centre():
+    """A CAHV model's aligned view (one centre, no distortion) is resampled by a homography:
+    the same map as projecting each aligned pixel's ray, -1 where the ray lies behind the
+    original (an aligned view turned 90 degrees away sees half of them so)."""
+    left, right = isro_rig()
+    pair = linearize_pair(left, right)
+    width, height = pair.left.model.image_size
+    xs, ys = np.meshgrid(np.arange(width), np.arange(height))
+    for linear, original in ((pair.left, left), (pair.right, right)):
+        np.testing.assert_array_equal(linear.source_map, _homography_map(linear.model, original))
+        projected = _project_pixels(linear.model, original, xs, ys, 10.0)
+        np.testing.assert_allclose(
+            linear.source_map, projected.reshape(height, width, 2), rtol=0, atol=1e-3
+        )
+    # looking along the original's rows (H'), its own rows along the original's axis: the
+    # right half of its rays lie in front of the original, the left half behind
+    axes = np.stack([left.unit_axis, np.cross(left.h_prime, left.unit_axis), left.h_prime])
+    wide = np.array([[20.0, 0.0, 31.5], [0.0, 20.0, 23.5], [0.0, 0.0, 1.0]])
+    turned = CAHV.from_krt(wide, axes, -axes @ left.c, image_size=(64, 48))
+    mapped = _homography_map(turned, left)
+    xs, ys = np.meshgrid(np.arange(64), np.arange(48))
+    projected = _project_pixels(turned, left, xs, ys, 10.0).reshape(48, 64, 2)
+    behind = ~np.isfinite(projected).all(axis=2)
+    assert 0.2 < behind.mean() < 0.8
+    assert np.all(mapped[behind] == -1.0)
+    np.testing.assert_allclose(mapped[~behind], projected[~behind], rtol=1e-6)  # float32
+    with pytest.raises(CameraModelError, match="one centre"):
+        _homography_map(turned, right)

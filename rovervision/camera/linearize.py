@@ -31,9 +31,14 @@ class LinearizedCamera:
     model: CAHV
     source_map: np.ndarray  # (height, width, 2) float32; -1 where the original has no pixel
 
-    def resample(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
-        """The original image resampled to `model` (0 outside the original)."""
-        return cv2.remap(image, self.source_map, None, interpolation, borderValue=0)
+    def resample(
+        self,
+        image: np.ndarray,
+        interpolation: int = cv2.INTER_LINEAR,
+        rows: slice = slice(None),
+    ) -> np.ndarray:
+        """The original image resampled to `model`'s `rows` (0 outside the original)."""
+        return cv2.remap(image, self.source_map[rows], None, interpolation, borderValue=0)
 
 
 @dataclass(frozen=True)
@@ -120,20 +125,41 @@ def pixel_rays(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     return origins, directions / np.linalg.norm(directions, axis=1, keepdims=True)
 
 
-def _source_map(aligned: CAHV, original: CameraModel, range_m: float) -> np.ndarray:
-    """Per aligned pixel, the original pixel to sample (-1 where it sees none).
-
-    A non-linear model (CAHVOR, CAHVORE) projects by Newton iteration, so the map is solved
-    exactly on every `_GRID_STEP`-th pixel and interpolated bilinearly between (the map is
-    smooth: on a Mars 2020 NavCam tile its error is a few thousandths of a pixel at most); a
-    pixel beside one the original does not see is solved exactly, so the edge of the field of
-    view stays sharp.
-    """
+def _homography_map(aligned: CAHV, original: CAHV) -> np.ndarray:
+    """`_source_map` of two linear models with one centre: every point of an aligned pixel's
+    ray lands on one original pixel, so the map is the homography from the aligned image to
+    the original, (original's M) (aligned's M)^-1 with M the rows H, V, A; -1 where the ray
+    lies behind the original."""
+    if not np.allclose(aligned.center, original.center, rtol=0.0, atol=1e-9):
+        raise CameraModelError("a homography maps only between models of one centre")
     width, height = aligned.image_size
+    homography = original.projection_matrix()[:, :3] @ np.linalg.inv(
+        aligned.projection_matrix()[:, :3]
+    )
+    xs = np.arange(width, dtype=np.float64)[None, :]
+    ys = np.arange(height, dtype=np.float64)[:, None]
+    u, v, w = (row[0] * xs + row[1] * ys + row[2] for row in homography)
+    source = np.full((height, width, 2), -1.0, np.float32)
+    front = w > 0
+    source[..., 0][front] = (u / np.where(front, w, 1.0))[front]
+    source[..., 1][front] = (v / np.where(front, w, 1.0))[front]
+    return source
+
+
+def _source_map(aligned: CAHV, original: CameraModel, range_m: float) -> np.ndarray:
+    """Per aligned pixel, the original pixel to sample (-1 where it sees none); the aligned
+    model has the original's centre (`linearize_model`, `linearize_pair`).
+
+    A linear original (CAHV) is then a homography of the aligned image, whatever the range.
+    A non-linear one (CAHVOR, CAHVORE) projects by Newton iteration, and a CAHVORE's rays
+    leave a moving pupil, so its map is solved exactly, at `range_m`, on every
+    `_GRID_STEP`-th pixel and interpolated bilinearly between (the map is smooth: on a Mars
+    2020 NavCam tile its error is a few thousandths of a pixel at most); a pixel beside one
+    the original does not see is solved exactly, so the edge of the field of view stays sharp.
+    """
     if isinstance(original, CAHV):
-        xs, ys = np.meshgrid(np.arange(width), np.arange(height))
-        source = _project_pixels(aligned, original, xs, ys, range_m)
-        return np.nan_to_num(source, nan=-1.0).reshape(height, width, 2).astype(np.float32)
+        return _homography_map(aligned, original)
+    width, height = aligned.image_size
     gx, gy = _coarse_grid(width, height)
     coarse = _project_pixels(aligned, original, gx, gy, range_m).reshape(*gx.shape, 2)
     seen = np.isfinite(coarse).all(axis=2)
