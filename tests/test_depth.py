@@ -23,7 +23,7 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import RangeFusionConfig, fuse
 from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
-from rovervision.depth.stereo import StereoConfig, StereoDepth
+from rovervision.depth.stereo import StereoConfig, StereoDepth, _row_groups
 from rovervision.enhance import clahe
 
 
@@ -282,3 +282,71 @@ def test_the_probe_finds_the_scenes_nearest_range_and_the_searches_stop_there(fr
         assert abs(found.valid.mean() - full.valid.mean()) < 0.002
         same = np.abs(found.range_m[both] - full.range_m[both]) <= 1e-3 * full.range_m[both]
         assert same.mean() > 0.995
+
+
+def test_the_full_size_matching_covers_only_the_rows_of_far_ground(frames):
+    """The far field lies in a view's upper rows: the full-size matching of those pixels on
+    their bands of aligned rows ranges as many of them as a matching of the whole view does,
+    as truly, on far fewer rows, and the range map takes them. Also with the top 96 rows
+    taken as sky, so that the main band starts inside the view. (SGBM's paths start afresh
+    at a band's edges, so single disparities differ; at this frame size the far field's few
+    pixels of disparity also hold false matches, in both.)"""
+    rig, pairs = frames
+    stereo = StereoDepth(rig)
+    far = stereo.far
+    split = far.min_range_m
+    for left, right, truth in pairs:
+        nearest = stereo.probe.nearest_m(left, right)
+        whole, whole_band = stereo.whole.ranges(left, right, nearest)
+        full, _ = far.ranges(left, right, nearest)
+        top = np.zeros(left.shape, bool)
+        top[:96] = True
+        for sky in (sky_mask(left), sky_mask(left) | top):
+            banded, banded_band, bands = stereo.far_field(left, right, nearest, whole, sky)
+            # measured 0.63 and 0.65 of the view's rows (at 512 px the margins weigh double)
+            assert sum(rows.stop - rows.start for rows in bands) < 0.7 * len(far.back)
+            row_nearest = np.min(np.where(np.isfinite(whole), whole, np.inf), axis=1)
+            wanted = (row_nearest >= split)[:, None] & ~sky
+            assert not np.isfinite(banded[~wanted]).any()
+            expected = np.where(wanted & (full >= split), full, np.nan)
+            counts, errors = [], []
+            for found in (banded, expected):
+                kept = np.isfinite(found) & (truth > 0)
+                counts.append(kept.sum())
+                errors.append(np.median(np.abs(found[kept] - truth[kept]) / truth[kept]))
+            # measured: 3286 against 3223 pixels, median error 0.025 against 0.027; 3505
+            # against 3427, 0.0247 against 0.0245
+            assert counts[0] > 0.97 * counts[1]
+            assert errors[0] < 1.05 * errors[1]
+            both = np.isfinite(banded) & np.isfinite(expected)
+            gap = np.abs(banded[both] - expected[both]) / expected[both]
+            # measured 1.1e-4 to 3.2e-4; with the grid one row off, 3.8e-3
+            assert np.median(gap) < 1e-3
+        found = stereo.range_map(left, right)
+        sky = sky_mask(left)
+        banded, banded_band, _ = stereo.far_field(left, right, nearest, whole, sky)
+        taken = np.isfinite(banded)
+        ranges = np.where(taken, banded, whole)
+        ranges[sky] = np.nan
+        np.testing.assert_array_equal(found.range_m, ranges.astype(np.float32))
+        bands = np.where(taken, banded_band, whole_band)[np.isfinite(ranges)]
+        np.testing.assert_array_equal(found.error_m[np.isfinite(ranges)], bands.astype(np.float32))
+
+
+def test_a_frame_without_far_ground_is_not_matched_at_full_size(frames):
+    rig, pairs = frames
+    stereo = StereoDepth(rig)
+    left, right, _ = pairs[0]
+    near = np.full(left.shape, 2.0)  # every row holds ground 2 m out
+    ranges, band, bands = stereo.far_field(left, right, None, near, np.zeros(left.shape, bool))
+    assert bands == [] and not np.isfinite(ranges).any() and not np.isfinite(band).any()
+    assert stereo.far.rows_for(np.zeros(left.shape, bool)) is None
+
+
+def test_rows_of_far_ground_are_matched_in_bands_that_join_across_small_gaps():
+    rows = np.zeros(100, bool)
+    rows[[2, 3, 4, 10, 11, 60, 99]] = True
+    assert _row_groups(rows, 8) == [slice(2, 12), slice(60, 61), slice(99, 100)]
+    assert _row_groups(rows, 40) == [slice(2, 12), slice(60, 100)]
+    assert _row_groups(rows, 50) == [slice(2, 100)]
+    assert _row_groups(np.zeros(5, bool), 8) == []

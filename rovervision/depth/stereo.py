@@ -8,9 +8,11 @@ SGBM's cost grows with width x height x disparities, and the near field needs a 
 tens of pixels, does not. So the pair is matched twice: at half size over the whole range,
 and at full size over the far range only, whose finer pixels the far field's small
 disparities need; a row of the frame takes the full-size ranges where the half-size ones show
-it holds nothing nearer. Both searches stop at the scene's own nearest range, which a
-quarter-size matching over the whole range finds first: a frame whose nearest ground is 5 m
-away (a NavCam tile looking out) is not searched to 0.7 m. SGBM's own left-right check
+it holds nothing nearer, and the full-size matching covers only the bands of aligned rows
+that those rows of ground need (a view looking down has its far field in its top rows). Both
+searches stop at the scene's own nearest range, which a quarter-size matching over the whole
+range finds first: a frame whose nearest ground is 5 m away (a NavCam tile looking out) is
+not searched to 0.7 m. SGBM's own left-right check
 (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; matches beside a
 disparity jump go too. Each disparity is then refined by least squares over a window
 (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the disparity's
@@ -64,6 +66,10 @@ class StereoConfig:
     edge_ratio: float = 0.1  # ...of more than this share are dropped (SGBM fattens edges)...
     edge_min_px: float = 1.0  # ...and of more than this (a far field's few px would drop all)
     sigma_px: float = 0.25  # the least disparity error (one sigma, matching px) of the band
+    # the full-size matching's band of rows reaches this far past the rows it is used on:
+    # SGBM's paths down the image, the sub-pixel window and the jump filter start afresh at
+    # a band's edge, as they do at the image's
+    band_margin_px: int = 32
     subpixel: SubpixelConfig = field(default_factory=SubpixelConfig)
     max_range_m: float = 80.0  # beyond this a disparity of a few px says little
 
@@ -135,25 +141,42 @@ class _Matching:
             masks.append(cv2.erode(inside.astype(np.uint8), kernel) > 0)
         return masks[0], masks[1]
 
+    def rows_for(self, pixels: np.ndarray) -> slice | None:
+        """The band of aligned rows that holds these original left pixels (a boolean map),
+        `band_margin_px` wider each way; None where none of them is in the aligned view."""
+        ys = self.back[..., 1][pixels]
+        ys = ys[ys >= 0]
+        if ys.size == 0:
+            return None
+        margin = self.conf.band_margin_px
+        height = self.pair.left.model.image_size[1]
+        top = max(int(np.floor(ys.min())) - margin, 0)
+        # a pixel's bilinear lookup reads the row below its own
+        return slice(top, min(int(np.floor(ys.max())) + 2 + margin, height))
+
     def _matched(
-        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        scene_nearest_m: float | None,
+        rows: slice = slice(None),
     ) -> tuple[list[np.ndarray], np.ndarray]:
-        """The aligned images and SGBM's disparity on the left one (matching px, NaN where
-        unmatched or not seen by both cameras)."""
+        """The aligned images' `rows` and SGBM's disparity on the left one (matching px, NaN
+        where unmatched or not seen by both cameras)."""
         matcher = self.matcher(scene_nearest_m)
         images = []
         for image, camera in ((left, self.pair.left), (right, self.pair.right)):
             image = _grey8(image)
             if self.shrink < 1:  # blur to the matching resolution before sampling it
                 image = cv2.GaussianBlur(image, (0, 0), 0.5 / self.shrink)
-            images.append(camera.resample(image))
+            images.append(camera.resample(image, rows=rows))
         # SGBM leaves the first numDisparities columns unmatched; a far point there is seen
         # by both cameras, so the images are widened on the left by that much first
         pad = matcher.getNumDisparities()
         wide = [cv2.copyMakeBorder(im, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for im in images]
         raw = matcher.compute(wide[0], wide[1])[:, pad:].astype(np.float32) / _FIXED_POINT
         raw[raw <= 0] = np.nan
-        return images, self._seen_by_both(raw)
+        return images, self._seen_by_both(raw, rows)
 
     def nearest_m(self, left: np.ndarray, right: np.ndarray) -> float | None:
         """The nearest range matched anywhere in the pair (None: nothing matched); a false
@@ -164,18 +187,22 @@ class _Matching:
         return self.focal_px * self.rig.baseline / float(np.nanmax(raw))
 
     def disparity(
-        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None = None
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        scene_nearest_m: float | None = None,
+        rows: slice = slice(None),
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Disparity and its standard error (matching px, float32) on the aligned left image;
-        NaN where unmatched."""
-        images, raw = self._matched(left, right, scene_nearest_m)
+        """Disparity and its standard error (matching px, float32) on the aligned left
+        image's `rows`; NaN where unmatched."""
+        images, raw = self._matched(left, right, scene_nearest_m, rows)
         kept = _drop_edges(raw, self.conf.edge_px, self.conf.edge_ratio, self.conf.edge_min_px)
         return refine(images[0], images[1], kept, self.conf.subpixel)
 
-    def _seen_by_both(self, disparity: np.ndarray) -> np.ndarray:
+    def _seen_by_both(self, disparity: np.ndarray, rows: slice) -> np.ndarray:
         """Matches whose blocks lie inside both originals: a block on the edge of the black
         that surrounds an aligned view matches the other view's edge, at a false disparity."""
-        left, right = self.covered
+        left, right = (covered[rows] for covered in self.covered)
         width = disparity.shape[1]
         with np.errstate(invalid="ignore"):
             at = np.rint(np.arange(width, dtype=np.float32) - disparity)
@@ -185,24 +212,45 @@ class _Matching:
         return np.where(ok, disparity, np.float32(np.nan)).astype(np.float32)
 
     def ranges(
-        self, left: np.ndarray, right: np.ndarray, scene_nearest_m: float | None = None
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        scene_nearest_m: float | None = None,
+        wanted: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Range along each original left pixel's ray (NaN: none), and its error band."""
-        disparity, sigma = self.disparity(left, right, scene_nearest_m)
-        near = _interpolate(disparity, self.back, self.conf.max_gap_ratio, self.conf.max_gap_px)
-        sigma = cv2.remap(sigma, self.back, None, cv2.INTER_NEAREST, borderValue=np.nan)
+        """Range along each original left pixel's ray (NaN: none), and its error band; with
+        `wanted` (a boolean map of the left image) only those pixels' ranges are made, from
+        the band of aligned rows that holds them."""
+        width, height = self.stereo.size
+        lines, rows = slice(0, height), slice(None)
+        ranges, band = np.full((height, width), np.nan), np.full((height, width), np.nan)
+        if wanted is not None:
+            rows = self.rows_for(wanted)
+            if rows is None:
+                return ranges, band
+            held = np.flatnonzero(wanted.any(axis=1))
+            lines = slice(int(held[0]), int(held[-1]) + 1)
+        disparity, sigma = self.disparity(left, right, scene_nearest_m, rows)
+        back = self.back[lines]
+        grid = back if not rows.start else back - np.float32([0, rows.start])
+        near = _interpolate(disparity, grid, self.conf.max_gap_ratio, self.conf.max_gap_px)
+        if wanted is not None:
+            near[~wanted[lines]] = np.nan
+        sigma = cv2.remap(sigma, grid, None, cv2.INTER_NEAREST, borderValue=np.nan)
         flat = near.ravel()
         keep = np.isfinite(flat)
-        at = self.back.reshape(-1, 2)[keep].astype(np.float64)
+        at = back.reshape(-1, 2)[keep].astype(np.float64)
         points = self.pair.points(at, flat[keep].astype(np.float64))
-        origins, directions = self.stereo.rays
-        ranges = np.full(flat.shape, np.nan)
-        ranges[keep] = np.einsum("ij,ij->i", points - origins[keep], directions[keep])
-        ranges = ranges.reshape(near.shape)
-        ranges[(ranges <= 0) | (ranges > self.conf.max_range_m)] = np.nan
+        first = lines.start * width
+        origins, directions = (rays[first : first + flat.size][keep] for rays in self.stereo.rays)
+        found = np.full(flat.shape, np.nan)
+        found[keep] = np.einsum("ij,ij->i", points - origins, directions)
+        found = found.reshape(near.shape)
+        found[(found <= 0) | (found > self.conf.max_range_m)] = np.nan
+        ranges[lines] = found
         # the fit's own error, or sigma_px where that is smaller (calibration, rectification)
         sigma_px = np.fmax(sigma, self.conf.sigma_px)
-        band = ranges**2 * sigma_px / (self.focal_px * self.rig.baseline)
+        band[lines] = found**2 * sigma_px / (self.focal_px * self.rig.baseline)
         return ranges, band
 
 
@@ -252,20 +300,53 @@ class StereoDepth:
         tangents[~(z > 0)] = np.nan
         return tangents
 
+    def far_field(
+        self,
+        left: np.ndarray,
+        right: np.ndarray,
+        scene_nearest_m: float | None,
+        near_ranges: np.ndarray,
+        sky: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, list[slice]]:
+        """The full-size ranges (and bands) of the rows of ground in which `near_ranges`, the
+        half-size matching's, hold nothing nearer than the far range's start, NaN elsewhere;
+        and the bands of aligned rows matched for them (their rows, `band_margin_px` wider
+        each way, runs of rows that nearly meet or whose bands overlap in one band)."""
+        far = self.far
+        split = far.min_range_m
+        row_nearest = np.min(np.where(np.isfinite(near_ranges), near_ranges, np.inf), axis=1)
+        wanted = (row_nearest >= split)[:, None] & ~sky
+        bands: list[tuple[slice, np.ndarray]] = []  # (aligned rows, original rows of them)
+        for lines in _row_groups(wanted.any(axis=1), 2 * self.conf.band_margin_px):
+            group = np.zeros_like(wanted)
+            group[lines] = wanted[lines]
+            rows = far.rows_for(group)
+            if rows is None:
+                continue
+            if bands and rows.start < bands[-1][0].stop and rows.stop > bands[-1][0].start:
+                held, joined = bands.pop()
+                group |= joined
+                rows = slice(min(held.start, rows.start), max(held.stop, rows.stop))
+            bands.append((rows, group))
+        ranges = np.full(wanted.shape, np.nan)
+        band = np.full(wanted.shape, np.nan)
+        for _, group in bands:
+            found, found_band = far.ranges(left, right, scene_nearest_m, group)
+            with np.errstate(invalid="ignore"):
+                take = found >= split  # NaN (outside the group too) compares false
+            ranges[take], band[take] = found[take], found_band[take]
+        return ranges, band, [rows for rows, _ in bands]
+
     def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
         """The left image's range map from the pair (enhanced or raw grey images)."""
         nearest = None if self.probe is None else self.probe.nearest_m(left, right)
         ranges, band = self.whole.ranges(left, right, nearest)
+        sky = sky_mask(left)
         if self.far is not None:
-            far, far_band = self.far.ranges(left, right, nearest)
-            # a row takes the far matching where the whole one holds nothing nearer in it
-            split = self.far.min_range_m
-            with np.errstate(invalid="ignore"):
-                row_nearest = np.nanmin(np.where(np.isfinite(ranges), ranges, np.inf), axis=1)
-                rows = (row_nearest >= split)[:, None]
-                take = rows & np.isfinite(far) & (far >= split)
-            ranges, band = np.where(take, far, ranges), np.where(take, far_band, band)
-        ranges[sky_mask(left)] = np.nan
+            far, far_band, _ = self.far_field(left, right, nearest, ranges, sky)
+            take = np.isfinite(far)
+            ranges[take], band[take] = far[take], far_band[take]
+        ranges[sky] = np.nan
         return RangeMap.from_layers(ranges, band, STEREO)
 
 
@@ -275,6 +356,19 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     return image
+
+
+def _row_groups(rows: np.ndarray, gap: int) -> list[slice]:
+    """The runs of True in `rows`, a run joined to the next where fewer than `gap` rows lie
+    between them (one band of rows costs less than two that nearly meet)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], rows.astype(np.int8), [0]])))
+    groups: list[slice] = []
+    for start, stop in zip(edges[::2], edges[1::2], strict=True):
+        if groups and start - groups[-1].stop < gap:
+            groups[-1] = slice(groups[-1].start, int(stop))
+        else:
+            groups.append(slice(int(start), int(stop)))
+    return groups
 
 
 def _drop_edges(disparity: np.ndarray, window: int, ratio: float, min_jump_px: float) -> np.ndarray:
