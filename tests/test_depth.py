@@ -3,6 +3,8 @@ monocular map, fusion and the scores."""
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -23,7 +25,7 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import RangeFusionConfig, fuse
 from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
-from rovervision.depth.stereo import StereoConfig, StereoDepth, _row_groups
+from rovervision.depth.stereo import StereoConfig, StereoDepth, _row_groups, _small_regions
 from rovervision.enhance import clahe
 
 
@@ -328,6 +330,8 @@ def test_the_full_size_matching_covers_only_the_rows_of_far_ground(frames):
         taken = np.isfinite(banded)
         ranges = np.where(taken, banded, whole)
         ranges[sky] = np.nan
+        least = math.ceil(stereo.conf.min_region_share * ranges.size)
+        ranges[_small_regions(np.isfinite(ranges), least)] = np.nan
         np.testing.assert_array_equal(found.range_m, ranges.astype(np.float32))
         bands = np.where(taken, banded_band, whole_band)[np.isfinite(ranges)]
         np.testing.assert_array_equal(found.error_m[np.isfinite(ranges)], bands.astype(np.float32))
@@ -350,3 +354,22 @@ def test_rows_of_far_ground_are_matched_in_bands_that_join_across_small_gaps():
     assert _row_groups(rows, 40) == [slice(2, 12), slice(60, 100)]
     assert _row_groups(rows, 50) == [slice(2, 100)]
     assert _row_groups(np.zeros(5, bool), 8) == []
+
+
+def test_regions_of_ranges_too_small_for_a_surface_are_dropped():
+    valid = np.zeros((40, 60), bool)
+    valid[5:25, 5:25] = True  # a surface: 400 px
+    valid[30:33, 40:43] = True  # a speck of 9 px, alone
+    valid[25, 25] = True  # a pixel touching the surface at a corner belongs to it
+    valid[2, 50:58] = True  # 8 px in a row
+    small = _small_regions(valid, 10)
+    expected = np.zeros_like(valid)
+    expected[30:33, 40:43] = True
+    expected[2, 50:58] = True
+    np.testing.assert_array_equal(small, expected)
+    row = np.zeros_like(valid)
+    row[2, 50:58] = True
+    np.testing.assert_array_equal(_small_regions(valid, 9), row)  # fewer than 9: the row alone
+    assert not _small_regions(valid, 8).any()
+    assert not _small_regions(valid, 1).any()
+    assert not _small_regions(np.zeros_like(valid), 10).any()

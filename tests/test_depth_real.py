@@ -19,6 +19,7 @@ from rovervision.enhance import clahe
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
 TILE = "sol0718_0730679543_043"  # a 2x-binned upper-left quadrant, rocks at every range
 OTHER = "sol0903_0747115033_395"
+HORIZON = "sol0340_0697121914_417"  # out over a plain to the hills: 0.69 above the horizon
 
 
 def _load(name: str) -> dict[str, tuple[np.ndarray, object]]:
@@ -107,6 +108,18 @@ def test_a_right_image_of_another_frame_fails_the_coverage_check(tile):
     (passed,) = stereo_coverage_check(conf, "site", "pair", found.range_m)
     assert not failed["passed"] and failed["check"] == "stereo_unmeasured"
     assert passed["passed"]
+
+
+def test_a_bright_sky_gets_no_ranges():
+    """Mars's sky is bright and smooth, not black, so the sky mask leaves it; single matches
+    of its noise pass every test of a match (about 5,200 px of sol 340's 132,000 ranges lay
+    above the horizon) but stand alone, and the stereo drops regions that small."""
+    pair = _load(HORIZON)
+    depth = StereoDepth(StereoRig(pair["left"][1], pair["right"][1]))
+    found = depth.range_map(pair["left"][0], pair["right"][0])
+    up = (depth.rays[1][:, 2] < 0).reshape(found.range_m.shape)  # nav frame: z down
+    assert found.valid[up].sum() < 0.001 * found.valid.sum()  # measured 0
+    assert found.valid[~up].mean() > 0.29  # measured 0.32 of the ground
 
 
 def test_a_tile_looking_out_is_searched_only_as_near_as_its_scene(tile):

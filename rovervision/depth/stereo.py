@@ -14,7 +14,9 @@ searches stop at the scene's own nearest range, which a quarter-size matching ov
 range finds first: a frame whose nearest ground is 5 m away (a NavCam tile looking out) is
 not searched to 0.7 m. SGBM's own left-right check
 (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; matches beside a
-disparity jump go too. Each disparity is then refined by least squares over a window
+disparity jump go too, and so do regions of ranges too small to be a surface: a few
+matches of noise in a smooth bright sky (Mars's, or glare) pass every test of a match one by
+one but stand alone. Each disparity is then refined by least squares over a window
 (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the disparity's
 own error: the band is that error, never below `sigma_px`. Each disparity map, affine in the
 image for a plane, is interpolated onto the original left pixels, and each pixel's point is
@@ -66,6 +68,9 @@ class StereoConfig:
     edge_ratio: float = 0.1  # ...of more than this share are dropped (SGBM fattens edges)...
     edge_min_px: float = 1.0  # ...and of more than this (a far field's few px would drop all)
     sigma_px: float = 0.25  # the least disparity error (one sigma, matching px) of the band
+    # a connected region of ranges (8-neighbours) smaller than this share of the frame is
+    # dropped: 250 px of a 1288 x 968 tile, 210 of a 1024 x 1024 frame
+    min_region_share: float = 2e-4
     # the full-size matching's band of rows reaches this far past the rows it is used on:
     # SGBM's paths down the image, the sub-pixel window and the jump filter start afresh at
     # a band's edge, as they do at the image's
@@ -347,6 +352,8 @@ class StereoDepth:
             take = np.isfinite(far)
             ranges[take], band[take] = far[take], far_band[take]
         ranges[sky] = np.nan
+        least = math.ceil(self.conf.min_region_share * ranges.size)
+        ranges[_small_regions(np.isfinite(ranges), least)] = np.nan
         return RangeMap.from_layers(ranges, band, STEREO)
 
 
@@ -356,6 +363,16 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     return image
+
+
+def _small_regions(valid: np.ndarray, least_px: int) -> np.ndarray:
+    """The pixels of `valid`'s 8-connected regions of fewer than `least_px` pixels."""
+    if least_px <= 1:
+        return np.zeros_like(valid)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(valid.astype(np.uint8), connectivity=8)
+    small = stats[:, cv2.CC_STAT_AREA] < least_px
+    small[0] = False  # the background: the pixels without a range
+    return small[labels]
 
 
 def _row_groups(rows: np.ndarray, gap: int) -> list[slice]:
