@@ -25,7 +25,7 @@ from rovervision.depth.align import (
 from rovervision.depth.fuse import RangeFusionConfig, fuse
 from rovervision.depth.metrics import depth_scores, scale_shift_invariant
 from rovervision.depth.sky import sky_mask
-from rovervision.depth.stereo import StereoConfig, StereoDepth, _row_groups, _small_regions
+from rovervision.depth.stereo import StereoConfig, StereoDepth, _row_groups, _specks
 from rovervision.enhance import clahe
 
 
@@ -330,8 +330,10 @@ def test_the_full_size_matching_covers_only_the_rows_of_far_ground(frames):
         taken = np.isfinite(banded)
         ranges = np.where(taken, banded, whole)
         ranges[sky] = np.nan
-        least = math.ceil(stereo.conf.min_region_share * ranges.size)
-        ranges[_small_regions(np.isfinite(ranges), least)] = np.nan
+        conf = stereo.conf
+        least = math.ceil(conf.speck_share * ranges.size)
+        specks = _specks(np.isfinite(ranges), least, conf.speck_window_px, conf.speck_density)
+        ranges[specks] = np.nan
         np.testing.assert_array_equal(found.range_m, ranges.astype(np.float32))
         bands = np.where(taken, banded_band, whole_band)[np.isfinite(ranges)]
         np.testing.assert_array_equal(found.error_m[np.isfinite(ranges)], bands.astype(np.float32))
@@ -356,20 +358,22 @@ def test_rows_of_far_ground_are_matched_in_bands_that_join_across_small_gaps():
     assert _row_groups(np.zeros(5, bool), 8) == []
 
 
-def test_regions_of_ranges_too_small_for_a_surface_are_dropped():
-    valid = np.zeros((40, 60), bool)
+def test_specks_of_ranges_are_dropped_and_small_regions_among_others_kept():
+    valid = np.zeros((80, 120), bool)
     valid[5:25, 5:25] = True  # a surface: 400 px
-    valid[30:33, 40:43] = True  # a speck of 9 px, alone
     valid[25, 25] = True  # a pixel touching the surface at a corner belongs to it
-    valid[2, 50:58] = True  # 8 px in a row
-    small = _small_regions(valid, 10)
-    expected = np.zeros_like(valid)
-    expected[30:33, 40:43] = True
-    expected[2, 50:58] = True
-    np.testing.assert_array_equal(small, expected)
+    valid[27:30, 27:30] = True  # 9 px beside the surface, not touching it
+    valid[60:63, 100:103] = True  # 9 px alone
+    valid[2, 100:108] = True  # 8 px alone
+    # (64 + 1 + 9) / 21^2 = 0.17 of the 21 px window around the speck beside the surface is
+    # valid at its densest pixel, 9 / 21^2 = 0.02 around the one alone, 8 / 21^2 around the row
+    alone = np.zeros_like(valid)
+    alone[60:63, 100:103] = True
+    alone[2, 100:108] = True
+    np.testing.assert_array_equal(_specks(valid, 10, 21, 0.1), alone)
     row = np.zeros_like(valid)
-    row[2, 50:58] = True
-    np.testing.assert_array_equal(_small_regions(valid, 9), row)  # fewer than 9: the row alone
-    assert not _small_regions(valid, 8).any()
-    assert not _small_regions(valid, 1).any()
-    assert not _small_regions(np.zeros_like(valid), 10).any()
+    row[2, 100:108] = True
+    np.testing.assert_array_equal(_specks(valid, 9, 21, 0.1), row)  # fewer than 9 px: the row
+    assert not _specks(valid, 10, 21, 0.015).any()
+    assert not _specks(valid, 8, 21, 0.1).any()
+    assert not _specks(np.zeros_like(valid), 10, 21, 0.1).any()

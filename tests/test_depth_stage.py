@@ -129,6 +129,12 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
         assert row["align_ok"], row["align_reason"]
         assert row["align_scale"] > 0 and row["model_sha256"] == sha
         assert set(np.unique(read_map(row, "source"))) <= {NONE, MONO}
+    # the stereo map leaves out its specks; the fusion anchors on every stereo range and takes
+    # the sure ones, specks included (measured: 152 and 78 px)
+    stereo_maps = {r["product_id"]: read_map(r) for r in by_map["stereo"]}
+    for row in by_map["fused"]:
+        from_stereo = read_map(row, "source") == STEREO
+        assert (from_stereo & ~np.isfinite(stereo_maps[row["product_id"]])).sum() > 40
     completeness = {}
     for name in ("fused", "stereo"):
         pairs = [(read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]]

@@ -193,7 +193,8 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
         "model_sha256": model.sha256 if model else None,
         **{name: pair[0][name] for name in IMAGE_PARTITIONS},
     }
-    stereo_map = stereo.range_map(left, right)
+    matched = stereo.matched_map(left, right)
+    stereo_map = stereo.without_specks(matched)
     rows = [_row(carried, "stereo", stereo_map)]
     mono_map = None
     if model is not None:
@@ -201,8 +202,9 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
         if model.metric:  # metres of axial depth: aligned all the same, in inverse depth
             with np.errstate(divide="ignore"):
                 relative = np.where(relative > 0, 1.0 / relative, np.nan).astype(np.float32)
-        sure = sure_stereo(stereo_map, conf.fuse.max_stereo_error)
-        stereo_flat, stereo_inverse = anchors_from_ranges(rig.left, stereo_map.range_m, sure)
+        # the monocular map anchors on every stereo range, specks included (`matched_map`)
+        sure = sure_stereo(matched, conf.fuse.max_stereo_error)
+        stereo_flat, stereo_inverse = anchors_from_ranges(rig.left, matched.range_m, sure)
         key_flat, key_inverse = anchors_from_points(rig.left, *keypoints)
         anchors = (
             np.concatenate([key_flat, stereo_flat]),
@@ -216,7 +218,7 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
     elif conf.method == "mono":
         fused = mono_map
     else:
-        fused = fuse(stereo_map, mono_map, conf.fuse)
+        fused = fuse(stereo_map if mono_map is None else matched, mono_map, conf.fuse)
     rows.insert(0, _row(carried, "fused", fused))
     return rows
 

@@ -14,9 +14,10 @@ searches stop at the scene's own nearest range, which a quarter-size matching ov
 range finds first: a frame whose nearest ground is 5 m away (a NavCam tile looking out) is
 not searched to 0.7 m. SGBM's own left-right check
 (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; matches beside a
-disparity jump go too, and so do regions of ranges too small to be a surface: a few
-matches of noise in a smooth bright sky (Mars's, or glare) pass every test of a match one by
-one but stand alone. Each disparity is then refined by least squares over a window
+disparity jump go too, and so do specks: a few matches of noise in a smooth bright sky
+(Mars's, or glare) pass every test of a match one by one but stand alone, while the small
+regions of the far field lie among others (a fusion with a monocular map still anchors on
+every range: `matched_map`). Each disparity is then refined by least squares over a window
 (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the disparity's
 own error: the band is that error, never below `sigma_px`. Each disparity map, affine in the
 image for a plane, is interpolated onto the original left pixels, and each pixel's point is
@@ -68,9 +69,12 @@ class StereoConfig:
     edge_ratio: float = 0.1  # ...of more than this share are dropped (SGBM fattens edges)...
     edge_min_px: float = 1.0  # ...and of more than this (a far field's few px would drop all)
     sigma_px: float = 0.25  # the least disparity error (one sigma, matching px) of the band
-    # a connected region of ranges (8-neighbours) smaller than this share of the frame is
-    # dropped: 250 px of a 1288 x 968 tile, 210 of a 1024 x 1024 frame
-    min_region_share: float = 2e-4
+    # a speck is dropped: a connected region of ranges (8-neighbours) smaller than this share
+    # of the frame (250 px of a 1288 x 968 tile, 210 of a 1024 x 1024 frame)...
+    speck_share: float = 2e-4
+    # ...with under this share of ranges in the window of this side around each of its pixels
+    speck_window_px: int = 65
+    speck_density: float = 0.1
     # the full-size matching's band of rows reaches this far past the rows it is used on:
     # SGBM's paths down the image, the sub-pixel window and the jump filter start afresh at
     # a band's edge, as they do at the image's
@@ -342,8 +346,10 @@ class StereoDepth:
             ranges[take], band[take] = found[take], found_band[take]
         return ranges, band, [rows for rows, _ in bands]
 
-    def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
-        """The left image's range map from the pair (enhanced or raw grey images)."""
+    def matched_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
+        """Every range the matchings keep, specks included: on textured ground a far speck's
+        range is nearly as good as its neighbours', and a monocular map fused with the stereo
+        needs every anchor there (`range_map` is this map less its specks)."""
         nearest = None if self.probe is None else self.probe.nearest_m(left, right)
         ranges, band = self.whole.ranges(left, right, nearest)
         sky = sky_mask(left)
@@ -352,9 +358,18 @@ class StereoDepth:
             take = np.isfinite(far)
             ranges[take], band[take] = far[take], far_band[take]
         ranges[sky] = np.nan
-        least = math.ceil(self.conf.min_region_share * ranges.size)
-        ranges[_small_regions(np.isfinite(ranges), least)] = np.nan
         return RangeMap.from_layers(ranges, band, STEREO)
+
+    def without_specks(self, found: RangeMap) -> RangeMap:
+        """`found` less its specks (`StereoConfig.speck_share`)."""
+        conf = self.conf
+        least = math.ceil(conf.speck_share * found.range_m.size)
+        specks = _specks(found.valid, least, conf.speck_window_px, conf.speck_density)
+        return RangeMap.from_layers(np.where(specks, np.nan, found.range_m), found.error_m, STEREO)
+
+    def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
+        """The left image's range map from the pair (enhanced or raw grey images)."""
+        return self.without_specks(self.matched_map(left, right))
 
 
 def _grey8(image: np.ndarray) -> np.ndarray:
@@ -365,14 +380,22 @@ def _grey8(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def _small_regions(valid: np.ndarray, least_px: int) -> np.ndarray:
-    """The pixels of `valid`'s 8-connected regions of fewer than `least_px` pixels."""
-    if least_px <= 1:
-        return np.zeros_like(valid)
+def _specks(valid: np.ndarray, least_px: int, window_px: int, density: float) -> np.ndarray:
+    """The pixels of `valid`'s 8-connected regions of fewer than `least_px` pixels that stand
+    alone: under `density` of the window of side `window_px` around each of their pixels is
+    valid (outside the frame counts as not)."""
     _, labels, stats, _ = cv2.connectedComponentsWithStats(valid.astype(np.uint8), connectivity=8)
     small = stats[:, cv2.CC_STAT_AREA] < least_px
     small[0] = False  # the background: the pixels without a range
-    return small[labels]
+    candidates = small[labels]
+    if not candidates.any():
+        return candidates
+    around = cv2.boxFilter(
+        valid.astype(np.float32), -1, (window_px, window_px), borderType=cv2.BORDER_CONSTANT
+    )
+    densest = np.zeros(len(small), np.float32)
+    np.maximum.at(densest, labels[candidates], around[candidates])
+    return (small & (densest < density))[labels]
 
 
 def _row_groups(rows: np.ndarray, gap: int) -> list[slice]:
