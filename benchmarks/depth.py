@@ -107,7 +107,7 @@ def metric_maps(rig: StereoRig, model, mono: list, real: bool) -> list | None:
     return [m / cos for m in mono]
 
 
-def mono_rows(args, temp: Path, rig: StereoRig, frames, stereo, truths, notes) -> list:
+def mono_rows(args, temp: Path, rig: StereoRig, frames, stereo, matched, truths, notes) -> list:
     """Depth Anything's predict by torch and by onnxruntime, the alignment of the onnxruntime
     maps to the sure stereo pixels, and the fusion."""
     weights, real, label = args.mono_weights, args.mono_weights is not None, "Depth Anything V2"
@@ -149,11 +149,13 @@ def mono_rows(args, temp: Path, rig: StereoRig, frames, stereo, truths, notes) -
         anchors = anchors_from_ranges(rig.left, sm.range_m, sure)
         return align(rel, rig.left, anchors, DEPTH_ANYTHING, left)
 
-    _, seconds, fits = timed(aligned, list(zip(relative, stereo, frames, strict=True)), args.runs)
+    # aligned and corrected on the stereo before its specks are dropped, as the stage does
+    _, seconds, fits = timed(aligned, list(zip(relative, matched, frames, strict=True)), args.runs)
     maps = [m for m, _ in fits]
     name = f"alignment ({sum(fit.ok for _, fit in fits)}/{len(fits)} fits ok)"
     rows.append(row(name, seconds, [m.range_m for m in maps] if real else None, truths))
-    _, seconds, fused = timed(lambda p: fuse(*p), list(zip(stereo, maps, strict=True)), args.runs)
+    jobs = list(zip(stereo, maps, matched, strict=True))
+    _, seconds, fused = timed(lambda j: fuse(j[0], j[1], anchors=j[2]), jobs, args.runs)
     rows.append(row("fusion", seconds, [m.range_m for m in fused] if real else None, truths))
     if not real:
         notes.append("random weights: flagged fits make no aligned map, so those times are low")
@@ -185,10 +187,12 @@ def main() -> None:
         ):
             depth = StereoDepth(rig, conf)
             first, seconds, maps = timed(lambda f, d=depth: d.range_map(*f[:2]), frames, args.runs)
-            stereo = stereo or maps  # the default's maps anchor the alignment
+            if stereo is None:  # the default's maps, and its matched ones for the anchors
+                stereo = maps
+                matched = [depth.matched_map(left, right) for left, right, _ in frames]
             rows.append(row(name, seconds, [m.range_m for m in maps], truths))
             notes.append(f"{name}: first frame {first:.2f} s, ~{first - seconds:.2f} s of it setup")
-        rows += mono_rows(args, Path(temp), rig, frames, stereo, truths, notes)
+        rows += mono_rows(args, Path(temp), rig, frames, stereo, matched, truths, notes)
     table = Table(title=f"one thread, {len(frames)} frames, median s/frame ({args.runs} runs)")
     table.add_column("source", no_wrap=True)
     bands = [f"AbsRel\n{low:g}-{high:g} m" for low, high in BANDS_M]

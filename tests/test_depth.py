@@ -200,6 +200,25 @@ def test_fusion_keeps_sure_stereo_and_fills_the_rest_from_mono():
     assert fuse(stereo, None) is stereo
 
 
+def test_fusion_corrects_on_its_anchors_and_takes_only_the_stereo_it_is_given():
+    """The stereo map without its specks is the one the fused map takes from; the map with
+    them (`anchors`) is the one the monocular map is corrected on."""
+    shape = (64, 64)
+    mono = RangeMap.from_layers(np.full(shape, 4.4, np.float32), np.full(shape, 0.44), MONO)
+    speck = np.zeros(shape, bool)
+    speck[26:38, 26:38] = True
+    matched = RangeMap.from_layers(np.where(speck, 4.0, np.nan), np.full(shape, 0.004), STEREO)
+    stereo = RangeMap.from_layers(np.full(shape, np.nan), np.full(shape, np.nan), STEREO)
+    conf = RangeFusionConfig(scales_px=(4.0,), shrink=1)
+    fused = fuse(stereo, mono, conf, anchors=matched)
+    assert (fused.source == MONO).all()  # not one pixel of the speck taken as stereo
+    assert fused.range_m[32, 32] == pytest.approx(4.0, rel=0.01)  # corrected on it, from 10 %
+    alone = fuse(stereo, mono, conf)
+    assert alone.range_m[32, 32] == pytest.approx(4.4, rel=0.001)
+    with pytest.raises(ValueError, match="anchors"):
+        fuse(stereo, mono, conf, anchors=RangeMap.from_layers(np.ones((8, 8)), np.ones((8, 8)), 1))
+
+
 def _tilted(shape: tuple[int, int], truth: float, factor: np.ndarray) -> RangeMap:
     """A monocular map wrong by `factor` (per column), with a 10 % global band."""
     ranges = np.broadcast_to(truth * factor, shape).astype(np.float32)
@@ -377,3 +396,20 @@ def test_specks_of_ranges_are_dropped_and_small_regions_among_others_kept():
     assert not _specks(valid, 10, 21, 0.015).any()
     assert not _specks(valid, 8, 21, 0.1).any()
     assert not _specks(np.zeros_like(valid), 10, 21, 0.1).any()
+
+
+def test_a_speck_is_one_region_of_eight_neighbours_judged_at_its_densest_pixel():
+    valid = np.zeros((60, 200), bool)
+    chain = (np.arange(12), np.arange(12) + 100)
+    valid[chain] = True  # 12 px alone, touching at corners only: one region of 12
+    assert not _specks(valid, 12, 21, 0.1).any()  # 4-neighbours would make 12 specks of 1
+    assert (_specks(valid, 13, 21, 0.1) == valid).all()
+    valid = np.zeros((60, 200), bool)
+    valid[20:60, 0:40] = True  # a surface in a corner
+    valid[40, 42:54] = True  # 12 px in a row from 2 px beside it out into the void
+    row = np.zeros_like(valid)
+    row[40, 42:54] = True
+    # the 21 px windows around the row hold 0.41 of ranges at its end by the surface, 0.17 on
+    # average over its pixels, 0.025 at its far end: judged by its densest, it stays
+    assert not _specks(valid, 13, 21, 0.3).any()
+    np.testing.assert_array_equal(_specks(valid, 13, 21, 0.45), row)

@@ -19,7 +19,7 @@ from rovervision.enhance import clahe
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
 TILE = "sol0718_0730679543_043"  # a 2x-binned upper-left quadrant, rocks at every range
 OTHER = "sol0903_0747115033_395"
-HORIZON = "sol0340_0697121914_417"  # out over a plain to the hills: 0.69 above the horizon
+HORIZON = "sol0340_0697121914_417"  # out over a plain to the hills, 0.69 of the frame above the horizon
 
 
 def _load(name: str) -> dict[str, tuple[np.ndarray, object]]:

@@ -20,7 +20,8 @@ from roverpipeline.synth.generate import SynthOptions
 from roverpipeline.tasks import depth, detect, enhance, ingest, match
 from roverpipeline.tasks.readers import read_map
 from roverpipeline.training.eval_depth import truth_range
-from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO
+from rovervision.depth import DEPTH_ANYTHING, NONE, STEREO, RangeMap
+from rovervision.depth.fuse import fuse
 from rovervision.depth.metrics import depth_scores
 
 
@@ -129,12 +130,20 @@ def test_our_monocular_network_fills_in_where_stereo_is_unsure(drop, staged):
         assert row["align_ok"], row["align_reason"]
         assert row["align_scale"] > 0 and row["model_sha256"] == sha
         assert set(np.unique(read_map(row, "source"))) <= {NONE, MONO}
-    # the stereo map leaves out its specks; the fusion anchors on every stereo range and takes
-    # the sure ones, specks included (measured: 152 and 78 px)
-    stereo_maps = {r["product_id"]: read_map(r) for r in by_map["stereo"]}
+
+    # the fused map takes no stereo range the stereo map lacks (its specks), but the monocular
+    # map is corrected on them too: fusing the stored stereo and mono maps alone gives another
+    def layers(row: dict) -> RangeMap:
+        return RangeMap(*(read_map(row, layer) for layer in ("range_m", "error_m", "source")))
+
+    stereo_maps = {r["product_id"]: layers(r) for r in by_map["stereo"]}
+    mono_maps = {r["product_id"]: layers(r) for r in by_map["mono"]}
     for row in by_map["fused"]:
-        from_stereo = read_map(row, "source") == STEREO
-        assert (from_stereo & ~np.isfinite(stereo_maps[row["product_id"]])).sum() > 40
+        fused, stereo = layers(row), stereo_maps[row["product_id"]]
+        assert not (fused.source == STEREO)[~stereo.valid].any()
+        alone = fuse(stereo, mono_maps[row["product_id"]], conf.fuse)
+        moved = np.abs(alone.range_m - fused.range_m) > 1e-4 * fused.range_m
+        assert moved.sum() > 20_000  # measured 53,680 and 34,449 of about 190,000 pixels
     completeness = {}
     for name in ("fused", "stereo"):
         pairs = [(read_map(r), truth_range(drop / "truth", r["product_id"])) for r in by_map[name]]

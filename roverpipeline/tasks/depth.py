@@ -202,7 +202,8 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
         if model.metric:  # metres of axial depth: aligned all the same, in inverse depth
             with np.errstate(divide="ignore"):
                 relative = np.where(relative > 0, 1.0 / relative, np.nan).astype(np.float32)
-        # the monocular map anchors on every stereo range, specks included (`matched_map`)
+        # the monocular map is aligned and corrected on every stereo range, specks included:
+        # where stereo is sparse its small regions are most of the anchors (`matched_map`)
         sure = sure_stereo(matched, conf.fuse.max_stereo_error)
         stereo_flat, stereo_inverse = anchors_from_ranges(rig.left, matched.range_m, sure)
         key_flat, key_inverse = anchors_from_points(rig.left, *keypoints)
@@ -218,7 +219,7 @@ def _frame_rows(conf, pair, rig, stereo, model, keypoints) -> list[dict]:
     elif conf.method == "mono":
         fused = mono_map
     else:
-        fused = fuse(stereo_map if mono_map is None else matched, mono_map, conf.fuse)
+        fused = fuse(stereo_map, mono_map, conf.fuse, anchors=matched)
     rows.insert(0, _row(carried, "fused", fused))
     return rows
 

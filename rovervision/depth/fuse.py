@@ -115,10 +115,16 @@ def _window_fit(
 
 
 def fuse(
-    stereo: RangeMap | None, mono: RangeMap | None, conf: RangeFusionConfig | None = None
+    stereo: RangeMap | None,
+    mono: RangeMap | None,
+    conf: RangeFusionConfig | None = None,
+    anchors: RangeMap | None = None,
 ) -> RangeMap:
     """Sure stereo pixels, and the locally corrected monocular map at every other pixel it
-    covers (stereo's unsure ranges where it covers none); each pixel keeps its source."""
+    covers (stereo's unsure ranges where it covers none); each pixel keeps its source. The
+    correction fits on the sure pixels of `anchors` (default `stereo`): the stereo's ranges
+    before its specks were dropped (`StereoDepth.matched_map`) anchor the monocular map where
+    stereo is sparse, while the fused map takes none of them."""
     conf = conf or RangeFusionConfig()
     maps = [m for m in (stereo, mono) if m is not None]
     if not maps:
@@ -127,7 +133,10 @@ def fuse(
         return maps[0]
     if stereo.range_m.shape != mono.range_m.shape:
         raise ValueError(f"stereo {stereo.range_m.shape} and mono {mono.range_m.shape} differ")
-    factor, spread, supported = local_correction(stereo, mono, conf)
+    anchors = stereo if anchors is None else anchors
+    if anchors.range_m.shape != mono.range_m.shape:
+        raise ValueError(f"anchors {anchors.range_m.shape} and mono {mono.range_m.shape} differ")
+    factor, spread, supported = local_correction(anchors, mono, conf)
     corrected = mono.range_m * np.exp(factor)
     with np.errstate(invalid="ignore"):
         fitted = mono.error_m / mono.range_m  # the global fit's band, as a share of range

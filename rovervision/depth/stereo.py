@@ -16,8 +16,8 @@ not searched to 0.7 m. SGBM's own left-right check
 (disp12MaxDiff), uniqueness test and speckle filter drop unsure matches; matches beside a
 disparity jump go too, and so do specks: a few matches of noise in a smooth bright sky
 (Mars's, or glare) pass every test of a match one by one but stand alone, while the small
-regions of the far field lie among others (a fusion with a monocular map still anchors on
-every range: `matched_map`). Each disparity is then refined by least squares over a window
+regions of the far field lie among others (a monocular map is still aligned and corrected
+on every range: `matched_map`). Each disparity is then refined by least squares over a window
 (`subpixel.refine`), which removes SGBM's pull towards whole pixels and gives the disparity's
 own error: the band is that error, never below `sigma_px`. Each disparity map, affine in the
 image for a plane, is interpolated onto the original left pixels, and each pixel's point is
@@ -37,7 +37,7 @@ import numpy as np
 
 from rovervision.camera import StereoRig, linearize_pair
 from rovervision.camera.linearize import EpipolarPair, pixel_rays
-from rovervision.depth.maps import STEREO, RangeMap
+from rovervision.depth.maps import NONE, STEREO, RangeMap
 from rovervision.depth.sky import sky_mask
 from rovervision.depth.subpixel import SubpixelConfig, refine
 
@@ -347,9 +347,10 @@ class StereoDepth:
         return ranges, band, [rows for rows, _ in bands]
 
     def matched_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
-        """Every range the matchings keep, specks included: on textured ground a far speck's
-        range is nearly as good as its neighbours', and a monocular map fused with the stereo
-        needs every anchor there (`range_map` is this map less its specks)."""
+        """Every range the matchings keep, specks included (`range_map` is this map less its
+        specks). A monocular map is aligned and corrected on these: where the far field breaks
+        into small regions, dropping every small one took 11-24 % of a rendered frame's
+        ranges at 10-30 m, and a speck on textured ground is a fair anchor."""
         nearest = None if self.probe is None else self.probe.nearest_m(left, right)
         ranges, band = self.whole.ranges(left, right, nearest)
         sky = sky_mask(left)
@@ -361,11 +362,16 @@ class StereoDepth:
         return RangeMap.from_layers(ranges, band, STEREO)
 
     def without_specks(self, found: RangeMap) -> RangeMap:
-        """`found` less its specks (`StereoConfig.speck_share`)."""
+        """`found` less its specks: regions smaller than `speck_share` of the frame with under
+        `speck_density` ranges in the `speck_window_px` window around each of their pixels."""
         conf = self.conf
         least = math.ceil(conf.speck_share * found.range_m.size)
         specks = _specks(found.valid, least, conf.speck_window_px, conf.speck_density)
-        return RangeMap.from_layers(np.where(specks, np.nan, found.range_m), found.error_m, STEREO)
+        return RangeMap(
+            np.where(specks, np.float32(np.nan), found.range_m),
+            np.where(specks, np.float32(np.nan), found.error_m),
+            np.where(specks, np.uint8(NONE), found.source),
+        )
 
     def range_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
         """The left image's range map from the pair (enhanced or raw grey images)."""
