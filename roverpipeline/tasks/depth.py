@@ -37,8 +37,7 @@ from rovervision.depth.stereo import StereoConfig, StereoDepth
 STAGE = "depth"
 # 2: the monocular map corrected by the stereo pixels around it; 3: aligned views that cover
 # any subframe, sub-pixel disparity by least squares with its own error; 4: the full-size
-# matching on the bands of rows of far ground alone, regions of ranges too small for a
-# surface dropped
+# matching on the bands of rows of far ground alone, the stereo map's specks dropped
 STAGE_VERSION = 4
 INPUTS = ("pairs", "enhanced", "matches")
 METHODS = ("fused", "stereo", "mono")

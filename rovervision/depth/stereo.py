@@ -348,9 +348,9 @@ class StereoDepth:
 
     def matched_map(self, left: np.ndarray, right: np.ndarray) -> RangeMap:
         """Every range the matchings keep, specks included (`range_map` is this map less its
-        specks). A monocular map is aligned and corrected on these: where the far field breaks
-        into small regions, dropping every small one took 11-24 % of a rendered frame's
-        ranges at 10-30 m, and a speck on textured ground is a fair anchor."""
+        specks). A monocular map is aligned and corrected on these: the far field breaks into
+        small regions, so where stereo is sparse they are most of its anchors, and a speck on
+        textured ground is a fair one (benchmarks/README.md measures what dropping them costs)."""
         nearest = None if self.probe is None else self.probe.nearest_m(left, right)
         ranges, band = self.whole.ranges(left, right, nearest)
         sky = sky_mask(left)
