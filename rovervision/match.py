@@ -14,6 +14,10 @@ orientations), then checked against the camera models: the two rays must nearly 
 cameras within the range bracket. A left box is paired with the right box that holds most
 of its surviving matches, each right box once. Objects left with fewer than `min_matches`
 are dropped and counted by reason, as VICAR's marsxyz prints its rejection table.
+Last, each kept match's right keypoint is moved to where the left keypoint's window lies in
+the full-size right image (Lucas-Kanade, from SIFT's location): SIFT locates each keypoint
+on its own, at its blob's scale and on a shrunk crop, so the two ends of a match miss the same
+point by a fraction of a pixel that the far field's few pixels of disparity cannot afford.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ STEP_SIFT = "match: SIFT keypoints + descriptors"
 STEP_MUTUAL = "match: mutual best"
 STEP_GEOMETRY = "match: geometric check"
 STEP_PAIRING = "match: box pairing"
+STEP_REFINE = "match: keypoint refinement"
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,11 @@ class MatchConfig:
     min_matches: int = 4
     max_keypoints: int = 32  # per box, the strongest: descriptors are most of SIFT's time
     max_crop_px: int = 64  # a longer crop is shrunk to this before SIFT
+    # the window (full-size px) a right keypoint is refined on (None: SIFT's location)...
+    refine_window_px: int | None = 7
+    # ...and the farthest a refinement may move it: a window that slid farther has no texture
+    # to hold it, and SIFT's location stands
+    max_refine_px: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -323,7 +333,44 @@ def match_objects(
     lap(STEP_GEOMETRY)
     objects = _pair_boxes(mutual, accepted, conf, rejected)
     lap(STEP_PAIRING)
+    objects = refine_right(left_image, right_image, objects, conf)
+    lap(STEP_REFINE)
     return PairMatches(objects, {reason: rejected.get(reason, 0) for reason in REASONS})
+
+
+def refine_right(
+    left_image: np.ndarray,
+    right_image: np.ndarray,
+    objects: list[MatchedObject],
+    conf: MatchConfig,
+) -> list[MatchedObject]:
+    """The objects with each right keypoint where the left keypoint's window best fits the
+    right image (pyramid-free Lucas-Kanade from SIFT's location, both images full size); a
+    keypoint whose fit fails or moves it more than `max_refine_px` keeps SIFT's location."""
+    if conf.refine_window_px is None or not objects:
+        return objects
+    px_left = np.concatenate([o.px_left for o in objects]).astype(np.float32)
+    px_right = np.concatenate([o.px_right for o in objects])
+    side = conf.refine_window_px
+    found, status, _ = cv2.calcOpticalFlowPyrLK(
+        left_image,
+        right_image,
+        px_left,
+        px_right.astype(np.float32),
+        winSize=(side, side),
+        maxLevel=0,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01),
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    found = found.astype(np.float64)
+    trusted = status.ravel().astype(bool) & np.all(np.isfinite(found), axis=1)
+    trusted &= np.linalg.norm(found - px_right, axis=1) <= conf.max_refine_px
+    refined = np.where(trusted[:, None], found, px_right)
+    parts = np.split(refined, np.cumsum([len(o.px_right) for o in objects])[:-1])
+    return [
+        MatchedObject(o.left, o.right, o.px_left, part)
+        for o, part in zip(objects, parts, strict=True)
+    ]
 
 
 def _pool(points: list[_Keypoints]) -> _Keypoints:

@@ -21,13 +21,16 @@ from rovervision.match import (
     STEP_MUTUAL,
     STEP_PAIRING,
     STEP_REACH,
+    STEP_REFINE,
     STEP_SIFT,
     MatchConfig,
+    MatchedObject,
     box_crop,
     box_keypoints,
     crop_keypoints,
     geometric_inliers,
     match_objects,
+    refine_right,
 )
 
 
@@ -221,7 +224,43 @@ def test_match_tells_its_steps_and_they_change_nothing(pair):
     for a, b in zip(told.objects, plain.objects, strict=True):
         assert (a.left, a.right) == (b.left, b.right)
         np.testing.assert_array_equal(a.px_right, b.px_right)
-    assert steps[0] == STEP_REACH and steps[-2:] == [STEP_GEOMETRY, STEP_PAIRING]
+    assert steps[0] == STEP_REACH and steps[-3:] == [STEP_GEOMETRY, STEP_PAIRING, STEP_REFINE]
     matched = len(left_boxes) - told.rejected["no_right_box"] - told.rejected["outside_overlap"]
     assert steps.count(STEP_MUTUAL) == matched - told.rejected["no_keypoints"]
     assert matched <= steps.count(STEP_SIFT) <= len(left_boxes) + len(right_boxes)
+
+
+def _shifted_texture(shift_px: float, size: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A blurred noise texture and the same texture moved left by `shift_px` (sub-pixel), a
+    flat grey band across its top 40 rows in both."""
+    noise = np.random.default_rng(3).uniform(0, 255, (size, size)).astype(np.float32)
+    left = cv2.GaussianBlur(noise, (0, 0), 2.0)
+    left = cv2.normalize(left, None, 0, 255, cv2.NORM_MINMAX)
+    move = np.float32([[1, 0, -shift_px], [0, 1, 0]])
+    right = cv2.warpAffine(left, move, (size, size), flags=cv2.INTER_CUBIC)
+    left[:40], right[:40] = 128, 128
+    return left.astype(np.uint8), right.astype(np.uint8)
+
+
+def test_each_right_keypoint_is_refined_to_its_left_window_and_an_unheld_one_stays():
+    shift = 12.3
+    left, right = _shifted_texture(shift)
+    px_left = np.array([[60.0, 80.0], [120.4, 150.7], [90.2, 110.9], [100.0, 20.0]])
+    sift_right = px_left - (shift, 0) + np.array([[0.8, -0.4], [-0.6, 0.5], [0.7, 0.3], [0.9, 0.2]])
+    objects = [
+        MatchedObject(0, 0, px_left[:2], sift_right[:2]),
+        MatchedObject(1, 1, px_left[2:], sift_right[2:]),
+    ]
+    refined = refine_right(left, right, objects, MatchConfig())
+    assert [(o.left, o.right) for o in refined] == [(0, 0), (1, 1)]
+    np.testing.assert_array_equal(refined[0].px_left, px_left[:2])
+    textured = np.concatenate([refined[0].px_right, refined[1].px_right[:1]])
+    # 0.5-1.0 px off to start; within 0.061 px after, measured
+    np.testing.assert_allclose(textured, px_left[:3] - (shift, 0), atol=0.1)
+    # the flat band holds no window: SIFT's location stands
+    np.testing.assert_array_equal(refined[1].px_right[1], sift_right[3])
+    # so does one that would have to move farther than max_refine_px
+    near = refine_right(left, right, objects, MatchConfig(max_refine_px=0.5))
+    np.testing.assert_array_equal(near[0].px_right, sift_right[:2])
+    off = refine_right(left, right, objects, MatchConfig(refine_window_px=None))
+    assert off is objects

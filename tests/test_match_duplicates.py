@@ -59,7 +59,7 @@ def test_a_location_sift_finds_twice_is_matched_once():
     (matched,) = result.objects
     pairs = _pixel_pairs(matched.px_left, matched.px_right)
     assert len(pairs) == len(set(pairs)) >= conf.min_matches
-    assert np.allclose(matched.px_left - matched.px_right, (DISPARITY_PX, 0))
+    assert np.allclose(matched.px_left - matched.px_right, (DISPARITY_PX, 0), atol=1e-3)
 
 
 def _truth_detections(store, pairs_ref, enhanced_ref, truth: list[dict]):

@@ -24,7 +24,7 @@ from rovervision.match import REASONS, MatchConfig, match_objects
 
 STAGE = "match"
 REJECTIONS = "match_rejections"
-STAGE_VERSION = 2
+STAGE_VERSION = 3  # 3: each right keypoint refined by Lucas-Kanade
 NO_CAMERA_MODEL = "no_camera_model"  # the pair's products carry no rig to check matches with
 INPUTS = ("pairs", "enhanced", "detections")
 
