@@ -14,12 +14,18 @@ import pytest
 from roverpipeline.tasks.cross_check import CrossCheckConfig, stereo_coverage_check
 from rovervision.camera import StereoRig, parse_component_list, triangulate
 from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoConfig, StereoDepth
+from rovervision.detect import Detector
 from rovervision.enhance import clahe
+from rovervision.match import MatchConfig, match_objects
+from rovervision.shipped import DETECTOR, shipped_model
 
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
 TILE = "sol0718_0730679543_043"  # a 2x-binned upper-left quadrant, rocks at every range
 OTHER = "sol0903_0747115033_395"
-HORIZON = "sol0340_0697121914_417"  # out over a plain to the hills, 0.69 of the frame above the horizon
+TILE_01 = "sol1110_0765465872_675_tile01"  # the upper-left quadrant of a frame looking out
+HORIZON = (
+    "sol0340_0697121914_417"  # out over a plain to the hills, 0.69 of the frame above the horizon
+)
 
 
 def _load(name: str) -> dict[str, tuple[np.ndarray, object]]:
@@ -179,3 +185,38 @@ def test_pycolmap_and_cahv_triangulate_a_real_tiles_keypoints_alike(tile):
     median, p95 = triangulation_checks(CrossCheckConfig(), "s", "p", rig, {0: pixels})
     assert median["passed"] and p95["passed"], (median, p95)
     assert median["value"] < 0.004 and p95["value"] < 0.04  # measured 0.0013, 0.015 px
+
+
+def test_a_far_rocks_matched_keypoints_range_as_the_dense_map_does():
+    """Two tiles of one frame: on tile 01 the detector's one rock, 12-15 m out, has five
+    matches whose SIFT locations triangulate 1.7 % nearer than the stereo map (a reconstruct
+    check failed on it); refined on the full-size images they agree with it."""
+    pair = _load(TILE_01)
+    rig = StereoRig(pair["left"][1], pair["right"][1])
+    # grey as the enhance stage makes it (OpenCV's colour conversion, not libpng's, which
+    # differs by a grey level here and there: enough to change SIFT on a shrunk crop)
+    left, right = (
+        clahe(cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2GRAY))
+        for path in (min((PAIRS / TILE_01).glob(f"{side}*.png")) for side in ("NLF", "NRF"))
+    )
+    detector = Detector(shipped_model(DETECTOR))
+    left_boxes, right_boxes = detector.detect([left, right])
+    found = match_objects(left, right, left_boxes, right_boxes, rig)
+    px_left = np.concatenate([o.px_left for o in found.objects])
+    dense_map = StereoDepth(rig).range_map(left, right).range_m
+    cols, rows = np.rint(px_left).astype(int).T
+    dense = dense_map[rows, cols]
+
+    def gap(match_conf: MatchConfig) -> np.ndarray:
+        objects = match_objects(left, right, left_boxes, right_boxes, rig, match_conf).objects
+        px_right = np.concatenate([o.px_right for o in objects])
+        points, _ = triangulate(rig.left, rig.right, px_left, px_right)
+        sparse = np.linalg.norm(points - rig.left.center, axis=1)
+        use = np.isfinite(dense)
+        assert use.sum() >= 4
+        return np.abs(dense[use] - sparse[use]) / sparse[use]
+
+    refined, sift = gap(MatchConfig()), gap(MatchConfig(refine_window_px=None))
+    # measured: median 0.0038 refined, 0.0177 at SIFT's own locations
+    assert np.median(refined) < 0.006
+    assert np.median(sift) > 2 * np.median(refined)
