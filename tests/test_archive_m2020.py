@@ -130,12 +130,29 @@ def test_the_real_right_navcam_record_with_its_real_png(tmp_path):
 
 
 @pytest.mark.parametrize("real", [False, True])
-def test_the_real_left_navcam_model_is_for_the_full_frame(tmp_path, real):
+def test_the_real_left_navcam_record_is_a_full_resolution_corner_tile(tmp_path, real):
+    """Sol 670's record is the 1288x968 full-resolution tile in the sensor's upper-left
+    corner: its principal point lies two tile widths off it, at the sensor's middle."""
     png = real_png(NLF) if real else rgb_png()[0]
     drop, label = write(tmp_path, NLF, real_meta(NLF), png)
+    record = read_m2020(label, drop)
+    assert (record.width, record.height, record.subframe_rect) == (1288, 968, (1, 1, 1288, 968))
+    assert record.model.hc == pytest.approx(2594.8, abs=0.05)
+
+
+def test_a_tiles_model_for_another_pixel_grid_is_refused(tmp_path):
+    """The same model on a record of the whole sensor binned 4x (a 1288x968 image of it) has
+    its principal point near 4 x 2594.8 on the sensor, off it: a model of another grid; with
+    no subframe to go by, the principal point must lie near the image itself."""
+    binned = with_fields(NLF, subframe_rect=[1.0, 1.0, 5152.0, 3872.0], scale_factor=4)
+    drop, label = write(tmp_path, NLF, binned, rgb_png()[0])
     err = refused("model_size_mismatch", label, read_m2020, label, drop)
-    assert "principal point (2594.8, 1942.6)" in err.message  # full-frame pixels
-    assert "scale_factor 1" in err.message
+    assert "(2594.8, 1942.6)" in err.message and "(10381, 7772) on the sensor" in err.message
+    assert "scale_factor 4" in err.message
+    bare = with_fields(NLF, subframe_rect=None, scale_factor=None)
+    drop, label = write(tmp_path / "bare", NLF, bare, rgb_png()[0])
+    err = refused("model_size_mismatch", label, read_m2020, label, drop)
+    assert "principal point (2594.8, 1942.6) lies far outside the 1288x968 image" in err.message
 
 
 def test_grey_pngs_are_read_as_they_are(tmp_path):
@@ -553,12 +570,15 @@ def test_the_flattened_frame_geometry_is_optional(tmp_path, rect, scale, expecte
     assert read_m2020(label, drop).subframe_rect is read_m2020(label, drop).scale_factor is None
 
 
-def test_the_nested_sol_670_record_is_refused_as_the_flattened_one(tmp_path):
+def test_the_nested_sol_670_record_is_read_and_refused_as_the_flattened_one(tmp_path):
     drop, label = write_nested(tmp_path, NLF, nest(real_meta(NLF)), rgb_png()[0])
+    assert read_m2020(label, drop).subframe_rect == (1, 1, 1288, 968)
+    binned = nest(with_fields(NLF, subframe_rect=[1.0, 1.0, 5152.0, 3872.0], scale_factor=4))
+    drop, label = write_nested(tmp_path / "binned", NLF, binned, rgb_png()[0])
     err = refused("model_size_mismatch", label, read_m2020, label, drop)
-    assert "principal point (2594.8, 1942.6)" in err.message
-    assert "extended.subframeRect '(1,1,1288,968)'" in err.message
-    assert "extended.scaleFactor '1'" in err.message
+    assert "(10381, 7772) on the sensor" in err.message
+    assert "extended.subframeRect '(1,1,5152,3872)'" in err.message
+    assert "extended.scaleFactor '4'" in err.message
 
 
 def test_a_nested_record_named_metadata_json_is_read_as_nested(tmp_path):

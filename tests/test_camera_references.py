@@ -249,11 +249,13 @@ def test_mars2020_right_model_fits_its_png():
     assert np.abs(model.project(origins + 3.0 * directions) - pixels).max() < 1e-9
 
 
-def test_mars2020_left_model_is_flagged_as_not_matching_its_png():
+def test_a_principal_point_far_off_the_image_is_flagged_without_its_tile():
+    """Sol 670's model is its full-resolution corner tile's, with the principal point two tile
+    widths away: alone, with no subframe to say where the tile lies, the image check flags it
+    (the Mars 2020 reader goes by the tile: test_archive_m2020.py); 4x smaller, it fits."""
     model, _ = m2020_model(NLF)
     reason = image_size_mismatch(model, (1288, 968))
     assert reason is not None and "principal point (2594.8, 1942.6)" in reason
-    # the same model scaled 4x down to the browse grid does fit it
     assert image_size_mismatch(model.scaled(0.25), (1288, 968)) is None
 
 

@@ -220,3 +220,27 @@ def test_a_far_rocks_matched_keypoints_range_as_the_dense_map_does():
     # measured: median 0.0038 refined, 0.0177 at SIFT's own locations
     assert np.median(refined) < 0.006
     assert np.median(sift) > 2 * np.median(refined)
+
+
+def test_a_window_of_a_tile_far_from_its_axis_ranges_as_the_tile_does(tile):
+    """A 640x480 window of the tile, as a full-resolution corner tile is delivered, with its
+    principal point 360 px past its right edge: its own models (the tile's, shifted) range
+    its pixels as the whole tile's map does."""
+    pair, rig, _, whole = tile
+    x0, y0, width, height = 300, 200, 640, 480
+    window = StereoRig(
+        *(m.shifted(x0, y0, image_size=(width, height)) for m in (rig.left, rig.right))
+    )
+    assert window.left.hc > 1.5 * width  # the axis well off the window
+    crop = [pair[side][0][y0 : y0 + height, x0 : x0 + width] for side in ("left", "right")]
+    found = StereoDepth(window).range_map(*crop).range_m
+    there = whole.range_m[y0 : y0 + height, x0 : x0 + width]
+    # away from the window's own edges: the right window does not see the left one's first
+    # 100 or so columns, and a frame's border rows go unmatched in the tile as in the window
+    inner = (slice(24, -24), slice(120, -40))
+    # measured: 0.987 of the inner window ranged against 0.988 of the tile there
+    assert np.isfinite(found[inner]).mean() > np.isfinite(there[inner]).mean() - 0.01
+    both = np.isfinite(found) & np.isfinite(there)
+    gap = np.abs(found[both] - there[both]) / there[both]
+    # measured: median 0.0007, p95 0.0046 of range
+    assert np.median(gap) < 0.0015 and np.percentile(gap, 95) < 0.01

@@ -4,6 +4,7 @@ incremental, versioned, and the same from an S3 drop."""
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import shutil
 from pathlib import Path
@@ -362,7 +363,10 @@ def test_other_missions_labels_in_one_drop(drop, tmp_path):
         "NRF_0731_0731848568_991ECM_N0361610NCAM12731_04_195J01",
         "NLF_0670_0726421423_362ECM_N0320604NCAM08111_01_095J01",
     ):
-        shutil.copy(realdata / f"{stem}-metadata.json", m2020)
+        meta = json.loads((realdata / f"{stem}-metadata.json").read_text())
+        if stem.startswith("NLF"):  # its full-resolution tile's model, said to be binned 4x
+            meta |= {"subframe_rect": [1.0, 1.0, 5152.0, 3872.0], "scale_factor": 4}
+        (m2020 / f"{stem}-metadata.json").write_text(json.dumps(meta))
         image = np.random.default_rng(0).integers(0, 255, (968, 1288, 3), dtype=np.uint8)
         (m2020 / f"{stem}.png").write_bytes(cv2.imencode(".png", image)[1].tobytes())
     result, store = ingest(drop, tmp_path / "store")

@@ -145,15 +145,10 @@ def _read(path: str, label: bytes, others: dict[str, bytes]) -> ProductRecord | 
 
 @pytest.mark.parametrize("kind", sorted(SEEDS_BY_KIND))
 def test_every_seed_is_read(kind):
-    """The corpus is of working products: each unmutated seed is read (or, for the sol-670
-    record whose model is for the full frame, refused as model_size_mismatch)."""
+    """The corpus is of working products: each unmutated seed is read."""
     path, label, others = SEEDS_BY_KIND[kind]
-    try:
-        record = read_product(path, MemDrop({**others, path: label}), RIG, RIG_PROBLEMS)
-    except ProductError as err:
-        assert kind == "m2020_flat_0670" and err.code == "model_size_mismatch", err.message
-    else:
-        assert record.label_path == path
+    record = read_product(path, MemDrop({**others, path: label}), RIG, RIG_PROBLEMS)
+    assert record.label_path == path
 
 
 @st.composite

@@ -40,13 +40,15 @@ Where each field is read from, flattened | nested:
   ``date_taken_mars``, ``date_received``; mars-raw-utils' own flags
   (``decompand``, ``debayer``...).
 
-The feed's numbers are not always consistent: the sol-670
-NavCam record says 1288x968 at scale 1 while its CAHVORE model is in full-resolution
-(5120-wide) pixels. So the model is taken exactly as written and checked against the
-PNG's real size, read from its header; the subframe rectangle and scale factor never
-move or rescale it (nothing establishes how the ground system applied them): they tell
-which frame a product is, for pairing, and appear in the refusal's message, to show what
-the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
+The model is the tile's as delivered: it is taken exactly as written, and the subframe
+rectangle and scale factor never move or rescale it. They tell which frame a product is, for
+pairing, and where on the sensor the tile lies, which the check of the model against the PNG
+uses (`model_mismatch`): the sol-670 record, a full-resolution 1288x968 tile in the sensor's
+upper-left corner (subframe (1,1,1288,968), scale 1), has its principal point at (2594.8,
+1942.6), two tile widths off the tile and near the middle of the 5120x3840 sensor, where
+every NavCam model of the feed has it. A model whose principal point falls off the sensor,
+or off the image where no tile agrees with the PNG's size, is refused, the message naming
+what the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
 luminance weights.
 
 Which files are records (``accepts``, from the first 4096 bytes): a ``*-metadata.json`` that
@@ -94,6 +96,9 @@ _SAMPLE_TYPE = re.compile(r"[A-Za-z][A-Za-z0-9 _-]{0,31}")
 _MAX_RECT = 10**9  # the bound on a rectangle's numbers, as the regexes' 9 digits
 _SPACE = re.compile(r"[ \t\n\r]*")
 _GREY, _RGB = 0, 2  # PNG colour types
+# the sensor of Mars 2020's engineering cameras, NavCams and HazCams alike (Maki et al.
+# 2020): every product of theirs is a window of it, binned by its scale factor
+ECAM_SENSOR = (5120, 3840)
 
 
 @dataclass(frozen=True)
@@ -213,7 +218,9 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
             f"{image_path}: the PNG has {depth}-bit samples of colour type {colour}; "
             "Mars 2020 raw images are 8-bit grey or RGB",
         )
-    reason = image_size_mismatch(model, (png_width, png_height))
+    subframe = _subframe_rect(_optional(meta, layout.subframe))
+    scale = _scale_factor(_optional(meta, layout.scale))
+    reason = model_mismatch(model, (png_width, png_height), subframe, scale)
     if reason is not None:
         raise ProductError(
             "model_size_mismatch",
@@ -235,11 +242,43 @@ def load_m2020(label_path: str, files: DropFiles) -> tuple[ProductRecord, np.nda
         image_path=image_path,
         label_path=label_path,
         model=model,
-        subframe_rect=_subframe_rect(_optional(meta, layout.subframe)),
-        scale_factor=_scale_factor(_optional(meta, layout.scale)),
+        subframe_rect=subframe,
+        scale_factor=scale,
         sample_type=_sample_type(_optional(meta, layout.sample_type)),
     )
     return record, image
+
+
+def model_mismatch(
+    model: CameraModel,
+    size: tuple[int, int],
+    subframe: tuple[int, int, int, int] | None,
+    scale: float | None,
+) -> str | None:
+    """Why `model` cannot be the model of the PNG of `size`, or None if it can.
+
+    A tile of the sensor (a subframe rectangle and scale that give the PNG's size) can have its
+    principal point far off the tile: a full-resolution tile in a corner of the 5120-wide
+    sensor has it two or three tile widths away. Such a model fits where its principal point,
+    taken back to sensor pixels through the tile, lies on the sensor. Without such a tile the
+    principal point must lie near the image (`image_size_mismatch`)."""
+    width, height = size
+    if subframe is None or scale is None:
+        return image_size_mismatch(model, size)
+    x, y, w, h = subframe
+    if round(w / scale) != width or round(h / scale) != height:
+        return image_size_mismatch(model, size)
+    # sensor pixels of the principal point (pixel centres; the rectangle's origin is 1-based)
+    u = (x - 1) + scale * (model.hc + 0.5) - 0.5
+    v = (y - 1) + scale * (model.vc + 0.5) - 0.5
+    sensor_width, sensor_height = ECAM_SENSOR
+    if 0 <= u <= sensor_width and 0 <= v <= sensor_height:
+        return None
+    return (
+        f"principal point ({model.hc:.1f}, {model.vc:.1f}) of the {width}x{height} tile lies at "
+        f"({u:.0f}, {v:.0f}) on the sensor, off its {sensor_width}x{sensor_height} pixels: the "
+        "model is for another pixel grid"
+    )
 
 
 def _without_bom(data: bytes) -> bytes:
