@@ -13,6 +13,7 @@ from camera_fixtures import isro_rig
 
 from roverpipeline.tasks.cross_check import (
     CrossCheckConfig,
+    cloud_check,
     object_checks,
     sfm_cloud_check,
     stereo_coverage_check,
@@ -127,3 +128,14 @@ def test_sfm_points_off_the_cloud_fail(seen):
     )
     assert _passed(sfm_cloud_check(CONF, "s", points + 0.005, cloud))
     assert not _passed(sfm_cloud_check(CONF, "s", points + 0.05, cloud))
+
+
+def test_a_placed_site_with_an_empty_cloud_fails_and_says_why():
+    (empty,) = cloud_check("s", 0, 1)
+    assert not empty["passed"] and empty["check"] == "cloud_empty"
+    assert (
+        empty["detail"]
+        == "no range of its 1 placed frame is sure enough to be a point of the cloud"
+    )
+    (full,) = cloud_check("s", 1200, 3)
+    assert full["passed"] and full["detail"] == "1200 points fused from 3 placed frames"

@@ -4,12 +4,15 @@ flat folder), through the nightly stages."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.flows.reconstruct import reconstruct_stages
 from roverpipeline.storage import open_store
 from roverpipeline.tasks import detect, enhance, ingest, match, triangulate
 from roverpipeline.tasks.readers import decode_image
@@ -87,3 +90,36 @@ def test_check_geometry_tells_the_same_from_the_store(staged):
     assert baseline == pytest.approx(BASELINE_M, abs=5e-4)
     missing = CliRunner().invoke(app, ["check-geometry", "--store", store.uri, "--pair", "no-such"])
     assert missing.exit_code == 2 and "no pair 'no-such'" in missing.output
+
+
+def test_a_thumbnail_pair_is_placed_but_fails_its_empty_cloud(tmp_path):
+    """The pair as 160x120 thumbnails, their models scaled to them: stereo ranges a few
+    percent of the frame, none sure enough to be a point of the cloud. The site is placed;
+    the cross-check fails `cloud_empty` and says why, where it used to pass every check with
+    no cloud, no DEM and no files."""
+    if not (SHARED / f"NLF{NAME}.png").is_file():
+        pytest.skip("the real Mars 2020 PNGs are in the project's shared folder, absent here")
+    drop, shrink = tmp_path / "drop", 8
+    drop.mkdir()
+    for side in ("NLF", "NRF"):
+        record = json.loads((COPIES / f"{side}{NAME}.json").read_text())
+        parts = record["camera"]["camera_model_component_list"].split(";")
+        axis, h, v = (np.array(json.loads(f"[{p.strip('()')}]")) for p in parts[1:4])
+        # pixel centres: x' = (x + 0.5) / shrink - 0.5
+        for at, vector in ((2, h), (3, v)):
+            scaled = (vector + 0.5 * axis) / shrink - 0.5 * axis
+            parts[at] = "(" + ",".join(f"{x:.6f}" for x in scaled) + ")"
+        record["camera"]["camera_model_component_list"] = ";".join(parts)
+        record["extended"] |= {"dimension": "(160,120)", "scaleFactor": str(4 * shrink)}
+        (drop / f"{side}{NAME}.json").write_text(json.dumps(record))
+        image = cv2.imread(str(SHARED / f"{side}{NAME}.png"), cv2.IMREAD_UNCHANGED)
+        small = cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(drop / f"{side}{NAME}.png"), small)
+    store = open_store(str(tmp_path / "store"))
+    made = {"drop": str(drop)}
+    for stage, conf in reconstruct_stages():
+        made |= stage.execute(conf, {n: made[n] for n in stage.inputs if n in made}, store).outputs
+    checks = store.read_table(made["checks"]).to_pylist()
+    (empty,) = [c for c in checks if c["check"] == "cloud_empty"]
+    assert not empty["passed"] and "no range of its 1 placed frame" in empty["detail"]
+    assert all(c["passed"] for c in checks if c["check"].startswith("place_"))

@@ -128,7 +128,7 @@ SITE_COLUMNS = (
     Column("cloud points", lambda row: str(row["cloud_points"]), "right"),
     Column("checks failed", lambda row: f"{row['checks_failed']}/{row['checks']}", "right"),
 )
-CHECK_KEYS = ("check", "site_id", "pair_id", "value", "tolerance", "unit")
+CHECK_KEYS = ("check", "site_id", "pair_id", "value", "tolerance", "unit", "detail")
 
 
 def print_reconstruction(out: Output, result: dict, store: str) -> None:
@@ -171,9 +171,10 @@ def print_reconstruction(out: Output, result: dict, store: str) -> None:
     for check in failed:
         where = check["pair_id"] or "site"
         value = "-" if check["value"] is None else f"{check['value']:.4g}"
+        why = f": {check['detail']}" if check["detail"] else ""
         out.show(
             f"  failed {check['check']} ({check['site_id']}, {where}): "
-            f"{value} > {check['tolerance']:g} {check['unit']}"
+            f"{value} > {check['tolerance']:g} {check['unit']}{why}"
         )
     out.put("exports", [row for files in exported.values() for row in files])
     for site, files in exported.items():

@@ -23,7 +23,7 @@ from rovervision.depth.stereo import NEARLY_EMPTY_SHARE
 from rovervision.place.colmap import ColmapCamera, known_cameras, triangulate_known
 
 STAGE = "cross_check"
-STAGE_VERSION = 3  # 2: the stereo coverage check; 3: mono within its own band, px gaps
+STAGE_VERSION = 4  # 2: stereo coverage; 3: mono within its own band, px gaps; 4: empty clouds
 INPUTS = (
     "pairs",
     "matches",
@@ -213,6 +213,25 @@ def sfm_cloud_check(conf, site, points: np.ndarray, cloud) -> list[dict]:
     return [check_row(site, None, "sfm_vs_cloud", value, conf.sfm_cloud_median_m, "m", detail)]
 
 
+def cloud_check(site, points: int, frames: int) -> list[dict]:
+    """A placed site whose fused cloud holds no point: fusion found none of its frames' ranges
+    sure enough (fuse's max_error_m within its max_range_m), so it has no DEM, no hazard
+    map and no files, however well it was placed."""
+    frames_text = f"{frames} placed frame{'s' * (frames != 1)}"
+    detail = (
+        f"{points} points fused from {frames_text}"
+        if points
+        else f"no range of its {frames_text} is sure enough to be a point of the cloud"
+    )
+    return [check_row(site, None, "cloud_empty", float(points == 0), 0.0, "flag", detail)]
+
+
+def _cloud_points(store: ArtifactStore, models: ArtifactRef) -> dict[str, int]:
+    """site_id -> its fused cloud's points (sites fusion gave no cloud are absent)."""
+    table = store.read_table(models, columns=["site_id", "kind", "count"]).to_pylist()
+    return {r["site_id"]: r["count"] for r in table if r["kind"] == "cloud"}
+
+
 def _depth_layers(
     store: ArtifactStore, depth: ArtifactRef, pair_ids: set[str]
 ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, float]]:
@@ -264,6 +283,7 @@ def run(
         sparse.setdefault(r["site_id"], []).append((r["x"], r["y"], r["z"]))
     # only SfM's points are checked against the clouds: odometry's sites need none read
     clouds = read_site_clouds(store, inputs["site_models"]) if sparse else {}
+    cloud_points = _cloud_points(store, inputs["site_models"])
     rows = store.read_table(inputs["place_checks"]).to_pylist()
     sites: dict[str, list[str]] = {}
     for pair_id, row in poses.items():
@@ -286,6 +306,9 @@ def run(
             rows += stereo_mono_check(conf, site, pair_id, maps.get("stereo"), mono, band)
         points = np.array(sparse.get(site, []), float).reshape(-1, 3)
         rows += sfm_cloud_check(conf, site, points, clouds.get(site))
+        if all(poses[pair_id]["site_ok"] for pair_id in order):
+            placed = sum(bool(poses[pair_id]["registered"]) for pair_id in order)
+            rows += cloud_check(site, cloud_points.get(site, 0), placed)
         if progress:
             progress(done, len(sites))
     with store.writer(
