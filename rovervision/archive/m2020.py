@@ -43,10 +43,10 @@ Where each field is read from, flattened | nested:
 The model is the tile's as delivered: it is taken exactly as written, and the subframe
 rectangle and scale factor never move or rescale it. They tell which frame a product is, for
 pairing, and where on the sensor the tile lies, which the check of the model against the PNG
-uses (`model_mismatch`): the sol-670 record, a full-resolution 1288x968 tile in the sensor's
-upper-left corner (subframe (1,1,1288,968), scale 1), has its principal point at (2594.8,
-1942.6), two tile widths off the tile and near the middle of the 5120x3840 sensor, where
-every NavCam model of the feed has it. A model whose principal point falls off the sensor,
+uses (`model_mismatch`): a full-resolution tile in a corner of the sensor (the sol-670
+record's) has its principal point two or three tile widths off the tile, near the middle of
+the 5120x3840 sensor, where every NavCam model of the feed has it. A model whose principal
+point falls off the sensor,
 or off the image where no tile agrees with the PNG's size, is refused, the message naming
 what the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
 luminance weights.
