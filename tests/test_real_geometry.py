@@ -12,6 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
+from roverpipeline.cli.common import Output
+from roverpipeline.cli.reconstruct import print_reconstruction
 from roverpipeline.flows.reconstruct import reconstruct_stages
 from roverpipeline.storage import open_store
 from roverpipeline.tasks import detect, enhance, ingest, match, triangulate
@@ -92,7 +94,7 @@ def test_check_geometry_tells_the_same_from_the_store(staged):
     assert missing.exit_code == 2 and "no pair 'no-such'" in missing.output
 
 
-def test_a_thumbnail_pair_is_placed_but_fails_its_empty_cloud(tmp_path):
+def test_a_thumbnail_pair_is_placed_but_fails_its_empty_cloud(tmp_path, capsys):
     """The pair as 160x120 thumbnails, their models scaled to them: stereo ranges a few
     percent of the frame, none sure enough to be a point of the cloud. The site is placed;
     the cross-check fails `cloud_empty` and says why, where it used to pass every check with
@@ -116,10 +118,21 @@ def test_a_thumbnail_pair_is_placed_but_fails_its_empty_cloud(tmp_path):
         small = cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA)
         cv2.imwrite(str(drop / f"{side}{NAME}.png"), small)
     store = open_store(str(tmp_path / "store"))
-    made = {"drop": str(drop)}
-    for stage, conf in reconstruct_stages():
-        made |= stage.execute(conf, {n: made[n] for n in stage.inputs if n in made}, store).outputs
+    made = {"drop": str(drop), "out": str(tmp_path / "out")}
+    counts: dict = {}
+    for stage, conf in reconstruct_stages(with_export=True):
+        done = stage.execute(conf, {n: made[n] for n in stage.inputs if n in made}, store)
+        made, counts = made | done.outputs, counts | done.counts
     checks = store.read_table(made["checks"]).to_pylist()
     (empty,) = [c for c in checks if c["check"] == "cloud_empty"]
     assert not empty["passed"] and "no range of its 1 placed frame" in empty["detail"]
     assert all(c["passed"] for c in checks if c["check"].startswith("place_"))
+    # the command's summary names the failure and why
+    result = {name: made[name].to_dict() for name in ("poses", "checks", "site_models", "exports")}
+    result["counts"] = counts
+    said = Output(as_json=True)
+    print_reconstruction(said, result, store.uri)
+    (failed,) = said.document["failed_checks"]
+    assert failed["check"] == "cloud_empty" and failed["detail"] == empty["detail"]
+    print_reconstruction(Output(as_json=False), result, store.uri)
+    assert f"1 > 0 flag: {empty['detail']}" in " ".join(capsys.readouterr().out.split())
