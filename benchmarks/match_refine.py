@@ -2,7 +2,7 @@
 keypoints refined by Lucas-Kanade (as shipped, or with other windows) and at SIFT's own
 locations, each triangulated by CAHV.
 
-    python benchmarks/match_refine.py [--seeds 2] [--seed-list S ...] [--windows 0 5 7 9]
+    python benchmarks/match_refine.py [--seeds 2] [--seed-list S ...] [--windows 0 7]
         [--sites 2] [--frames 4] [--work DIR]
 
 For each seed (drawn for the run unless `--seed-list` gives them) a drop is rendered and run

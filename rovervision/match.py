@@ -66,6 +66,10 @@ class MatchConfig:
     # to hold it, and SIFT's location stands
     max_refine_px: float = 3.0
 
+    def __post_init__(self) -> None:
+        if self.refine_window_px is not None and self.refine_window_px < 3:
+            raise ValueError(f"refine_window_px must be 3 or more, got {self.refine_window_px}")
+
 
 @dataclass(frozen=True)
 class MatchedObject:
@@ -333,7 +337,7 @@ def match_objects(
     lap(STEP_GEOMETRY)
     objects = _pair_boxes(mutual, accepted, conf, rejected)
     lap(STEP_PAIRING)
-    objects = refine_right(left_image, right_image, objects, conf)
+    objects = refine_right(left_image, right_image, objects, rig, conf)
     lap(STEP_REFINE)
     return PairMatches(objects, {reason: rejected.get(reason, 0) for reason in REASONS})
 
@@ -342,20 +346,22 @@ def refine_right(
     left_image: np.ndarray,
     right_image: np.ndarray,
     objects: list[MatchedObject],
+    rig: StereoRig,
     conf: MatchConfig,
 ) -> list[MatchedObject]:
     """The objects with each right keypoint where the left keypoint's window best fits the
     right image (pyramid-free Lucas-Kanade from SIFT's location, both images full size); a
-    keypoint whose fit fails or moves it more than `max_refine_px` keeps SIFT's location."""
+    keypoint keeps SIFT's location where the fit fails, moves it more than `max_refine_px`, or
+    leaves a match the camera models refuse (a window can slide along an edge)."""
     if conf.refine_window_px is None or not objects:
         return objects
-    px_left = np.concatenate([o.px_left for o in objects]).astype(np.float32)
+    px_left = np.concatenate([o.px_left for o in objects])
     px_right = np.concatenate([o.px_right for o in objects])
     side = conf.refine_window_px
     found, status, _ = cv2.calcOpticalFlowPyrLK(
         left_image,
         right_image,
-        px_left,
+        px_left.astype(np.float32),
         px_right.astype(np.float32),
         winSize=(side, side),
         maxLevel=0,
@@ -366,6 +372,8 @@ def refine_right(
     trusted = status.ravel().astype(bool) & np.all(np.isfinite(found), axis=1)
     trusted &= np.linalg.norm(found - px_right, axis=1) <= conf.max_refine_px
     refined = np.where(trusted[:, None], found, px_right)
+    refused = ~geometric_inliers(rig, px_left, refined, conf)
+    refined[refused] = px_right[refused]
     parts = np.split(refined, np.cumsum([len(o.px_right) for o in objects])[:-1])
     return [
         MatchedObject(o.left, o.right, o.px_left, part)

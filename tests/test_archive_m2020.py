@@ -141,18 +141,30 @@ def test_the_real_left_navcam_record_is_a_full_resolution_corner_tile(tmp_path, 
 
 
 def test_a_tiles_model_for_another_pixel_grid_is_refused(tmp_path):
-    """The same model on a record of the whole sensor binned 4x (a 1288x968 image of it) has
-    its principal point near 4 x 2594.8 on the sensor, off it: a model of another grid; with
-    no subframe to go by, the principal point must lie near the image itself."""
-    binned = with_fields(NLF, subframe_rect=[1.0, 1.0, 5152.0, 3872.0], scale_factor=4)
-    drop, label = write(tmp_path, NLF, binned, rgb_png()[0])
+    """The same model on a 1280x960 record of the whole sensor binned 4x has its principal
+    point near 4 x 2594.8 on the sensor, off its middle: a model of another grid; so does it on
+    a full-resolution window in the sensor's middle, unshifted for it; with no subframe to go
+    by, the principal point must lie near the image itself."""
+    binned = with_fields(
+        NLF, subframe_rect=[1.0, 1.0, 5120.0, 3840.0], scale_factor=4, dimension="(1280,960)"
+    )
+    drop, label = write(tmp_path, NLF, binned, rgb_png(1280, 960)[0])
     err = refused("model_size_mismatch", label, read_m2020, label, drop)
     assert "(2594.8, 1942.6)" in err.message and "(10381, 7772) on the sensor" in err.message
     assert "scale_factor 4" in err.message
+    middle = with_fields(NLF, subframe_rect=[1913.0, 1433.0, 1288.0, 968.0])
+    drop, label = write(tmp_path / "middle", NLF, middle, rgb_png()[0])
+    err = refused("model_size_mismatch", label, read_m2020, label, drop)
+    assert "(4507, 3375) on the sensor" in err.message
     bare = with_fields(NLF, subframe_rect=None, scale_factor=None)
     drop, label = write(tmp_path / "bare", NLF, bare, rgb_png()[0])
     err = refused("model_size_mismatch", label, read_m2020, label, drop)
     assert "principal point (2594.8, 1942.6) lies far outside the 1288x968 image" in err.message
+    # a rectangle off the sensor places nothing: the image alone decides, as with none
+    off = with_fields(NLF, subframe_rect=[1.0, 1.0, 5152.0, 3872.0], scale_factor=4)
+    drop, label = write(tmp_path / "off", NLF, off, rgb_png()[0])
+    err = refused("model_size_mismatch", label, read_m2020, label, drop)
+    assert "lies far outside the 1288x968 image" in err.message
 
 
 def test_grey_pngs_are_read_as_they_are(tmp_path):
@@ -573,11 +585,15 @@ def test_the_flattened_frame_geometry_is_optional(tmp_path, rect, scale, expecte
 def test_the_nested_sol_670_record_is_read_and_refused_as_the_flattened_one(tmp_path):
     drop, label = write_nested(tmp_path, NLF, nest(real_meta(NLF)), rgb_png()[0])
     assert read_m2020(label, drop).subframe_rect == (1, 1, 1288, 968)
-    binned = nest(with_fields(NLF, subframe_rect=[1.0, 1.0, 5152.0, 3872.0], scale_factor=4))
-    drop, label = write_nested(tmp_path / "binned", NLF, binned, rgb_png()[0])
+    binned = nest(
+        with_fields(
+            NLF, subframe_rect=[1.0, 1.0, 5120.0, 3840.0], scale_factor=4, dimension="(1280,960)"
+        )
+    )
+    drop, label = write_nested(tmp_path / "binned", NLF, binned, rgb_png(1280, 960)[0])
     err = refused("model_size_mismatch", label, read_m2020, label, drop)
     assert "(10381, 7772) on the sensor" in err.message
-    assert "extended.subframeRect '(1,1,5152,3872)'" in err.message
+    assert "extended.subframeRect '(1,1,5120,3840)'" in err.message
     assert "extended.scaleFactor '4'" in err.message
 
 

@@ -16,7 +16,7 @@ from rovervision.camera import StereoRig, parse_component_list, triangulate
 from rovervision.depth.stereo import NEARLY_EMPTY_SHARE, StereoConfig, StereoDepth
 from rovervision.detect import Detector
 from rovervision.enhance import clahe
-from rovervision.match import MatchConfig, match_objects
+from rovervision.match import MatchConfig, geometric_inliers, match_objects
 from rovervision.shipped import DETECTOR, shipped_model
 
 PAIRS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "m2020_navcam_pairs"
@@ -187,18 +187,38 @@ def test_pycolmap_and_cahv_triangulate_a_real_tiles_keypoints_alike(tile):
     assert median["value"] < 0.004 and p95["value"] < 0.04  # measured 0.0013, 0.015 px
 
 
+def _as_enhanced(name: str) -> tuple[StereoRig, np.ndarray, np.ndarray]:
+    """The pair's rig and its images grey as the enhance stage makes them (OpenCV's colour
+    conversion, not libpng's, which differs by a grey level here and there: enough to change
+    SIFT on a shrunk crop)."""
+    pair = _load(name)
+    left, right = (
+        clahe(cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2GRAY))
+        for path in (min((PAIRS / name).glob(f"{side}*.png")) for side in ("NLF", "NRF"))
+    )
+    return StereoRig(pair["left"][1], pair["right"][1]), left, right
+
+
+def test_refined_keypoints_keep_to_the_camera_models():
+    """On the horizon view a refined window can slide along an edge off the epipolar line;
+    such a keypoint keeps SIFT's location, so every match still meets the camera models."""
+    rig, left, right = _as_enhanced(HORIZON)
+    boxes = Detector(shipped_model(DETECTOR)).detect([left, right])
+    refined = match_objects(left, right, *boxes, rig).objects
+    sift = match_objects(left, right, *boxes, rig, MatchConfig(refine_window_px=None)).objects
+    assert [(o.left, o.right) for o in refined] == [(o.left, o.right) for o in sift]
+    px_left = np.concatenate([o.px_left for o in refined])
+    px_right = np.concatenate([o.px_right for o in refined])
+    assert geometric_inliers(rig, px_left, px_right, MatchConfig()).all()
+    moved = np.linalg.norm(px_right - np.concatenate([o.px_right for o in sift]), axis=1)
+    assert np.mean(moved > 0) > 0.5  # most keypoints were refined
+
+
 def test_a_far_rocks_matched_keypoints_range_as_the_dense_map_does():
     """Two tiles of one frame: on tile 01 the detector's one rock, 12-15 m out, has five
     matches whose SIFT locations triangulate 1.7 % nearer than the stereo map (a reconstruct
     check failed on it); refined on the full-size images they agree with it."""
-    pair = _load(TILE_01)
-    rig = StereoRig(pair["left"][1], pair["right"][1])
-    # grey as the enhance stage makes it (OpenCV's colour conversion, not libpng's, which
-    # differs by a grey level here and there: enough to change SIFT on a shrunk crop)
-    left, right = (
-        clahe(cv2.cvtColor(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2GRAY))
-        for path in (min((PAIRS / TILE_01).glob(f"{side}*.png")) for side in ("NLF", "NRF"))
-    )
+    rig, left, right = _as_enhanced(TILE_01)
     detector = Detector(shipped_model(DETECTOR))
     left_boxes, right_boxes = detector.detect([left, right])
     found = match_objects(left, right, left_boxes, right_boxes, rig)

@@ -364,10 +364,12 @@ def test_other_missions_labels_in_one_drop(drop, tmp_path):
         "NLF_0670_0726421423_362ECM_N0320604NCAM08111_01_095J01",
     ):
         meta = json.loads((realdata / f"{stem}-metadata.json").read_text())
-        if stem.startswith("NLF"):  # its full-resolution tile's model, said to be binned 4x
-            meta |= {"subframe_rect": [1.0, 1.0, 5152.0, 3872.0], "scale_factor": 4}
+        size = (968, 1288)
+        if stem.startswith("NLF"):  # its full-resolution tile's model, on the sensor binned 4x
+            meta |= {"subframe_rect": [1, 1, 5120, 3840], "scale_factor": 4}
+            meta["dimension"], size = "(1280,960)", (960, 1280)
         (m2020 / f"{stem}-metadata.json").write_text(json.dumps(meta))
-        image = np.random.default_rng(0).integers(0, 255, (968, 1288, 3), dtype=np.uint8)
+        image = np.random.default_rng(0).integers(0, 255, (*size, 3), dtype=np.uint8)
         (m2020 / f"{stem}.png").write_bytes(cv2.imencode(".png", image)[1].tobytes())
     result, store = ingest(drop, tmp_path / "store")
     rows = store.read_table(result.outputs["products"]).to_pylist()

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from roverpipeline.synth.generate import SynthOptions
-from rovervision.camera import StereoRig, read_model
+from rovervision.camera import CAHV, StereoRig, read_model
 from rovervision.detect import Detection
 from rovervision.distances import CahvLeastSquares, object_distances
 from rovervision.enhance import clahe
@@ -230,6 +230,15 @@ def test_match_tells_its_steps_and_they_change_nothing(pair):
     assert matched <= steps.count(STEP_SIFT) <= len(left_boxes) + len(right_boxes)
 
 
+def _side_by_side(size: int = 200, focal: float = 200.0) -> StereoRig:
+    """Two identical cameras 0.24 m apart along x: a shift of d px is a range of 48 / d m."""
+    k = np.array([[focal, 0, (size - 1) / 2], [0, focal, (size - 1) / 2], [0, 0, 1]])
+    return StereoRig(
+        CAHV.from_krt(k, np.eye(3), np.zeros(3), image_size=(size, size)),
+        CAHV.from_krt(k, np.eye(3), np.array([-0.24, 0, 0]), image_size=(size, size)),
+    )
+
+
 def _shifted_texture(shift_px: float, size: int = 200) -> tuple[np.ndarray, np.ndarray]:
     """A blurred noise texture and the same texture moved left by `shift_px` (sub-pixel), a
     flat grey band across its top 40 rows in both."""
@@ -251,7 +260,8 @@ def test_each_right_keypoint_is_refined_to_its_left_window_and_an_unheld_one_sta
         MatchedObject(0, 0, px_left[:2], sift_right[:2]),
         MatchedObject(1, 1, px_left[2:], sift_right[2:]),
     ]
-    refined = refine_right(left, right, objects, MatchConfig())
+    rig = _side_by_side()
+    refined = refine_right(left, right, objects, rig, MatchConfig())
     assert [(o.left, o.right) for o in refined] == [(0, 0), (1, 1)]
     np.testing.assert_array_equal(refined[0].px_left, px_left[:2])
     textured = np.concatenate([refined[0].px_right, refined[1].px_right[:1]])
@@ -260,7 +270,14 @@ def test_each_right_keypoint_is_refined_to_its_left_window_and_an_unheld_one_sta
     # the flat band holds no window: SIFT's location stands
     np.testing.assert_array_equal(refined[1].px_right[1], sift_right[3])
     # so does one that would have to move farther than max_refine_px
-    near = refine_right(left, right, objects, MatchConfig(max_refine_px=0.5))
+    near = refine_right(left, right, objects, rig, MatchConfig(max_refine_px=0.5))
     np.testing.assert_array_equal(near[0].px_right, sift_right[:2])
-    off = refine_right(left, right, objects, MatchConfig(refine_window_px=None))
+    off = refine_right(left, right, objects, rig, MatchConfig(refine_window_px=None))
     assert off is objects
+    # where the camera models refuse the refined match (cameras one above the other: a
+    # sideways shift is off every epipolar line), SIFT's location stands too
+    above = StereoRig(rig.left, rig.left.moved(np.eye(3), [0.0, -0.24, 0.0]))
+    refused = refine_right(left, right, objects, above, MatchConfig())
+    np.testing.assert_array_equal(refused[0].px_right, sift_right[:2])
+    with pytest.raises(ValueError, match="refine_window_px must be 3 or more"):
+        MatchConfig(refine_window_px=2)

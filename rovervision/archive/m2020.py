@@ -27,7 +27,7 @@ Where each field is read from, flattened | nested:
   also named in the model_size_mismatch message;
 - sample_type: ``sample_type`` | ``sample_type`` ("Full", "Thumbnail"). This and the two
   above are optional: one missing or not parsing (the rectangle not four whole numbers, the
-  scale not a positive number, the type not a short name) is None, never a refusal;
+  scale not a number from 1 to 256, the type not a short name) is None, never a refusal;
 - product_id: the PNG's stem; width and height: the PNG's own (which must equal the declared
   dimension); bit_depth 8, mission ``m2020``, processing ``raw``;
 - station and mobility_id: None in both layouts, so pairing groups a mission's NavCam (or
@@ -46,7 +46,7 @@ pairing, and where on the sensor the tile lies, which the check of the model aga
 uses (`model_mismatch`): a full-resolution tile in a corner of the sensor (the sol-670
 record's) has its principal point two or three tile widths off the tile, near the middle of
 the 5120x3840 sensor, where every NavCam model of the feed has it. A model whose principal
-point falls off the sensor,
+point falls outside the sensor's middle half,
 or off the image where no tile agrees with the PNG's size, is refused, the message naming
 what the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
 luminance weights.
@@ -62,7 +62,6 @@ checksum list, an array, a feed page listing records under ``images``) is not a 
 from __future__ import annotations
 
 import json
-import math
 import posixpath
 import re
 from dataclasses import dataclass
@@ -99,6 +98,7 @@ _GREY, _RGB = 0, 2  # PNG colour types
 # the sensor of Mars 2020's engineering cameras, NavCams and HazCams alike (Maki et al.
 # 2020): every product of theirs is a window of it, binned by its scale factor
 ECAM_SENSOR = (5120, 3840)
+MAX_SCALE = 256  # the coarsest binning a record's scale factor is taken for
 
 
 @dataclass(frozen=True)
@@ -257,27 +257,32 @@ def model_mismatch(
 ) -> str | None:
     """Why `model` cannot be the model of the PNG of `size`, or None if it can.
 
-    A tile of the sensor (a subframe rectangle and scale that give the PNG's size) can have its
-    principal point far off the tile: a full-resolution tile in a corner of the 5120-wide
-    sensor has it two or three tile widths away. Such a model fits where its principal point,
-    taken back to sensor pixels through the tile, lies on the sensor. Without such a tile the
-    principal point must lie near the image (`image_size_mismatch`)."""
+    A tile of the sensor (a subframe rectangle on the sensor and a scale that give the PNG's
+    size) can have its principal point far off the tile: a full-resolution tile in a corner of
+    the 5120-wide sensor has it two or three tile widths away. Such a model fits where its
+    principal point, taken back to sensor pixels through the tile, lies in the sensor's
+    middle half, around its optical axis; a model of another grid (unshifted for its window,
+    or for another binning) lands a quarter of the sensor or more from it. Without such a
+    tile the principal point must lie near the image (`image_size_mismatch`)."""
     width, height = size
+    sensor_width, sensor_height = ECAM_SENSOR
     if subframe is None or scale is None:
         return image_size_mismatch(model, size)
     x, y, w, h = subframe
-    if round(w / scale) != width or round(h / scale) != height:
+    on_sensor = x >= 1 and y >= 1 and x - 1 + w <= sensor_width and y - 1 + h <= sensor_height
+    if not on_sensor or round(w / scale) != width or round(h / scale) != height:
         return image_size_mismatch(model, size)
     # sensor pixels of the principal point (pixel centres; the rectangle's origin is 1-based)
     u = (x - 1) + scale * (model.hc + 0.5) - 0.5
     v = (y - 1) + scale * (model.vc + 0.5) - 0.5
-    sensor_width, sensor_height = ECAM_SENSOR
-    if 0 <= u <= sensor_width and 0 <= v <= sensor_height:
+    if abs(u - sensor_width / 2) <= sensor_width / 4 and abs(v - sensor_height / 2) <= (
+        sensor_height / 4
+    ):
         return None
     return (
         f"principal point ({model.hc:.1f}, {model.vc:.1f}) of the {width}x{height} tile lies at "
-        f"({u:.0f}, {v:.0f}) on the sensor, off its {sensor_width}x{sensor_height} pixels: the "
-        "model is for another pixel grid"
+        f"({u:.0f}, {v:.0f}) on the sensor, outside the middle half of its "
+        f"{sensor_width}x{sensor_height} pixels: the model is for another pixel grid"
     )
 
 
@@ -415,14 +420,15 @@ def _whole(value: Any) -> bool:
 
 
 def _scale_factor(value: Any) -> float | None:
-    """The binning, "2" (nested) or 2 (flattened); None where it is no positive number."""
+    """The binning, "2" (nested) or 2 (flattened); None where it is no number from 1 to
+    MAX_SCALE (a tile is never finer than the sensor)."""
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         return None
     try:
         scale = float(value)
     except (ValueError, OverflowError):
         return None
-    return scale if math.isfinite(scale) and scale > 0 else None
+    return scale if 1 <= scale <= MAX_SCALE else None
 
 
 def _sample_type(value: Any) -> str | None:
