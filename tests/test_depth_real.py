@@ -221,15 +221,14 @@ def test_a_far_rocks_matched_keypoints_range_as_the_dense_map_does():
     rig, left, right = _as_enhanced(TILE_01)
     detector = Detector(shipped_model(DETECTOR))
     left_boxes, right_boxes = detector.detect([left, right])
-    found = match_objects(left, right, left_boxes, right_boxes, rig)
-    px_left = np.concatenate([o.px_left for o in found.objects])
     dense_map = StereoDepth(rig).range_map(left, right).range_m
-    cols, rows = np.rint(px_left).astype(int).T
-    dense = dense_map[rows, cols]
 
     def gap(match_conf: MatchConfig) -> np.ndarray:
         objects = match_objects(left, right, left_boxes, right_boxes, rig, match_conf).objects
+        px_left = np.concatenate([o.px_left for o in objects])
         px_right = np.concatenate([o.px_right for o in objects])
+        cols, rows = np.rint(px_left).astype(int).T
+        dense = dense_map[rows, cols]
         points, _ = triangulate(rig.left, rig.right, px_left, px_right)
         sparse = np.linalg.norm(points - rig.left.center, axis=1)
         use = np.isfinite(dense)

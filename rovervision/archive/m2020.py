@@ -46,10 +46,9 @@ pairing, and where on the sensor the tile lies, which the check of the model aga
 uses (`model_mismatch`): a full-resolution tile in a corner of the sensor (the sol-670
 record's) has its principal point two or three tile widths off the tile, near the middle of
 the 5120x3840 sensor, where every NavCam model of the feed has it. A model whose principal
-point falls outside the sensor's middle half,
-or off the image where no tile agrees with the PNG's size, is refused, the message naming
-what the feed claims. The browse PNGs are 8-bit RGB (or grey); RGB is turned grey with OpenCV's
-luminance weights.
+point falls outside the sensor's middle half, or off the image where no tile agrees with the
+PNG's size, is refused, the message naming what the feed claims. The browse PNGs are 8-bit
+RGB (or grey); RGB is turned grey with OpenCV's luminance weights.
 
 Which files are records (``accepts``, from the first 4096 bytes): a ``*-metadata.json`` that
 opens a JSON object; a ``*.json`` whose head is a JSON object with the top-level key
@@ -264,10 +263,10 @@ def model_mismatch(
     middle half, around its optical axis; a model of another grid (unshifted for its window,
     or for another binning) lands a quarter of the sensor or more from it. Without such a
     tile the principal point must lie near the image (`image_size_mismatch`)."""
-    width, height = size
-    sensor_width, sensor_height = ECAM_SENSOR
     if subframe is None or scale is None:
         return image_size_mismatch(model, size)
+    width, height = size
+    sensor_width, sensor_height = ECAM_SENSOR
     x, y, w, h = subframe
     on_sensor = x >= 1 and y >= 1 and x - 1 + w <= sensor_width and y - 1 + h <= sensor_height
     if not on_sensor or round(w / scale) != width or round(h / scale) != height:
@@ -275,9 +274,9 @@ def model_mismatch(
     # sensor pixels of the principal point (pixel centres; the rectangle's origin is 1-based)
     u = (x - 1) + scale * (model.hc + 0.5) - 0.5
     v = (y - 1) + scale * (model.vc + 0.5) - 0.5
-    if abs(u - sensor_width / 2) <= sensor_width / 4 and abs(v - sensor_height / 2) <= (
-        sensor_height / 4
-    ):
+    near_u = abs(u - sensor_width / 2) <= sensor_width / 4
+    near_v = abs(v - sensor_height / 2) <= sensor_height / 4
+    if near_u and near_v:
         return None
     return (
         f"principal point ({model.hc:.1f}, {model.vc:.1f}) of the {width}x{height} tile lies at "
